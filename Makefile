@@ -1,0 +1,30 @@
+# df3 — make help lists the targets.
+PY ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+
+.PHONY: help install test demo lint clean
+
+help:  ## list targets
+	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-8s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)  ## create .venv and install df3 editable with the dev extra (idempotent)
+
+test: $(STAMP)  ## run the test suite (CPU, under 10 minutes)
+	$(BIN)/pytest -q
+
+demo: $(STAMP)  ## run the whole pipeline on the embedded default (synthetic world, shipped small ViT)
+	$(BIN)/df3-demo
+
+lint: $(STAMP)  ## ruff
+	$(BIN)/ruff check src tests
+
+clean:  ## remove the venv and outputs
+	rm -rf $(VENV) outputs
