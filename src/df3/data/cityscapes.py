@@ -1,0 +1,392 @@
+"""Cityscapes video snippets in the official layout, and the DINO-Foresight frame-index protocol.
+
+Layout (real Cityscapes, and the synthetic world written by `df3.data.synthetic`):
+
+    {root}/leftImg8bit_sequence/{split}/{city}/{city}_{seq:06d}_{frame:06d}_leftImg8bit.png
+    {root}/gtFine/{split}/{city}/{city}_{seq:06d}_{frame:06d}_gtFine_labelIds.png   (or _labelTrainIds)
+    {root}/gtFine_sequence/{split}/...                                               (optional, every frame)
+
+Each annotated frame `a` in gtFine defines one snippet, frames a-19 .. a+10, with absolute frame numbers,
+so long continuous runs (several annotated frames under one sequence number) index like any other city.
+`gtFine_sequence` is not part of real Cityscapes: the synthetic world writes labels of every frame there
+when asked to (`label_all_frames`), so that forecasting-mode targets that are not the annotated frame can
+carry labels without being mistaken for annotated frames.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import re
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD, ClipTransform
+
+log = logging.getLogger(__name__)
+
+# ---------------------------------------------------------------------------------------------------------
+# Label set (cityscapesscripts/helpers/labels.py)
+# ---------------------------------------------------------------------------------------------------------
+NUM_CLASSES = 19
+IGNORE_INDEX = 255
+
+CLASS_NAMES: tuple[str, ...] = (
+    "road", "sidewalk", "building", "wall", "fence", "pole", "traffic light", "traffic sign", "vegetation",
+    "terrain", "sky", "person", "rider", "car", "truck", "bus", "train", "motorcycle", "bicycle",
+)  # fmt: skip
+
+# RGB colour of each trainId, as in cityscapesscripts.
+PALETTE: tuple[tuple[int, int, int], ...] = (
+    (128, 64, 128), (244, 35, 232), (70, 70, 70), (102, 102, 156), (190, 153, 153), (153, 153, 153),
+    (250, 170, 30), (220, 220, 0), (107, 142, 35), (152, 251, 152), (70, 130, 180), (220, 20, 60),
+    (255, 0, 0), (0, 0, 142), (0, 0, 70), (0, 60, 100), (0, 80, 100), (0, 0, 230), (119, 11, 32),
+)  # fmt: skip
+
+# labelId of each trainId (index = trainId).
+TRAIN_ID_TO_LABEL_ID: tuple[int, ...] = (
+    7,
+    8,
+    11,
+    12,
+    13,
+    17,
+    19,
+    20,
+    21,
+    22,
+    23,
+    24,
+    25,
+    26,
+    27,
+    28,
+    31,
+    32,
+    33,
+)
+
+# labelIds by class name, for writers (the synthetic world writes labelIds, never trainIds).
+LABEL_IDS: dict[str, int] = {
+    "unlabeled": 0, "ego vehicle": 1, "rectification border": 2, "out of roi": 3, "static": 4,
+    "dynamic": 5, "ground": 6, "parking": 9, "rail track": 10, "guard rail": 14, "bridge": 15,
+    "tunnel": 16, "polegroup": 18, "caravan": 29, "trailer": 30,
+    **{name: label_id for name, label_id in zip(CLASS_NAMES, TRAIN_ID_TO_LABEL_ID)},
+}  # fmt: skip
+
+# Moving-object classes scored by MO-mIoU: person, rider, car, truck, bus, train, motorcycle, bicycle.
+MOVING_CLASS_IDS: tuple[int, ...] = tuple(range(11, 19))
+MOVING_CLASSES = MOVING_CLASS_IDS
+
+LABEL_ID_TO_TRAIN_ID = np.full(256, IGNORE_INDEX, dtype=np.uint8)
+for _train_id, _label_id in enumerate(TRAIN_ID_TO_LABEL_ID):
+    LABEL_ID_TO_TRAIN_ID[_label_id] = _train_id
+
+# ---------------------------------------------------------------------------------------------------------
+# Protocol
+# ---------------------------------------------------------------------------------------------------------
+SNIPPET_BEFORE = 19  # the annotated frame is the 20th of a 30-frame snippet
+SNIPPET_AFTER = 10
+HORIZONS: dict[str, int] = {"short": 1, "mid": 3}  # horizon -> number of forecast steps
+MODES = ("segmentation", "forecasting", "eval")
+
+
+class DatasetError(ValueError):
+    """A dataset on disk does not match what the reader expects; the message names the file and why."""
+
+
+def protocol_frame_ids(
+    annotated: int, horizon: str, stride: int = 3, num_context: int = 4
+) -> tuple[list[int], list[int]]:
+    """The one place that defines the evaluation protocol (DINO-Foresight): which absolute frames are context
+    and which are forecast, ending on the annotated frame `annotated`. Mid-term is autoregressive, so its
+    targets are every intermediate step.
+
+    short: context a-12, a-9, a-6, a-3 -> [a];  mid: context a-18, a-15, a-12, a-9 -> [a-6, a-3, a].
+    """
+    if horizon not in HORIZONS:
+        raise ValueError(f"unknown horizon {horizon!r}; expected one of {sorted(HORIZONS)}")
+    steps = HORIZONS[horizon]
+    target_ids = [annotated - stride * (steps - 1 - k) for k in range(steps)]
+    first_target = target_ids[0]
+    context_ids = [first_target - stride * (num_context - k) for k in range(num_context)]
+    return context_ids, target_ids
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Index
+# ---------------------------------------------------------------------------------------------------------
+_LABEL_RE = re.compile(
+    r"^(?P<city>.+)_(?P<seq>\d{6})_(?P<frame>\d{6})_gtFine_(?P<kind>labelIds|labelTrainIds)\.png$"
+)
+
+
+@dataclass(frozen=True)
+class Snippet:
+    """One annotated frame and the 30-frame snippet around it (frame numbers absolute)."""
+
+    city: str
+    sequence: str
+    annotated: int
+    label_path: Path
+
+    @property
+    def frame_ids(self) -> range:
+        return range(self.annotated - SNIPPET_BEFORE, self.annotated + SNIPPET_AFTER + 1)
+
+
+def frame_name(city: str, sequence: str, frame: int) -> str:
+    return f"{city}_{sequence}_{frame:06d}_leftImg8bit.png"
+
+
+def label_name(city: str, sequence: str, frame: int, train_ids: bool = False) -> str:
+    kind = "labelTrainIds" if train_ids else "labelIds"
+    return f"{city}_{sequence}_{frame:06d}_gtFine_{kind}.png"
+
+
+def _check_root(root: Path, split: str) -> None:
+    expected = [root / "leftImg8bit_sequence" / split, root / "gtFine" / split]
+    missing = [p for p in expected if not p.is_dir()]
+    if missing:
+        raise DatasetError(
+            f"Cityscapes root {root} is missing {', '.join(str(p) for p in missing)}; expected the official "
+            f"layout {root}/leftImg8bit_sequence/{split}/<city>/<city>_<seq>_<frame>_leftImg8bit.png and "
+            f"{root}/gtFine/{split}/<city>/<city>_<seq>_<frame>_gtFine_labelIds.png. Point the data root "
+            f"(data=cityscapes paths.cityscapes_root=/path, or CITYSCAPES_ROOT) at the folder holding both, "
+            f"or use data=synthetic."
+        )
+
+
+def _scan_labels(folder: Path) -> dict[tuple[str, str, int], Path]:
+    """(city, seq, frame) -> label path under `folder/{city}/`, preferring _labelTrainIds over _labelIds."""
+    found: dict[tuple[str, str, int], Path] = {}
+    if not folder.is_dir():
+        return found
+    for city_dir in sorted(p for p in folder.iterdir() if p.is_dir()):
+        for name in sorted(os.listdir(city_dir)):
+            m = _LABEL_RE.match(name)
+            if m is None or m["city"] != city_dir.name:
+                continue
+            key = (m["city"], m["seq"], int(m["frame"]))
+            if m["kind"] == "labelTrainIds" or key not in found:
+                found[key] = city_dir / name
+    return found
+
+
+def index_snippets(root: str | Path, split: str) -> list[Snippet]:
+    """Every annotated frame of `split`, sorted by (city, sequence, frame)."""
+    root = Path(root)
+    _check_root(root, split)
+    labels = _scan_labels(root / "gtFine" / split)
+    if not labels:
+        raise DatasetError(
+            f"no annotated frames under {root / 'gtFine' / split}: expected files named "
+            f"<city>/<city>_<seq 6 digits>_<frame 6 digits>_gtFine_labelIds.png (or _labelTrainIds.png)"
+        )
+    return [Snippet(city, seq, frame, path) for (city, seq, frame), path in sorted(labels.items())]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------------------
+def read_image(path: Path) -> np.ndarray:
+    """RGB uint8 [H, W, 3]; a missing or corrupt file raises naming its path."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        state = "does not exist" if not Path(path).exists() else "is unreadable or not a valid image"
+        raise DatasetError(f"cannot read frame {path}: the file {state}")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_train_ids(path: Path) -> np.ndarray:
+    """trainIds uint8 [H, W] from a _labelIds (mapped with the official table) or _labelTrainIds file."""
+    label = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if label is None:
+        state = "does not exist" if not Path(path).exists() else "is unreadable or not a valid image"
+        raise DatasetError(f"cannot read label map {path}: the file {state}")
+    if label.ndim != 2:
+        raise DatasetError(
+            f"label map {path} has shape {label.shape}; expected a single-channel id image [H, W]"
+        )
+    if Path(path).name.endswith("_labelTrainIds.png"):
+        return label.astype(np.uint8)
+    return LABEL_ID_TO_TRAIN_ID[np.minimum(label, 255)]
+
+
+# ---------------------------------------------------------------------------------------------------------
+# Dataset
+# ---------------------------------------------------------------------------------------------------------
+class CityscapesSequences(Dataset):
+    """Cityscapes-layout video snippets in one of three modes.
+
+    - `segmentation`: the annotated frame and its label (trains task queries).
+    - `forecasting`: T context frames + 1 target frame, random start and stride (trains prediction queries).
+    - `eval`: the protocol of `horizon` (`protocol_frame_ids`), scored on the annotated frame.
+
+    Items: `frames` [T, 3, H, W] float32 (normalised), `target_frames` [K, 3, H, W] (not in segmentation),
+    `label` [H, W] int64 (trainIds of `target_frame_ids[-1]`; all IGNORE_INDEX when `has_label` is False),
+    `has_label`, `context_frame_ids` [T], `target_frame_ids` [K], `annotated_frame_id`, `stride`,
+    `city`, `sequence`.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        split: str = "train",
+        mode: str = "forecasting",
+        horizon: str | None = None,
+        image_size: Sequence[int] = (768, 1536),
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+        num_context: int = 4,
+        train_strides: Sequence[int] = (2, 3, 4),
+        eval_stride: int = 3,
+        augment: bool | None = None,
+        crop_scale: Sequence[float] = (0.5, 1.0),
+        flip_prob: float = 0.5,
+        missing: str = "strict",
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
+        if mode == "eval" and horizon not in HORIZONS:
+            raise ValueError(f"mode 'eval' needs horizon in {sorted(HORIZONS)}, got {horizon!r}")
+        if missing not in ("strict", "skip"):
+            raise ValueError(f"unknown missing={missing!r}; expected 'strict' or 'skip'")
+        if len(image_size) != 2:
+            raise ValueError(f"image_size must be (H, W), got {image_size!r}")
+        self.root = Path(root)
+        self.split, self.mode, self.horizon = split, mode, horizon
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.num_context = int(num_context)
+        self.train_strides = tuple(int(s) for s in train_strides)
+        self.eval_stride = int(eval_stride)
+        span = SNIPPET_BEFORE + SNIPPET_AFTER
+        if mode == "forecasting" and any(s <= 0 or self.num_context * s > span for s in self.train_strides):
+            raise ValueError(
+                f"train_strides {self.train_strides} with num_context={self.num_context} do not fit a "
+                f"{span + 1}-frame snippet: need 0 < num_context * stride <= {span}"
+            )
+        if augment is None:
+            augment = split == "train" and mode in ("forecasting", "segmentation")
+        self.augment = bool(augment)
+        self.transform = ClipTransform(self.image_size, mean, std, self.augment, crop_scale, flip_prob)
+
+        snippets = index_snippets(self.root, split)
+        frames_dir = self.root / "leftImg8bit_sequence" / split
+        self._available = {
+            s.city: set(os.listdir(frames_dir / s.city)) if (frames_dir / s.city).is_dir() else set()
+            for s in snippets
+        }
+        self._sequence_labels = _scan_labels(self.root / "gtFine_sequence" / split)
+        self._annotated_labels = {(s.city, s.sequence, s.annotated): s.label_path for s in snippets}
+        self.snippets: list[Snippet] = []
+        self.num_skipped = 0
+        for snippet in snippets:
+            absent = [f for f in self._required_frames(snippet) if frame_name(snippet.city, snippet.sequence, f)
+                      not in self._available[snippet.city]]  # fmt: skip
+            if not absent:
+                self.snippets.append(snippet)
+                continue
+            first = frames_dir / snippet.city / frame_name(snippet.city, snippet.sequence, absent[0])
+            if missing == "strict":
+                raise DatasetError(
+                    f"snippet {snippet.city}_{snippet.sequence} (annotated frame {snippet.annotated:06d}) lacks "
+                    f"{len(absent)} frame(s) needed by mode {mode!r}, first {first}; pass missing='skip' to "
+                    f"skip such snippets"
+                )
+            self.num_skipped += 1
+        if self.num_skipped:
+            msg = (f"skipped {self.num_skipped} of {len(snippets)} snippets in {frames_dir} with missing frames "
+                   f"(missing='skip')")  # fmt: skip
+            log.warning(msg)
+            warnings.warn(msg, stacklevel=2)
+        if not self.snippets:
+            raise DatasetError(f"no complete snippets left in {frames_dir} for mode {mode!r}")
+
+    def _required_frames(self, snippet: Snippet) -> list[int]:
+        if self.mode == "segmentation":
+            return [snippet.annotated]
+        if self.mode == "forecasting":
+            return list(snippet.frame_ids)
+        context, targets = protocol_frame_ids(
+            snippet.annotated, self.horizon, self.eval_stride, self.num_context
+        )
+        return context + targets
+
+    def __len__(self) -> int:
+        return len(self.snippets)
+
+    def _frame_path(self, snippet: Snippet, frame: int) -> Path:
+        return (self.root / "leftImg8bit_sequence" / self.split / snippet.city
+                / frame_name(snippet.city, snippet.sequence, frame))  # fmt: skip
+
+    def _label_path(self, snippet: Snippet, frame: int) -> Path | None:
+        key = (snippet.city, snippet.sequence, frame)
+        return self._annotated_labels.get(key) or self._sequence_labels.get(key)
+
+    def _sample_ids(self, snippet: Snippet, rng: np.random.Generator) -> tuple[list[int], list[int], int]:
+        a = snippet.annotated
+        if self.mode == "segmentation":
+            return [a], [a], 0
+        if self.mode == "eval":
+            context, targets = protocol_frame_ids(a, self.horizon, self.eval_stride, self.num_context)
+            return context, targets, self.eval_stride
+        stride = int(rng.choice(self.train_strides))
+        span = self.num_context * stride  # first context frame .. target
+        first = a - SNIPPET_BEFORE + int(rng.integers(0, SNIPPET_BEFORE + SNIPPET_AFTER - span + 1))
+        ids = [first + stride * k for k in range(self.num_context + 1)]
+        return ids[:-1], ids[-1:], stride
+
+    def __getitem__(self, index: int) -> dict:
+        snippet = self.snippets[index]
+        # torch's RNG is seeded per worker and per epoch by the DataLoader, so draws differ across workers.
+        rng = np.random.default_rng(int(torch.randint(0, 2**62, (1,)).item()))
+        context_ids, target_ids, stride = self._sample_ids(snippet, rng)
+        ids = context_ids if self.mode == "segmentation" else context_ids + target_ids
+        paths = [self._frame_path(snippet, f) for f in ids]
+        images = [read_image(p) for p in paths]
+        for path, image in zip(paths[1:], images[1:]):
+            if image.shape != images[0].shape:
+                raise DatasetError(
+                    f"frame {path} is {image.shape[1]}x{image.shape[0]} but {paths[0]} is "
+                    f"{images[0].shape[1]}x{images[0].shape[0]}: frames of a snippet must share one size"
+                )
+        label_path = self._label_path(snippet, target_ids[-1])
+        label = None
+        if label_path is not None:
+            label = read_train_ids(label_path)
+            frame_hw = images[ids.index(target_ids[-1])].shape[:2]
+            if label.shape != frame_hw:
+                raise DatasetError(
+                    f"label map {label_path} is {label.shape[1]}x{label.shape[0]} (WxH) but its frame "
+                    f"{self._frame_path(snippet, target_ids[-1])} is {frame_hw[1]}x{frame_hw[0]}"
+                )
+        frames, label_t = self.transform(images, label, rng)
+        if label_t is None:
+            label_t = torch.full(self.image_size, IGNORE_INDEX, dtype=torch.int64)
+        item = {
+            "frames": frames[: len(context_ids)],
+            "label": label_t,
+            "has_label": label is not None,
+            "context_frame_ids": torch.tensor(context_ids, dtype=torch.int64),
+            "target_frame_ids": torch.tensor(target_ids, dtype=torch.int64),
+            "annotated_frame_id": snippet.annotated,
+            "stride": stride,
+            "city": snippet.city,
+            "sequence": snippet.sequence,
+        }
+        if self.mode != "segmentation":
+            item["target_frames"] = frames[len(context_ids) :]
+        return item
+
+    def __repr__(self) -> str:
+        horizon = f", horizon={self.horizon!r}" if self.horizon else ""
+        return (f"CityscapesSequences({str(self.root)!r}, split={self.split!r}, mode={self.mode!r}{horizon}, "
+                f"snippets={len(self)}, image_size={self.image_size}, augment={self.augment})")  # fmt: skip
