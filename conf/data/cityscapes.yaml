@@ -1,0 +1,22 @@
+# Real Cityscapes (users bring it): leftImg8bit_sequence/ and gtFine/ under paths.cityscapes_root
+# (CITYSCAPES_ROOT). mean/std come from the backbone's pretrained config, passed by the training CLI.
+_target_: df3.data.datamodule.DF3DataModule
+source: cityscapes
+root: ${paths.cityscapes_root}
+synthetic: null
+train_mode: forecasting          # stage configs override: segmentation | forecasting
+val_sets: [eval_short, eval_mid]  # from segmentation, eval_short, eval_mid; val loaders in this order
+image_size: [768, 1536]           # paper scale; the model runs it as two 768x768 windows
+num_context: 4
+train_strides: [2, 3, 4]
+eval_stride: 3
+batch_size: 1
+val_batch_size: null              # null: same as batch_size
+num_workers: 8
+train_split: train
+val_split: val
+augment: null                     # null: flip + crop on the train split only
+max_train_samples: null
+max_val_samples: null
+missing: strict                   # strict: a snippet with a missing frame raises; skip: skip and count it
+pin_memory: true

@@ -1,0 +1,35 @@
+# The embedded default: a synthetic moving city in the Cityscapes layout, generated on first use
+# (DF3DataModule.prepare_data) at root; read by the same code as real Cityscapes.
+_target_: df3.data.datamodule.DF3DataModule
+source: synthetic
+root: ${paths.data_dir}/synthetic_city
+train_mode: forecasting
+val_sets: [eval_short, eval_mid]
+image_size: [128, 256]
+num_context: 4
+train_strides: [2, 3, 4]
+eval_stride: 3
+batch_size: 8
+val_batch_size: null
+num_workers: 2
+train_split: train
+val_split: val
+augment: null
+max_train_samples: null
+max_val_samples: null
+missing: strict
+pin_memory: false
+synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
+  seed: 0
+  num_sequences: {train: 48, val: 16}
+  image_size: [128, 256]          # (H, W) of the written frames
+  ego_speed: [0.0, 8.0]           # camera speed along the street, px/frame (smooth within a snippet)
+  object_speed: [8.0, 40.0]       # vehicles, px/frame relative to the ground, both directions
+  cyclist_speed: [3.0, 16.0]
+  pedestrian_speed: [0.5, 2.5]
+  num_objects: [5, 10]            # per snippet
+  class_weights: {car: 0.44, truck: 0.08, bus: 0.08, person: 0.22, rider: 0.18}
+  label_all_frames: false         # also write labels of every frame under gtFine_sequence/
+  cities: {train: [synthtown, simburg], val: [mockholm, pixelton]}
+  continuous_cities: [simburg, pixelton]  # recorded as one long run (seq 000000, frame numbers keep counting)
+  png_compression: 1

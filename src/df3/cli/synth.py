@@ -1,0 +1,71 @@
+"""df3-synth: write the synthetic moving-city world in the Cityscapes layout.
+
+    df3-synth [root=data/synthetic_city] [seed=0] [num_sequences.train=48] [label_all_frames=true] ...
+    df3-synth bench=true            # also print dataloader samples/s for forecasting batches
+
+Overrides are `key=value` on top of the `synthetic` node of conf/data/synthetic.yaml (or the dataclass
+defaults of df3.data.synthetic.SyntheticCityConfig when conf/ is absent).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from df3.data.synthetic import (
+    SyntheticCityConfig,
+    default_config,
+    format_statistics,
+    generate,
+    motion_statistics,
+)
+
+DEFAULT_ROOT = "data/synthetic_city"
+CLI_KEYS = {"root", "bench", "stats_only"}
+
+
+def _yaml_defaults() -> dict:
+    """The `synthetic` node of conf/data/synthetic.yaml when the repo's conf/ is there, else the dataclass."""
+    path = Path(__file__).resolve().parents[3] / "conf" / "data" / "synthetic.yaml"
+    if path.is_file():
+        node = OmegaConf.load(path).get("synthetic")
+        if node is not None:
+            return OmegaConf.to_container(node)
+    return default_config().to_dict()
+
+
+def parse(argv: Sequence[str]) -> tuple[SyntheticCityConfig, dict]:
+    """key=value overrides -> (generator config, CLI options root/bench/stats_only)."""
+    bad = [a for a in argv if "=" not in a]
+    if bad:
+        raise SystemExit(f"df3-synth: arguments must be key=value, got {bad}; see `df3-synth --help`")
+    overrides = OmegaConf.from_dotlist(list(argv))
+    options = {"root": DEFAULT_ROOT, "bench": False, "stats_only": False}
+    for key in CLI_KEYS & set(overrides):
+        options[key] = overrides.pop(key)
+    merged = OmegaConf.merge(OmegaConf.create(_yaml_defaults()), overrides)
+    return SyntheticCityConfig.from_dict(OmegaConf.to_container(merged)), options
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        print("generator keys:", ", ".join(default_config().to_dict()))
+        return
+    cfg, options = parse(argv)
+    if options["stats_only"]:
+        print(format_statistics(motion_statistics(cfg)))
+        return
+    root = generate(cfg, options["root"], verbose=True)
+    if options["bench"]:
+        from df3.data.datamodule import benchmark
+
+        benchmark(root, synthetic=cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""One LightningDataModule for every stage: real Cityscapes or the synthetic world, in any reader mode.
+
+Validation sets are always a list of loaders in the order of `val_sets`, so dataloader indices are stable.
+Benchmark: `python -m df3.data.datamodule --benchmark` prints dataloader samples/s for forecasting batches.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import lightning as L
+import numpy as np
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
+from df3.data.synthetic import SyntheticCityConfig, ensure_synthetic
+from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
+
+SOURCES = ("cityscapes", "synthetic")
+TRAIN_MODES = ("segmentation", "forecasting")
+VAL_SETS: dict[str, dict] = {  # val set name -> reader mode (and horizon)
+    "segmentation": {"mode": "segmentation"},
+    "eval_short": {"mode": "eval", "horizon": "short"},
+    "eval_mid": {"mode": "eval", "horizon": "mid"},
+}
+
+
+def evenly_spaced_subset(dataset: Dataset, max_samples: int | None) -> Dataset:
+    """At most `max_samples` items spread over the whole dataset (all cities), deterministic."""
+    if max_samples is None or max_samples >= len(dataset):
+        return dataset
+    if max_samples <= 0:
+        raise ValueError(f"max samples must be positive or None, got {max_samples}")
+    return Subset(
+        dataset, np.unique(np.linspace(0, len(dataset) - 1, max_samples).round().astype(int)).tolist()
+    )
+
+
+def _worker_init(_: int) -> None:
+    cv2.setNumThreads(1)  # one decode thread per worker; the workers are the parallelism
+
+
+class DF3DataModule(L.LightningDataModule):
+    """Train and validation loaders for a DF³ stage.
+
+    `train_mode` picks what the training loader yields (`segmentation` for task queries, `forecasting` for
+    prediction queries); `val_sets` from {segmentation, eval_short, eval_mid}.
+    """
+
+    def __init__(
+        self,
+        root: str | Path,
+        source: str = "synthetic",
+        synthetic: Mapping | SyntheticCityConfig | None = None,
+        train_mode: str = "forecasting",
+        val_sets: Sequence[str] = ("eval_short", "eval_mid"),
+        image_size: Sequence[int] = (128, 256),
+        num_context: int = 4,
+        batch_size: int = 8,
+        num_workers: int = 0,
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+        train_split: str = "train",
+        val_split: str = "val",
+        augment: bool | None = None,
+        max_train_samples: int | None = None,
+        max_val_samples: int | None = None,
+        missing: str = "strict",
+        train_strides: Sequence[int] = (2, 3, 4),
+        eval_stride: int = 3,
+        val_batch_size: int | None = None,
+        pin_memory: bool = False,
+    ) -> None:
+        super().__init__()
+        if source not in SOURCES:
+            raise ValueError(f"unknown data source {source!r}; expected one of {list(SOURCES)}")
+        if train_mode not in TRAIN_MODES:
+            raise ValueError(f"unknown train_mode {train_mode!r}; expected one of {list(TRAIN_MODES)}")
+        val_sets = [str(v) for v in val_sets]
+        unknown = [v for v in val_sets if v not in VAL_SETS]
+        if unknown:
+            raise ValueError(f"unknown val_sets {unknown}; expected names from {list(VAL_SETS)}")
+        self.root = Path(root).expanduser()
+        self.source = source
+        self.synthetic = SyntheticCityConfig.from_dict(synthetic) if source == "synthetic" else None
+        self.train_mode = train_mode
+        self._val_sets = val_sets
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.batch_size, self.val_batch_size = int(batch_size), int(val_batch_size or batch_size)
+        self.num_workers, self.pin_memory = int(num_workers), bool(pin_memory)
+        self.max_train_samples, self.max_val_samples = max_train_samples, max_val_samples
+        self.train_split, self.val_split = train_split, val_split
+        self.reader_kwargs = {
+            "image_size": self.image_size,
+            "mean": tuple(float(m) for m in mean),
+            "std": tuple(float(s) for s in std),
+            "num_context": int(num_context),
+            "train_strides": tuple(int(s) for s in train_strides),
+            "eval_stride": int(eval_stride),
+            "missing": missing,
+        }
+        self.augment = augment
+        self.num_classes, self.ignore_index = NUM_CLASSES, IGNORE_INDEX
+        self.train_set: Dataset | None = None
+        self.val_datasets: list[Dataset] | None = None
+
+    @property
+    def val_set_names(self) -> list[str]:
+        return list(self._val_sets)
+
+    def prepare_data(self) -> None:
+        """Write the synthetic world on first use (idempotent); real Cityscapes is the user's to bring."""
+        if self.source == "synthetic":
+            ensure_synthetic(self.root, self.synthetic, verbose=True)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.source == "synthetic":  # cheap when the marker matches; raises on a different world
+            ensure_synthetic(self.root, self.synthetic)
+        if self.train_set is None and stage in (None, "fit"):
+            train = CityscapesSequences(
+                self.root, self.train_split, self.train_mode, augment=self.augment, **self.reader_kwargs
+            )
+            self.train_set = evenly_spaced_subset(train, self.max_train_samples)
+        if self.val_datasets is None:
+            self.val_datasets = [
+                evenly_spaced_subset(
+                    CityscapesSequences(
+                        self.root,
+                        self.val_split,
+                        augment=self.augment,
+                        **VAL_SETS[name],
+                        **self.reader_kwargs,
+                    ),
+                    self.max_val_samples,
+                )
+                for name in self._val_sets
+            ]
+
+    def _loader(self, dataset: Dataset, batch_size: int, shuffle: bool) -> DataLoader:
+        return DataLoader(
+            dataset,
+            batch_size=batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            pin_memory=self.pin_memory,
+            persistent_workers=self.num_workers > 0,
+            worker_init_fn=_worker_init if self.num_workers > 0 else None,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        if self.train_set is None:
+            self.setup("fit")
+        return self._loader(self.train_set, self.batch_size, shuffle=True)
+
+    def val_dataloader(self) -> list[DataLoader]:
+        if self.val_datasets is None:
+            self.setup("validate")
+        return [self._loader(d, self.val_batch_size, shuffle=False) for d in self.val_datasets]
+
+    def test_dataloader(self) -> list[DataLoader]:
+        return self.val_dataloader()
+
+
+def benchmark(root: str | Path, batches: int = 30, batch_size: int = 8, num_workers: int = 0,
+              warmup: int = 3, synthetic: Mapping | SyntheticCityConfig | None = None) -> float:  # fmt: skip
+    """Samples/s of forecasting training batches (augmentation on), by default on the embedded default world."""
+    dm = DF3DataModule(root, source="synthetic", synthetic=synthetic, train_mode="forecasting",
+                       batch_size=batch_size, num_workers=num_workers, val_sets=[])  # fmt: skip
+    dm.prepare_data()
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+
+    def endless():
+        while True:
+            yield from loader
+
+    stream = endless()
+    for _ in range(warmup):  # worker start-up and first reads are not throughput
+        next(stream)
+    seen, start = 0, time.perf_counter()
+    for _ in range(batches):
+        batch = next(stream)
+        seen += batch["frames"].shape[0]
+    elapsed = time.perf_counter() - start
+    print(f"forecasting batches frames {tuple(batch['frames'].shape)} + target_frames "
+          f"{tuple(batch['target_frames'].shape)}: {seen} samples in {elapsed:.2f} s = {seen / elapsed:.1f} "
+          f"samples/s (batch_size={batch_size}, num_workers={num_workers}, root={dm.root})")  # fmt: skip
+    return seen / elapsed
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--benchmark", action="store_true", help="print dataloader samples/s")
+    parser.add_argument("--root", default="data/synthetic_city", help="where the synthetic world lives")
+    parser.add_argument("--batches", type=int, default=30)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--num-workers", type=int, default=0)
+    args = parser.parse_args(argv)
+    if not args.benchmark:
+        parser.error("nothing to do: pass --benchmark")
+    benchmark(args.root, args.batches, args.batch_size, args.num_workers)
+
+
+if __name__ == "__main__":
+    main()

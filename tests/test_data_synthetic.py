@@ -1,0 +1,143 @@
+"""The synthetic moving-city world: deterministic bytes, motion that matters, safe writes."""
+
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from df3.cli import synth as synth_cli
+from df3.data import synthetic as S
+from df3.data.cityscapes import LABEL_ID_TO_TRAIN_ID, MOVING_CLASS_IDS, CityscapesSequences, DatasetError
+
+TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 128]}
+
+
+def tree_hashes(root: Path) -> dict[str, str]:
+    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}  # fmt: skip
+
+
+def test_same_config_gives_identical_bytes_and_layout(tmp_path):
+    a, b = S.generate(TINY, tmp_path / "a"), S.generate(TINY, tmp_path / "b")
+    hashes = tree_hashes(a)
+    assert hashes == tree_hashes(b)
+    assert len([k for k in hashes if k.endswith("_leftImg8bit.png")]) == 6 * 30
+    labels = sorted(k for k in hashes if k.endswith("_gtFine_labelIds.png"))
+    # synthtown: one sequence number per snippet; simburg: one long run whose frame numbers keep counting
+    assert labels[:4] == ["gtFine/train/simburg/simburg_000000_000026_gtFine_labelIds.png",
+                          "gtFine/train/simburg/simburg_000000_000067_gtFine_labelIds.png",
+                          "gtFine/train/synthtown/synthtown_000000_000019_gtFine_labelIds.png",
+                          "gtFine/train/synthtown/synthtown_000001_000019_gtFine_labelIds.png"]  # fmt: skip
+    assert "leftImg8bit_sequence/train/simburg/simburg_000000_000048_leftImg8bit.png" in hashes
+    other = S.generate({**TINY, "seed": 1}, tmp_path / "c")
+    assert tree_hashes(other) != hashes
+    ds = CityscapesSequences(a, "train", "eval", horizon="mid", image_size=(64, 128))
+    assert [int(x) for x in ds[0]["context_frame_ids"]] == [8, 11, 14, 17]  # simburg, annotated frame 26
+
+
+def test_moving_classes_change_far_more_than_static_ones():
+    cfg = S.SyntheticCityConfig.from_dict({**TINY, "num_sequences": {"train": 3, "val": 0}})
+    changed, total = np.zeros(256), np.zeros(256)
+    for index in range(3):
+        labels = [LABEL_ID_TO_TRAIN_ID[lab] for _, lab in S.render_snippet(cfg, "train", index)]
+        for a, b in zip(labels[:-1], labels[1:]):
+            total += np.bincount(a.ravel(), minlength=256)
+            changed += np.bincount(a[a != b].ravel(), minlength=256)
+    moving = list(MOVING_CLASS_IDS)
+    static = [c for c in range(19) if c not in moving]
+    share_moving = changed[moving].sum() / total[moving].sum()
+    share_static = changed[static].sum() / total[static].sum()
+    assert share_moving > 0.5 and share_static < 0.15 and share_moving > 4 * share_static
+    present = {c for c in range(19) if total[c] > 0}
+    assert {
+        0,
+        1,
+        2,
+        8,
+        10,
+        11,
+        12,
+        13,
+        18,
+    } <= present  # road sidewalk building vegetation sky person rider car bike
+    assert 255 not in {int(c) for c in np.flatnonzero(total)}  # labelIds written are all mapped classes
+
+
+def test_default_world_moves_objects_more_than_four_patches_per_context_step():
+    stats = S.motion_statistics(S.default_config())
+    print(S.format_statistics(stats))
+    assert stats["object_share"] >= 0.3 and stats["objects"] > 300
+    assert stats["per_class_objects_fast"]["person"][1] == 0  # pedestrians stay slow
+
+
+def test_label_all_frames_writes_every_frame_label_for_the_reader(tmp_path):
+    root = S.generate(
+        {**TINY, "num_sequences": {"train": 1, "val": 0}, "label_all_frames": True}, tmp_path / "w"
+    )
+    assert len(list((root / "gtFine_sequence/train/synthtown").iterdir())) == 30
+    assert len(list((root / "gtFine/train/synthtown").iterdir())) == 1  # still one annotated frame
+    ds = CityscapesSequences(root, "train", "forecasting", image_size=(64, 128))
+    assert len(ds) == 1 and all(ds[0]["has_label"] for _ in range(5))
+
+
+def test_rerun_with_same_config_does_nothing(tmp_path, capsys):
+    root = S.generate(TINY, tmp_path / "w")
+    stamps = {p: p.stat().st_mtime_ns for p in root.rglob("*")}
+    assert S.ensure_synthetic(root, TINY, verbose=True) == root
+    assert "nothing to do" in capsys.readouterr().out
+    assert stamps == {p: p.stat().st_mtime_ns for p in root.rglob("*")}
+    marker = json.loads((root / S.MARKER).read_text())
+    assert marker["config"] == S.SyntheticCityConfig.from_dict(TINY).to_dict()
+
+
+def test_different_config_at_same_root_raises(tmp_path):
+    root = S.generate(TINY, tmp_path / "w")
+    with pytest.raises(
+        DatasetError, match=r"w already holds .*seed: 0 \(on disk\) != 7.*another root.*delete"
+    ):
+        S.ensure_synthetic(root, {**TINY, "seed": 7})
+
+
+def test_tree_without_marker_is_not_a_finished_world(tmp_path):
+    root = S.generate(TINY, tmp_path / "w")
+    (root / S.MARKER).unlink()
+    with pytest.raises(DatasetError, match="no completion marker"):
+        S.ensure_synthetic(root, TINY)
+
+
+def test_killed_run_leaves_no_finished_looking_tree_and_is_cleaned_up(tmp_path):
+    root = tmp_path / "w"
+    big = {**TINY, "num_sequences": {"train": 400, "val": 0}}
+    code = f"from df3.data.synthetic import generate; generate({big!r}, {str(root)!r})"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    tmp = root.parent / f"w.tmp-{proc.pid}"
+    deadline = time.time() + 60
+    while not any(tmp.glob("leftImg8bit_sequence/train/*/*.png")) and time.time() < deadline:
+        time.sleep(0.05)
+    proc.kill()
+    proc.wait()
+    assert tmp.is_dir() and not root.exists()  # killed halfway: only the temporary folder is left
+    with pytest.raises(DatasetError, match="missing"):
+        CityscapesSequences(root, "train", "segmentation")
+    S.ensure_synthetic(root, TINY)
+    assert not tmp.exists() and (root / S.MARKER).is_file()
+
+
+def test_unknown_key_is_named():
+    with pytest.raises(ValueError, match=r"\['egospeed'\].*ego_speed"):
+        S.SyntheticCityConfig.from_dict({"egospeed": [0, 1]})
+
+
+def test_cli_writes_and_reports_motion(tmp_path, capsys):
+    synth_cli.main(
+        [f"root={tmp_path / 'cli'}", "num_sequences.train=2", "num_sequences.val=1", "image_size=[64,128]"]
+    )
+    out = capsys.readouterr().out
+    assert "wrote 3 snippets" in out and "displaced > 64 px" in out
+    assert os.path.isfile(tmp_path / "cli" / S.MARKER)

@@ -1,0 +1,85 @@
+"""DF3DataModule: batches of every mode from the synthetic world, and the Hydra configs that build it."""
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra.utils import instantiate
+from omegaconf import OmegaConf
+
+from df3.data.cityscapes import NUM_CLASSES
+from df3.data.datamodule import DF3DataModule
+from df3.data.synthetic import MARKER
+
+CONF = Path(__file__).resolve().parents[1] / "conf" / "data"
+TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 128]}
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("dm") / "synthetic_city"
+    DF3DataModule(root, synthetic=TINY).prepare_data()
+    assert (root / MARKER).is_file()
+    return root
+
+
+def make(world, **kwargs) -> DF3DataModule:
+    kwargs = {"synthetic": TINY, "image_size": (32, 64), "batch_size": 2, **kwargs}
+    dm = DF3DataModule(world, **kwargs)
+    dm.setup("fit")
+    return dm
+
+
+def test_batches_of_every_mode(world):
+    dm = make(world, train_mode="forecasting", val_sets=["segmentation", "eval_short", "eval_mid"])
+    assert dm.val_set_names == ["segmentation", "eval_short", "eval_mid"]
+    batch = next(iter(dm.train_dataloader()))
+    assert batch["frames"].shape == (2, 4, 3, 32, 64) and batch["frames"].dtype == torch.float32
+    assert batch["target_frames"].shape == (2, 1, 3, 32, 64)
+    assert batch["label"].shape == (2, 32, 64) and batch["label"].dtype == torch.int64
+    assert batch["context_frame_ids"].shape == (2, 4) and isinstance(batch["city"], list)
+
+    segmentation, short, mid = (next(iter(loader)) for loader in dm.val_dataloader())
+    assert segmentation["frames"].shape == (2, 1, 3, 32, 64) and "target_frames" not in segmentation
+    assert short["frames"].shape == (2, 4, 3, 32, 64) and short["target_frames"].shape == (2, 1, 3, 32, 64)
+    assert mid["target_frames"].shape == (2, 3, 3, 32, 64)
+    a = mid["annotated_frame_id"]
+    assert torch.equal(mid["target_frame_ids"], torch.stack([a - 6, a - 3, a], 1))
+    assert torch.equal(short["context_frame_ids"][:, -1], a - 3)
+    for batch in (segmentation, short, mid):
+        assert batch["has_label"].all() and ((batch["label"] < NUM_CLASSES) | (batch["label"] == 255)).all()
+    assert len(dm.test_dataloader()) == 3
+
+    seg = make(world, train_mode="segmentation", val_sets=["eval_mid"], batch_size=3)
+    batch = next(iter(seg.train_dataloader()))
+    assert batch["frames"].shape == (3, 1, 3, 32, 64) and batch["label"].shape == (3, 32, 64)
+    assert isinstance(seg.val_dataloader(), list) and len(seg.val_dataloader()) == 1  # always a list
+
+
+def test_subsets_and_bad_names(world):
+    dm = make(world, max_train_samples=2, max_val_samples=1, val_sets=["eval_short"])
+    assert len(dm.train_set) == 2 and len(dm.val_datasets[0]) == 1
+    with pytest.raises(ValueError, match=r"\['eval_long'\]"):
+        DF3DataModule(world, val_sets=["eval_long"])
+    with pytest.raises(ValueError, match="unknown train_mode 'eval'"):
+        DF3DataModule(world, train_mode="eval")
+
+
+def test_yaml_configs_instantiate(world, tmp_path):
+    cfg = OmegaConf.create({"paths": {"data_dir": str(world.parent), "cityscapes_root": str(tmp_path / "cs")},
+                            "data": OmegaConf.load(CONF / "synthetic.yaml")})  # fmt: skip
+    cfg.data.synthetic = OmegaConf.merge(cfg.data.synthetic, TINY)
+    dm = instantiate(cfg.data, mean=[0.5, 0.5, 0.5], std=[0.5, 0.5, 0.5], num_workers=0, image_size=[32, 64])
+    assert (
+        isinstance(dm, DF3DataModule) and dm.root == world and dm.val_set_names == ["eval_short", "eval_mid"]
+    )
+    dm.prepare_data()
+    dm.setup("fit")
+    assert next(iter(dm.train_dataloader()))["frames"].shape[1:] == (4, 3, 32, 64)
+
+    cfg.data = OmegaConf.load(CONF / "cityscapes.yaml")
+    real = instantiate(cfg.data)
+    assert real.source == "cityscapes" and real.image_size == (768, 1536)
+    real.prepare_data()  # real Cityscapes is never written
+    with pytest.raises(ValueError, match="leftImg8bit_sequence/train"):
+        real.setup("fit")
