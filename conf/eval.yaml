@@ -1,0 +1,16 @@
+# df3-eval checkpoint=<forecasting .ckpt> horizon=short|mid|both
+# Scores oracle, copy-last and DF³ rows with the checkpoint's own config (data, backbone, window) unless
+# overridden here (e.g. data.root=..., data.max_val_samples=...).
+defaults:
+  - _self_
+  - paths: default
+  - trainer: cpu
+  - hydra: default
+
+checkpoint: ???
+horizon: both
+stage:
+  name: eval
+  epochs: 1
+data: {}          # overrides merged into the checkpoint's data config
+output_dir: ${paths.output_dir}

@@ -1,0 +1,26 @@
+# @package _global_
+# Table I: DINOv3 ViT-B/16 on Cityscapes, 768x1536 processed as two 768x768 windows, the paper's
+# hyper-parameters (AdamW 5e-5, cosine + warm-up, 400 epochs, radii {1,2,4,8}, λ_huber = λ_nce = 0.5).
+# Needs a GPU, the real dataset and the real weights; see experiments/README.md for the two commands.
+defaults:
+  - override /backbone: dinov3_vitb16
+  - override /data: cityscapes
+  - override /fusion: warp_xcorr
+  - override /trainer: gpu
+
+seed: 0
+window:
+  size: [768, 768]
+  stride: [768, 768]
+schedule:
+  segmentation: {epochs: 50, lr: 1.0e-4}
+  forecasting: {epochs: 400, lr: 5.0e-5}
+data:
+  image_size: [768, 1536]
+  batch_size: 2
+  num_workers: 8
+loss:
+  lambda_huber: 0.5
+  lambda_nce: 0.5
+segmenter:
+  num_queries: 100

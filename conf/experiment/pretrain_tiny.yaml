@@ -1,0 +1,19 @@
+# @package _global_
+# How src/df3/assets/tiny_dinov3_synthetic.safetensors was made: a DINOv3-architecture ViT (192 wide,
+# 6 blocks, RoPE, 4 registers, layer scale) trained from scratch on single frames of the synthetic world.
+#   df3-train experiment=pretrain_tiny stage.export=src/df3/assets/tiny_dinov3_synthetic.safetensors
+defaults:
+  - override /stage: pretrain
+  - override /backbone: tiny
+  - override /data: synthetic
+
+seed: 0
+schedule:
+  pretrain: {epochs: 30, lr: 1.0e-3}
+backbone:
+  checkpoint: null
+data:
+  batch_size: 16
+  num_workers: 2
+  train_mode: segmentation
+  val_sets: [segmentation]

@@ -1,0 +1,16 @@
+# @package _global_
+# Stage 2: prediction queries + context fusion, feature loss; validation through a frozen stage-1 segmenter.
+stage:
+  name: forecasting
+  epochs: ${schedule.forecasting.epochs}
+  module: df3.lit.forecasting.ForecastingModule
+  monitor: val/short/df3/feature_cos
+  segmenter_ckpt: null      # a stage-1 checkpoint; without it only feature cosine is reported
+  feature_cache: false
+  optim:
+    lr: ${schedule.forecasting.lr}
+    weight_decay: 0.05
+    warmup: 0.05
+data:
+  train_mode: forecasting
+  val_sets: [eval_short, eval_mid]

@@ -1,0 +1,22 @@
+# @package _global_
+# Stage 0 (embedded default only): pretrain the small ViT on single frames of the synthetic world.
+stage:
+  name: pretrain
+  epochs: ${schedule.pretrain.epochs}
+  module: df3.lit.pretrain.PretrainModule
+  monitor: val/probe_miou
+  objective: masked_segmentation
+  mask_ratio: [0.0, 0.6]     # share of patch tokens replaced by a mask token, drawn per batch
+  aux_weight: 0.5            # weight of the linear read-out of L1 (block context_layer) features
+  init_values: 0.1           # layer-scale init for training from scratch (architecture unchanged)
+  export: null               # write the timm-format backbone here (.safetensors) at the end
+  feature_cache: false
+  optim:
+    lr: ${schedule.pretrain.lr}
+    weight_decay: 0.05
+    warmup: 0.05
+backbone:
+  checkpoint: null
+data:
+  train_mode: segmentation
+  val_sets: [segmentation]

@@ -1,0 +1,15 @@
+# @package _global_
+# Stage 1: task queries + heads on true L1 features of annotated frames.
+stage:
+  name: segmentation
+  epochs: ${schedule.segmentation.epochs}
+  module: df3.lit.segmentation.SegmentationModule
+  monitor: val/miou
+  feature_cache: false      # true needs data.augment=false: L1 features computed once, reused every epoch
+  optim:
+    lr: ${schedule.segmentation.lr}
+    weight_decay: 0.05
+    warmup: 0.05            # a fraction of all steps, or a step count
+data:
+  train_mode: segmentation
+  val_sets: [segmentation]

@@ -1,0 +1,13 @@
+_target_: lightning.Trainer
+accelerator: cpu
+devices: 1
+max_epochs: ${stage.epochs}
+max_steps: -1
+precision: 32-true
+gradient_clip_val: 1.0
+log_every_n_steps: 10
+check_val_every_n_epoch: 1
+num_sanity_val_steps: 0
+deterministic: false
+enable_model_summary: false
+default_root_dir: ${paths.output_dir}

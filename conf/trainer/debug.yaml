@@ -1,0 +1,5 @@
+# One train and one val batch through everything: trainer=debug
+defaults:
+  - cpu
+fast_dev_run: true
+enable_progress_bar: false

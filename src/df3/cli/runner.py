@@ -1,0 +1,130 @@
+"""The training and evaluation runs behind df3-train, df3-eval and df3-demo (the CLIs only compose config)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import traceback
+from collections.abc import Mapping
+from pathlib import Path
+
+import hydra
+import lightning as L
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from df3.lit.common import plain
+from df3.results import rows_table, write_results
+
+log = logging.getLogger("df3")
+
+
+def build_datamodule(cfg: Mapping, backbone, **overrides):
+    """The shared DataModule, normalising with the backbone's own pixel mean/std."""
+    return hydra.utils.instantiate(cfg["data"], mean=list(backbone.mean), std=list(backbone.std), _convert_="all",
+                                   **overrides)
+
+
+def build_trainer(cfg: Mapping, with_callbacks: bool = True, **overrides) -> L.Trainer:
+    loggers = [hydra.utils.instantiate(c) for c in (cfg.get("logger") or {}).values() if c]
+    callbacks = [hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c] if with_callbacks else []
+    if not loggers:
+        callbacks = [c for c in callbacks if type(c).__name__ != "LearningRateMonitor"]
+    return hydra.utils.instantiate(cfg["trainer"], logger=loggers or False, callbacks=callbacks, **overrides)
+
+
+def output_dir(cfg: Mapping) -> Path:
+    out = Path(cfg["paths"]["output_dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def train(cfg: DictConfig | Mapping) -> dict:
+    """Fit one stage; write metrics.json (and results.json/md for forecasting) into the run directory."""
+    cfg = plain(cfg)
+    L.seed_everything(cfg["seed"], workers=True)
+    out = output_dir(cfg)
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
+    module = hydra.utils.get_class(cfg["stage"]["module"])(cfg)
+    dm = build_datamodule(cfg, getattr(module, "backbone", module))  # pretraining has no frozen backbone
+    trainer = build_trainer(cfg)
+    trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+    metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
+    summary = {"stage": cfg["stage"]["name"], "global_step": trainer.global_step, "metrics": metrics,
+               "checkpoint": _checkpoint_path(trainer)}
+    if trainer.is_global_zero:
+        (out / "metrics.json").write_text(json.dumps(summary, indent=2))
+        rows = getattr(module, "rows", None)
+        if rows:
+            write_results(out, rows, cfg, extra={"stage": cfg["stage"]["name"]})
+            log.info("validation rows (last epoch):\n%s", rows_table(rows))
+    summary["rows"] = getattr(module, "rows", None)
+    summary["module"] = module
+    return summary
+
+
+def _checkpoint_path(trainer: L.Trainer) -> str | None:
+    cb = trainer.checkpoint_callback
+    if cb is None:
+        return None
+    return cb.last_model_path or cb.best_model_path or None
+
+
+def guarded(job, cfg: DictConfig):
+    """Run a job; inside a Hydra multirun, a failure is written to error.txt and the sweep goes on."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    try:
+        return job(cfg)
+    except Exception:
+        try:
+            multirun = HydraConfig.get().mode == RunMode.MULTIRUN
+        except ValueError:
+            multirun = False
+        if not multirun:
+            raise
+        out = Path(HydraConfig.get().runtime.output_dir)
+        (out / "error.txt").write_text(traceback.format_exc())
+        log.error("job %s failed (kept going; traceback in %s)", HydraConfig.get().job.num, out / "error.txt")
+        return None
+
+
+HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_short", "eval_mid"]}
+
+
+def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both"):
+    """A ``ForecastingModule`` rebuilt from its checkpoint (config from the file, weights_only=True)."""
+    from df3.lit.forecasting import ForecastingModule, read_checkpoint
+
+    if horizon not in HORIZON_SETS:
+        raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
+    ckpt = read_checkpoint(checkpoint, "checkpoint")
+    run_cfg = ckpt.get("hyper_parameters", {}).get("cfg")
+    if not run_cfg or run_cfg.get("stage", {}).get("name") != "forecasting":
+        raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
+    run_cfg["data"].update(dict(data_overrides or {}))
+    run_cfg["data"]["val_sets"] = HORIZON_SETS[horizon]
+    module = ForecastingModule(run_cfg, from_checkpoint=True)
+    module.load_state_dict(ckpt["state_dict"])
+    return module, run_cfg
+
+
+def evaluate(cfg: DictConfig | Mapping) -> dict:
+    """Score oracle / copy-last / DF³ for the requested horizons; write metrics.json and results.{json,md}."""
+    cfg = plain(cfg)
+    module, run_cfg = load_forecasting(cfg["checkpoint"], cfg.get("data"), cfg.get("horizon", "both"))
+    if module.segmenter is None:
+        raise ValueError(f"{cfg['checkpoint']} was trained without a stage-1 segmenter (stage.segmenter_ckpt): "
+                         "it has no task queries to score mIoU with")
+    dm = build_datamodule(run_cfg, module.backbone)
+    trainer = build_trainer({**cfg, "logger": None}, with_callbacks=False, enable_progress_bar=True)
+    trainer.validate(module, datamodule=dm)
+    out = Path(cfg["output_dir"])
+    out.mkdir(parents=True, exist_ok=True)
+    if trainer.is_global_zero:
+        (out / "metrics.json").write_text(json.dumps({"checkpoint": str(cfg["checkpoint"]), "rows": module.rows},
+                                                     indent=2))
+        write_results(out, module.rows, run_cfg, extra={"checkpoint": str(cfg["checkpoint"])}, title="df3-eval")
+        print(rows_table(module.rows))
+    return {"rows": module.rows, "output_dir": str(out)}

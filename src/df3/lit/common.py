@@ -1,0 +1,141 @@
+"""What every df3 LightningModule shares: building from the run config, the paper's optimiser, frozen-backbone
+checkpoints, the NaN guard, windows over clips, and the feature cache."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+
+import hydra
+import lightning as L
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from df3.backbone import FrozenViT
+from df3.data.windows import WindowLayout, split_windows, stitch_windows
+
+
+def plain(cfg) -> dict:
+    """A resolved, plain-python copy of a config (what a checkpoint stores)."""
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return dict(cfg)
+
+
+def build_backbone(cfg: Mapping) -> FrozenViT:
+    return hydra.utils.instantiate(cfg["backbone"], _convert_="all")
+
+
+def window_of(cfg: Mapping) -> tuple[tuple[int, int], tuple[int, int]]:
+    """(window size, window stride) the models run at; defaults to the whole data image."""
+    image = tuple(int(v) for v in cfg["data"]["image_size"])
+    win = cfg.get("window") or {}
+    size = tuple(int(v) for v in (win.get("size") or image))
+    stride = tuple(int(v) for v in (win.get("stride") or size))
+    return size, stride
+
+
+def is_backbone_key(key: str) -> bool:
+    return key.startswith("backbone.") or ".backbone." in key
+
+
+class FrozenBackboneCheckpoint:
+    """Mixin: checkpoints hold what was trained, not the frozen backbone (it loads from its own weights).
+
+    Saving drops every backbone tensor; loading accepts exactly those as missing and names anything else.
+    """
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if not is_backbone_key(k)}
+
+    def load_state_dict(self, state_dict, strict: bool = True, assign: bool = False):
+        result = super().load_state_dict(state_dict, strict=False, assign=assign)
+        missing = [k for k in result.missing_keys if not is_backbone_key(k)]
+        if strict and (missing or result.unexpected_keys):
+            raise RuntimeError(
+                f"checkpoint does not fit {type(self).__name__}: missing {missing[:5]} "
+                f"({len(missing)} in all), unexpected {result.unexpected_keys[:5]} "
+                f"({len(result.unexpected_keys)} in all). Was it written with another model/fusion config?"
+            )
+        return result
+
+
+def check_finite(loss: torch.Tensor, module: L.LightningModule) -> None:
+    """Stop on a NaN/inf loss, naming the step; the last good checkpoint on disk is left as it was."""
+    if not torch.isfinite(loss.detach()).all():
+        raise FloatingPointError(
+            f"non-finite loss ({loss.detach().float().item()}) at global step {module.global_step} "
+            f"(epoch {module.current_epoch}); training stopped, checkpoints already written are untouched"
+        )
+
+
+def paper_optimizer(module: L.LightningModule, params, lr: float, weight_decay: float, warmup_steps: int | float):
+    """AdamW, cosine schedule with linear warm-up, stepped per optimiser step (the paper's recipe)."""
+    params = [p for p in params if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
+    total = max(1, int(module.trainer.estimated_stepping_batches))
+    warm = int(warmup_steps * total) if isinstance(warmup_steps, float) and warmup_steps < 1 else int(warmup_steps)
+    warm = min(max(warm, 0), total - 1)
+
+    def factor(step: int) -> float:
+        if step < warm:
+            return (step + 1) / (warm + 1)
+        progress = (step - warm) / max(1, total - warm)
+        return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
+    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
+def clip_windows(frames: torch.Tensor, window, stride) -> tuple[torch.Tensor, WindowLayout]:
+    """Cut every frame of a clip into the same windows; each window becomes its own clip.
+
+    frames: [B, T, 3, H, W] -> [B * nw, T, 3, h, w] (batch-major, like ``split_windows``).
+    """
+    B, T = frames.shape[:2]
+    win, layout = split_windows(frames.flatten(0, 1), window, stride)  # [(B*T)*nw, 3, h, w]
+    nw = layout.num_windows
+    win = win.unflatten(0, (B, T, nw)).transpose(1, 2).flatten(0, 1)
+    layout = WindowLayout(B, layout.size, layout.window, layout.origins)
+    return win, layout
+
+
+def label_windows(label: torch.Tensor, window, stride) -> torch.Tensor:
+    """label: [B, H, W] -> [B * nw, h, w], the same windows as ``clip_windows``."""
+    return split_windows(label[:, None], window, stride)[0][:, 0]
+
+
+def stitch(logits: torch.Tensor, layout: WindowLayout) -> torch.Tensor:
+    """[B * nw, K, h, w] per-window logits -> [B, K, H, W]."""
+    return stitch_windows(logits, layout)
+
+
+class FeatureCache:
+    """L1 features of frames, computed once: the backbone is frozen, so without augmentation a frame's
+    features never change between epochs. Keys name the frame and window; values live in memory (CPU)."""
+
+    def __init__(self) -> None:
+        self.store: dict[str, torch.Tensor] = {}
+        self.hits = self.misses = 0
+
+    def encode(self, backbone: FrozenViT, images: torch.Tensor, keys: Sequence[str]) -> torch.Tensor:
+        # images: [M, 3, h, w], keys: M names -> [M, N, C]
+        todo = [i for i, k in enumerate(keys) if k not in self.store]
+        self.hits += len(keys) - len(todo)
+        self.misses += len(todo)
+        if todo:
+            fresh = backbone.encode(images[todo])
+            for i, f in zip(todo, fresh):
+                self.store[keys[i]] = f.detach().cpu()
+        return torch.stack([self.store[k] for k in keys]).to(images.device)
+
+
+def frame_keys(batch: Mapping, field: str, num_windows: int) -> list[str]:
+    """Cache keys for ``batch[field]`` frames, laid out like ``clip_windows``: [B * nw * T]."""
+    ids = batch[field]  # [B, T] absolute frame numbers
+    keys = []
+    for b in range(ids.shape[0]):
+        for w in range(num_windows):
+            for t in range(ids.shape[1]):
+                keys.append(f"{batch['city'][b]}/{batch['sequence'][b]}/{int(ids[b, t])}/w{w}")
+    return keys

@@ -1,0 +1,167 @@
+"""Stage 2: prediction queries and the context fusion learn to forecast the next frame's L1 features.
+
+Validation scores the paper's rows on the same samples in one pass: oracle (task queries on the true
+target features), copy-last (on the last context frame) and DF³ (on the forecast; t+3 autoregressively),
+all read out by one frozen stage-1 segmenter.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import hydra
+import lightning as L
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torchmetrics import MeanMetric
+
+from df3.lit.common import (
+    FeatureCache,
+    FrozenBackboneCheckpoint,
+    build_backbone,
+    check_finite,
+    clip_windows,
+    frame_keys,
+    paper_optimizer,
+    plain,
+    stitch,
+    window_of,
+)
+from df3.metrics import SegmentationMetrics
+
+HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
+METHODS = ("oracle", "copy_last", "df3")
+
+
+def read_checkpoint(path: str | Path, what: str) -> dict:
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}={str(path)!r} does not exist")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def segmenter_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[dict, dict]:
+    """(segmenter config, segmenter state dict) of a stage-1 checkpoint trained on the same backbone."""
+    ckpt = read_checkpoint(path, "stage.segmenter_ckpt")
+    cfg = ckpt.get("hyper_parameters", {}).get("cfg")
+    if cfg is None or "segmenter" not in cfg:
+        raise ValueError(f"{path} is not a df3 segmentation checkpoint (no hyper_parameters.cfg.segmenter)")
+    if dict(cfg.get("backbone", {})) != dict(backbone_cfg):
+        raise ValueError(f"segmenter checkpoint {path} was trained on backbone {cfg.get('backbone')}, but this run "
+                         f"uses {dict(backbone_cfg)}: its task queries cannot read these features")
+    state = {k[len("segmenter."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("segmenter.")}
+    return cfg["segmenter"], state
+
+
+def patch_cosine(pred: torch.Tensor, target: torch.Tensor, num_prefix: int) -> torch.Tensor:
+    """Mean cosine similarity of patch tokens. pred, target: [B, N, C] -> [B]."""
+    return F.cosine_similarity(pred[:, num_prefix:], target[:, num_prefix:], dim=-1).mean(-1)
+
+
+class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
+    """Trains ``forecaster`` with the feature loss; validates feature cosine and the paper's mIoU rows."""
+
+    def __init__(self, cfg: Mapping, from_checkpoint: bool = False):
+        """``from_checkpoint``: weights (the segmenter's too) will come from a forecasting checkpoint."""
+        super().__init__()
+        cfg = plain(cfg)
+        seg_ckpt, seg_state = cfg["stage"].get("segmenter_ckpt"), None
+        if seg_ckpt and not from_checkpoint:  # stage 2 training: take the stage-1 segmenter, config and weights
+            cfg["stage"]["segmenter_cfg"], seg_state = segmenter_from_checkpoint(seg_ckpt, cfg["backbone"])
+        self.save_hyperparameters({"cfg": cfg})
+        self.cfg = cfg
+        self.window, self.stride = window_of(cfg)
+        self.backbone = build_backbone(cfg)
+        self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
+                                                  fusion=cfg["fusion"], _convert_="all")
+        self.loss = hydra.utils.instantiate(cfg["loss"], num_prefix_tokens=self.backbone.num_prefix_tokens)
+        self.segmenter = None
+        if cfg["stage"].get("segmenter_cfg"):  # frozen: it reads oracle, copy-last and DF³ alike
+            self.segmenter = hydra.utils.instantiate(cfg["stage"]["segmenter_cfg"], backbone=self.backbone,
+                                                     image_size=self.window, _convert_="all")
+            if seg_state is not None:
+                result = self.segmenter.load_state_dict(seg_state, strict=False)
+                bad = [k for k in result.missing_keys if not k.startswith("backbone.")] + result.unexpected_keys
+                if bad:
+                    raise RuntimeError(f"segmenter checkpoint {seg_ckpt} does not fit its own config: {bad[:5]}")
+            self.segmenter.requires_grad_(False).eval()
+        self.horizons = [HORIZON_OF_VAL_SET[v] for v in cfg["data"]["val_sets"] if v in HORIZON_OF_VAL_SET]
+        self.seg_metrics = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in METHODS})
+        self.cosines = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in METHODS[1:]})
+        self.cache = FeatureCache() if cfg["stage"].get("feature_cache") else None
+        self.rows: list[dict] = []
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.segmenter is not None:
+            self.segmenter.eval()  # stage 1 is done: its annealing and dropout stay off
+        return self
+
+    # --- features ----------------------------------------------------------------------------------------
+    def encode_clip(self, batch: Mapping, field: str) -> tuple[torch.Tensor, object]:
+        # batch[field]: [B, T, 3, H, W] -> L1 tokens [B*nw, T, N, C] and the window layout
+        windows, layout = clip_windows(batch[field], self.window, self.stride)
+        if self.cache is not None:
+            ids = "context_frame_ids" if field == "frames" else "target_frame_ids"
+            flat = self.cache.encode(self.backbone, windows.flatten(0, 1), frame_keys(batch, ids, layout.num_windows))
+            return flat.unflatten(0, windows.shape[:2]), layout
+        return self.backbone.encode_context(windows), layout
+
+    # --- training ----------------------------------------------------------------------------------------
+    def training_step(self, batch, batch_idx):
+        context, _ = self.encode_clip(batch, "frames")  # [B', T, N, C]
+        target, _ = self.encode_clip(batch, "target_frames")  # [B', 1, N, C]
+        if self.loss.supervise == "all":
+            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1))
+        else:
+            pred, true = self.forecaster(context), target[:, 0]
+        losses = self.loss(pred, true)
+        check_finite(losses["loss"], self)
+        n = context.shape[0]
+        self.log_dict({f"train/{k}": v for k, v in losses.items() if k != "loss"}, batch_size=n)
+        self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n)
+        return losses["loss"]
+
+    # --- validation: the paper's rows --------------------------------------------------------------------
+    def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        horizon = self.horizons[dataloader_idx]
+        context, layout = self.encode_clip(batch, "frames")  # [B', T, N, C]
+        steps = batch["target_frames"].shape[1]
+        target = self.encode_clip({**batch, "target_frames": batch["target_frames"][:, -1:],
+                                   "target_frame_ids": batch["target_frame_ids"][:, -1:]}, "target_frames")[0][:, 0]
+        forecast = self.forecaster.rollout(context, steps)[:, -1]  # the scored frame (t+1 or t+3)
+        tokens = {"oracle": target, "copy_last": context[:, -1], "df3": forecast}
+        npt = self.backbone.num_prefix_tokens
+        bsz = batch["frames"].shape[0]
+        for method in METHODS[1:]:
+            self.cosines[f"{horizon}_{method}"].update(patch_cosine(tokens[method], target, npt).mean(), bsz)
+        if self.segmenter is None:
+            return
+        label = batch["label"]
+        for method, t in tokens.items():
+            logits = stitch(self.segmenter.semantic_logits(t, self.window), layout)
+            self.seg_metrics[f"{horizon}_{method}"].update(logits.argmax(1), label)
+
+    def on_validation_epoch_end(self):
+        rows = []
+        for h in self.horizons:
+            for method in METHODS:
+                row = {"method": method, "horizon": h}
+                if method != "oracle":
+                    row["feature_cos"] = float(self.cosines[f"{h}_{method}"].compute())
+                    self.cosines[f"{h}_{method}"].reset()
+                if self.segmenter is not None:
+                    m = self.seg_metrics[f"{h}_{method}"].compute()
+                    row.update(miou=float(m["miou"]), mo_miou=float(m["mo_miou"]))
+                    self.seg_metrics[f"{h}_{method}"].reset()
+                rows.append(row)
+                for k in ("miou", "mo_miou", "feature_cos"):
+                    if k in row:
+                        self.log(f"val/{h}/{method}/{k}", row[k], prog_bar=(method == "df3" and k != "mo_miou"))
+        self.rows = rows
+
+    def configure_optimizers(self):
+        o = self.cfg["stage"]["optim"]
+        return paper_optimizer(self, self.forecaster.parameters(), o["lr"], o["weight_decay"], o["warmup"])

@@ -1,0 +1,82 @@
+"""Stage 1: EoMT-style task queries learn to read semantic segmentation out of true L1 features."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import hydra
+import lightning as L
+import torch
+
+from df3.data.cityscapes import CLASS_NAMES
+from df3.lit.common import (
+    FeatureCache,
+    FrozenBackboneCheckpoint,
+    build_backbone,
+    check_finite,
+    clip_windows,
+    frame_keys,
+    label_windows,
+    paper_optimizer,
+    plain,
+    stitch,
+    window_of,
+)
+from df3.metrics import SegmentationMetrics
+
+
+class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
+    """Trains ``segmenter`` (task queries + heads) on annotated frames; validates mIoU / MO-mIoU."""
+
+    def __init__(self, cfg: Mapping):
+        super().__init__()
+        cfg = plain(cfg)
+        self.save_hyperparameters({"cfg": cfg})
+        self.cfg = cfg
+        self.window, self.stride = window_of(cfg)
+        self.backbone = build_backbone(cfg)
+        self.segmenter = hydra.utils.instantiate(cfg["segmenter"], backbone=self.backbone, image_size=self.window,
+                                                 _convert_="all")
+        self.val_metrics = SegmentationMetrics()
+        self.cache = FeatureCache() if cfg["stage"].get("feature_cache") else None
+
+    def encode(self, batch: Mapping) -> tuple[torch.Tensor, object]:
+        # batch["frames"]: [B, 1, 3, H, W] -> L1 tokens of every window [B*nw, N, C]
+        windows, layout = clip_windows(batch["frames"], self.window, self.stride)
+        images = windows[:, 0]
+        if self.cache is not None:
+            return self.cache.encode(self.backbone, images, frame_keys(batch, "context_frame_ids",
+                                                                        layout.num_windows)), layout
+        return self.backbone.encode(images), layout
+
+    def training_step(self, batch, batch_idx):
+        self.segmenter.set_mask_annealing(self.global_step / max(1, self.trainer.estimated_stepping_batches))
+        tokens, _ = self.encode(batch)
+        labels = label_windows(batch["label"], self.window, self.stride)
+        losses = self.segmenter.loss(self.segmenter(tokens), labels)
+        check_finite(losses["loss"], self)
+        self.log_dict({f"train/{k}": v for k, v in losses.items()}, prog_bar=False, batch_size=len(labels))
+        self.log("train/loss", losses["loss"], prog_bar=True, batch_size=len(labels))
+        return losses["loss"]
+
+    def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        tokens, layout = self.encode(batch)
+        logits = stitch(self.segmenter.semantic_logits(tokens, self.window), layout)
+        self.val_metrics.update(logits.argmax(1), batch["label"])
+
+    def on_validation_epoch_end(self):
+        m = self.val_metrics.compute()
+        self.log_dict({"val/miou": m["miou"], "val/mo_miou": m["mo_miou"], "val/pixel_acc": m["pixel_acc"]},
+                      prog_bar=True, sync_dist=False)
+        for name, iou in m["per_class"].items():
+            if iou == iou:  # not NaN: the class occurs
+                self.log(f"val_class/{name}", iou)
+        self.last_metrics = {k: (v if not torch.is_tensor(v) else float(v)) for k, v in m.items()}
+        self.val_metrics.reset()
+
+    def configure_optimizers(self):
+        o = self.cfg["stage"]["optim"]
+        return paper_optimizer(self, self.segmenter.parameters(), o["lr"], o["weight_decay"], o["warmup"])
+
+
+__all__ = ["SegmentationModule", "CLASS_NAMES"]

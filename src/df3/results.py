@@ -1,0 +1,147 @@
+"""Results files: ``results.json`` / ``results.md`` of one evaluation, and the paper-layout tables of many.
+
+``results.json`` = ``{"rows": [{"method", "horizon", "miou", "mo_miou", ...}], "config": {...}, "efficiency": {...}}``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from pathlib import Path
+
+METHOD_NAMES = {"oracle": "Oracle (upper bound)", "copy_last": "Copy-last", "df3": "DF³", "foresight": "DINO-Foresight-style"}
+
+
+def _fmt(v, digits: int = 1) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "–"
+    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
+
+
+def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(_fmt(c) for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def rows_table(rows: Sequence[Mapping]) -> str:
+    """One evaluation's rows: method × horizon with mIoU, MO-mIoU and feature cosine."""
+    body = [(METHOD_NAMES.get(r["method"], r["method"]), r["horizon"], r.get("miou"), r.get("mo_miou"),
+             None if r.get("feature_cos") is None else round(r["feature_cos"], 4)) for r in rows]
+    return markdown_table(["method", "horizon", "mIoU", "MO-mIoU", "feature cos"], body)
+
+
+def write_results(out_dir: str | Path, rows: Sequence[Mapping], config: Mapping, efficiency: Mapping | None = None,
+                  extra: Mapping | None = None, title: str = "df3 results") -> Path:
+    """Write results.json and results.md into ``out_dir`` (written to a temp name, then renamed)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    payload = {"rows": list(rows), "config": dict(config), "efficiency": dict(efficiency or {}), **(extra or {})}
+    for name, text in (("results.json", json.dumps(payload, indent=2, default=str)),
+                       ("results.md", f"# {title}\n\n{rows_table(rows)}\n")):
+        tmp = out / f".{name}.tmp"
+        tmp.write_text(text)
+        tmp.replace(out / name)
+    return out / "results.json"
+
+
+def gap_closed(rows: Sequence[Mapping], horizon: str, metric: str) -> float | None:
+    """Share of the copy-last → oracle gap that DF³ closes, in percent."""
+    by = {r["method"]: r for r in rows if r["horizon"] == horizon}
+    try:
+        o, c, d = by["oracle"][metric], by["copy_last"][metric], by["df3"][metric]
+    except KeyError:
+        return None
+    return 100.0 * (d - c) / (o - c) if o - c > 1e-9 else None
+
+
+# --------------------------------------------------------------------------------------------------------
+# df3-report: many runs -> the paper's tables
+# --------------------------------------------------------------------------------------------------------
+
+
+def collect_runs(root: str | Path) -> list[dict]:
+    """Every results.json under ``root`` (one run or a multirun folder), with failed jobs noted."""
+    root = Path(root)
+    if not root.exists():
+        raise FileNotFoundError(f"no run or multirun folder at {root}")
+    runs = []
+    for path in sorted(root.rglob("results.json")):
+        data = json.loads(path.read_text())
+        data["path"] = str(path.parent)
+        runs.append(data)
+    for path in sorted(root.rglob("error.txt")):
+        runs.append({"path": str(path.parent), "error": path.read_text().strip().splitlines()[-1:] or ["?"]})
+    return runs
+
+
+def _row(run: Mapping, method: str, horizon: str) -> Mapping | None:
+    return next((r for r in run.get("rows", []) if r["method"] == method and r["horizon"] == horizon), None)
+
+
+def _cfg(run: Mapping, *keys, default=None):
+    node = run.get("config", {})
+    for k in keys:
+        if not isinstance(node, Mapping) or k not in node:
+            return default
+        node = node[k]
+    return node
+
+
+def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[list]]]:
+    """Tables I (main results), II (fusion ablation) and III (radius ablation) from a set of runs."""
+    ok = [r for r in runs if "rows" in r]
+    tables: dict[str, tuple[list[str], list[list]]] = {}
+    # Table I: oracle, copy-last, DF³ (and the baseline), short and mid, with efficiency columns where known.
+    t1 = []
+    for run in ok:
+        eff = run.get("efficiency", {})
+        for method in ("oracle", "copy_last", "df3", "foresight"):
+            s, m = _row(run, method, "short"), _row(run, method, "mid")
+            if not (s or m):
+                continue
+            e = eff.get(method, {}) if isinstance(eff, Mapping) else {}
+            t1.append([METHOD_NAMES.get(method, method), _cfg(run, "fusion", "name", default=""),
+                       (s or {}).get("miou"), (s or {}).get("mo_miou"), (m or {}).get("miou"), (m or {}).get("mo_miou"),
+                       e.get("gflops"), e.get("latency_ms"), e.get("peak_mem_mb"), e.get("params_total")])
+    tables["table1_main"] = (["method", "fusion", "short mIoU", "short MO-mIoU", "mid mIoU", "mid MO-mIoU",
+                              "GFLOPs", "latency (ms)", "peak mem (MB)", "params"], t1)
+    # Table II: fusion modes, short-term DF³.
+    order = ["concat", "attn", "warp", "xcorr", "warp_xcorr"]
+    t2 = {}
+    for run in ok:
+        name, row = _cfg(run, "fusion", "name"), _row(run, "df3", "short")
+        if name and row:
+            t2[name] = [name, row.get("miou"), row.get("mo_miou")]
+    tables["table2_fusion"] = (["fusion mode", "mIoU", "MO-mIoU"],
+                               [t2[k] for k in sorted(t2, key=lambda k: order.index(k) if k in order else 99)])
+    # Table III: radius sets of the cross-correlation, short-term DF³.
+    t3 = {}
+    for run in ok:
+        radii, row = _cfg(run, "fusion", "radii"), _row(run, "df3", "short")
+        if radii is not None and row and _cfg(run, "fusion", "name") in ("xcorr", "warp_xcorr"):
+            key = tuple(radii)
+            t3[key] = ["r={" + ", ".join(map(str, key)) + "}", row.get("miou"), row.get("mo_miou")]
+    tables["table3_radius"] = (["radius set", "mIoU", "MO-mIoU"], [t3[k] for k in sorted(t3, key=lambda k: (len(k), k))])
+    return tables
+
+
+def write_report(runs: Sequence[Mapping], out_dir: str | Path) -> str:
+    """Markdown of every non-empty table (+ one CSV each) into ``out_dir``; returns the markdown."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    parts = []
+    for name, (header, body) in report_tables(runs).items():
+        if not body:
+            continue
+        parts.append(f"## {name}\n\n{markdown_table(header, body)}\n")
+        with open(out / f"{name}.csv", "w", newline="") as f:
+            csv.writer(f).writerows([header, *body])
+    failed = [r for r in runs if "error" in r]
+    if failed:
+        parts.append("## failed jobs\n\n" + "\n".join(f"- {r['path']}: {' '.join(r['error'])}" for r in failed) + "\n")
+    text = "\n".join(parts) or "no results.json found\n"
+    (out / "report.md").write_text(text)
+    return text
