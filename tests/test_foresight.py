@@ -1,0 +1,157 @@
+"""The DINO-Foresight-style baseline: faithful multi-layer features, an exact PCA, a predictor that routes across
+frames and locations and trains, and a DPT head that reads every layer out at the label's size."""
+
+import pytest
+import torch
+
+from conftest import TINY, tiny_backbone
+from df3.backbone import FrozenViT
+from df3.baselines import CopyLast, DPTHead, ForesightForecaster, default_layers
+
+GRID = (4, 6)
+SIZE = (4 * 16, 6 * 16)
+NPATCH = GRID[0] * GRID[1]
+
+
+def _forecaster(bb, **kw):
+    args = dict(num_context=3, pca_dim=96, depth=2, hidden_dim=48, num_heads=4, dropout=0.0)
+    return ForesightForecaster(bb, SIZE, **{**args, **kw})
+
+
+def _with_output_head(f: ForesightForecaster, seed: int = 0) -> ForesightForecaster:
+    """The head starts at zero (as in the public code); give it weights so the forecast depends on the input."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        f.head.weight.copy_(torch.randn(f.head.weight.shape, generator=g) * 0.2)
+    return f
+
+
+def test_default_layers_follow_the_paper():
+    assert default_layers(12) == [3, 6, 9, 12]
+    assert default_layers(6)[-1] == 6 and len(default_layers(6)) == 4
+
+
+def test_features_are_the_librarys_intermediate_layers_from_one_walk():
+    bb = tiny_backbone("dinov3")
+    f = _forecaster(bb)
+    frames = torch.randn(2, 3, 3, *SIZE)
+    feats = f.features(frames)
+    assert f.layers == [1, 2, 3, 4] and feats.shape == (2, 3, NPATCH, 4 * bb.embed_dim)
+    with torch.no_grad():
+        ref = bb.vit.forward_intermediates(frames.flatten(0, 1), indices=[0, 1, 2, 3], norm=True, output_fmt="NLC",
+                                           intermediates_only=True)
+    ours = f.split_layers(feats.flatten(0, 1))
+    for k in range(4):
+        assert (ours[k] - ref[k]).abs().max() < 1e-5
+    assert (ours[0] - ours[3]).abs().mean() > 1e-2  # the layers differ, so the check means something
+
+
+def test_pca_round_trip_is_exact_at_full_dim_and_fitting_beats_a_random_projection():
+    bb = tiny_backbone("dinov3")
+    feats = _forecaster(bb).features(torch.randn(4, 3, 3, *SIZE))  # 288 vectors of 256 dims
+    full = _forecaster(bb, pca_dim=10_000)  # min(pca_dim, 4C) = 256
+    assert full.pca.dim == 4 * bb.embed_dim
+    full.fit_pca(feats)
+    assert bool(full.pca.fitted)
+    rec = full.pca.inverse(full.pca.transform(feats))
+    assert (rec - feats).abs().max() / feats.abs().max() < 1e-4
+
+    fitted, random = _forecaster(bb, pca_dim=16).fit_pca(feats), _forecaster(bb, pca_dim=16)
+    err = {k: (m.pca.inverse(m.pca.transform(feats)) - feats).pow(2).mean() for k, m in
+           [("fitted", fitted), ("random", random)]}
+    assert err["fitted"] < 0.7 * err["random"]
+    comp = fitted.pca.components
+    assert torch.allclose(comp @ comp.T, torch.eye(16), atol=1e-4)  # orthonormal: transform(inverse(z)) == z
+
+
+def test_predictor_routes_across_frames_and_locations_into_the_masked_frame():
+    bb = tiny_backbone("dinov3")
+    f = _with_output_head(_forecaster(bb)).eval()
+    feats = f.features(torch.randn(1, 3, 3, *SIZE))
+    with torch.no_grad():
+        base = f(feats)
+        poked = feats.clone()
+        poked[:, 0, 0] += 3.0  # the oldest frame, one patch
+        moved = f(poked)
+    assert base.shape == (1, NPATCH, 4 * bb.embed_dim)
+    diff = (moved - base).abs().amax(-1)[0]  # [hw]
+    assert diff[0] > 1e-4  # temporal attention carries frame 0 to the future frame's same location
+    assert diff[1:].max() > 1e-4  # and spatial attention spreads it to other locations
+
+
+def test_baseline_trains_one_step_and_segments_at_the_labels_shape():
+    bb = tiny_backbone("dinov3")
+    f = _forecaster(bb, dropout=0.1).train()
+    head = DPTHead(bb.embed_dim, features=16, out_channels=(8, 16, 32, 32), num_classes=19, patch_size=16)
+    clip = torch.randn(2, 4, 3, *SIZE)
+    feats = f.features(clip)  # [B, T+1, hw, 4C]
+    f.fit_pca(feats.flatten(0, 2).repeat(2, 1))
+    context, target = feats[:, :3], feats[:, 3]
+    trainable = [p for p in f.parameters() if p.requires_grad]
+    assert trainable and not any(p.requires_grad for p in bb.parameters())
+    before = {n: p.detach().clone() for n, p in f.named_parameters()}
+    opt = torch.optim.AdamW(trainable, lr=1e-3)
+    for _ in range(2):  # the zero-initialised head lets gradients past it from the second step on
+        loss = f.loss(f(context), target)
+        assert torch.isfinite(loss)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    changed = {n for n, p in f.named_parameters() if not torch.equal(p, before[n])}
+    assert "head.weight" in changed and "blocks.0.attn_t.qkv.weight" in changed and "mask_token" in changed
+    assert not any(n.startswith("backbone.") for n in changed)
+    label = torch.randint(0, 19, (2, *SIZE))
+    logits = head(f(context).detach(), f.grid, label.shape[-2:])
+    assert logits.shape == (2, 19, *label.shape[-2:])
+
+
+def test_rollout_feeds_forecasts_back():
+    bb = tiny_backbone("dinov3")
+    f = _with_output_head(_forecaster(bb)).eval()
+    feats = f.features(torch.randn(1, 3, 3, *SIZE))
+    with torch.no_grad():
+        roll = f.rollout(feats, 2)
+        one = f(feats)
+        two = f(torch.cat([feats[:, 1:], one[:, None]], 1))
+    assert roll.shape == (1, 2, NPATCH, 4 * bb.embed_dim)
+    assert torch.allclose(roll[:, 0], one) and torch.allclose(roll[:, 1], two)
+    assert not torch.allclose(one, two, atol=1e-4)
+
+
+def test_dpt_head_reads_every_layer():
+    torch.manual_seed(0)
+    head = DPTHead(32, features=16, out_channels=(8, 16, 24, 24), num_classes=5, patch_size=16).eval()
+    feats = torch.randn(1, NPATCH, 4 * 32)
+    with torch.no_grad():
+        base = head(feats, GRID, (70, 90))
+        assert base.shape == (1, 5, 70, 90)
+        for k in range(4):
+            poked = feats.clone()
+            poked[..., k * 32:(k + 1) * 32] += 1.0
+            assert (head(poked, GRID, (70, 90)) - base).abs().max() > 1e-5, f"layer {k} is not read"
+    with pytest.raises(ValueError, match="out_channels"):
+        DPTHead(32, out_channels=(8, 16, 24))
+
+
+def test_copy_last_on_tokens_and_multilayer_features():
+    ctx = torch.randn(2, 4, 29, 64)
+    feats = torch.randn(2, 4, 24, 256)
+    assert torch.equal(CopyLast()(ctx), ctx[:, -1]) and torch.equal(CopyLast()(feats), feats[:, -1])
+    roll = CopyLast().rollout(ctx, 3)
+    assert roll.shape == (2, 3, 29, 64) and torch.equal(roll[:, 2], ctx[:, -1])
+
+
+def test_baseline_runs_on_meta_and_refuses_wrong_inputs():
+    bb = tiny_backbone("dinov3")
+    f = _forecaster(bb)
+    with pytest.raises(ValueError, match="num_context=3"):
+        f(torch.randn(1, 2, NPATCH, 4 * bb.embed_dim))
+    with pytest.raises(ValueError, match="layers"):
+        _forecaster(bb, layers=[2, 9])
+    with torch.device("meta"):
+        source, name, kwargs = TINY["dinov3"]
+        mf = _forecaster(FrozenViT(source, name, context_layer=2, model_kwargs=kwargs))
+        head = DPTHead(bb.embed_dim, features=16, out_channels=(8, 16, 32, 32), patch_size=16)
+    frames = torch.empty(1, 3, 3, *SIZE, device="meta")
+    out = head(mf(mf.features(frames)), GRID, SIZE)
+    assert out.is_meta and out.shape == (1, 19, *SIZE)
