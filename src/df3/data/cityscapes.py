@@ -280,9 +280,9 @@ class CityscapesSequences(Dataset):
 
         snippets = index_snippets(self.root, split)
         frames_dir = self.root / "leftImg8bit_sequence" / split
+        cities = sorted({s.city for s in snippets})  # one directory listing per city, not per snippet
         self._available = {
-            s.city: set(os.listdir(frames_dir / s.city)) if (frames_dir / s.city).is_dir() else set()
-            for s in snippets
+            c: set(os.listdir(frames_dir / c)) if (frames_dir / c).is_dir() else set() for c in cities
         }
         self._sequence_labels = _scan_labels(self.root / "gtFine_sequence" / split)
         self._annotated_labels = {(s.city, s.sequence, s.annotated): s.label_path for s in snippets}

@@ -14,7 +14,8 @@ from pathlib import Path
 import cv2
 import lightning as L
 import numpy as np
-from torch.utils.data import DataLoader, Dataset, Subset
+import torch
+from torch.utils.data import DataLoader, Dataset, Subset, default_collate, get_worker_info
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
 from df3.data.synthetic import SyntheticCityConfig, ensure_synthetic
@@ -38,6 +39,21 @@ def evenly_spaced_subset(dataset: Dataset, max_samples: int | None) -> Dataset:
     return Subset(
         dataset, np.unique(np.linspace(0, len(dataset) - 1, max_samples).round().astype(int)).tolist()
     )
+
+
+def collate(items: list[dict]) -> dict:
+    """Stack tensors, keep strings as lists. In the main process (num_workers=0) tensors are stacked with
+    numpy: torch's threaded copy of these batches stalls on a busy CPU (3x slower on a loaded 2-core box)."""
+    if get_worker_info() is not None:
+        return default_collate(items)  # workers: torch stacks straight into shared memory
+    batch = {}
+    for key, first in items[0].items():
+        values = [item[key] for item in items]
+        if isinstance(first, torch.Tensor):
+            batch[key] = torch.from_numpy(np.stack([v.numpy() for v in values]))
+        else:
+            batch[key] = default_collate(values)
+    return batch
 
 
 def _worker_init(_: int) -> None:
@@ -149,6 +165,7 @@ class DF3DataModule(L.LightningDataModule):
             pin_memory=self.pin_memory,
             persistent_workers=self.num_workers > 0,
             worker_init_fn=_worker_init if self.num_workers > 0 else None,
+            collate_fn=collate,
         )
 
     def train_dataloader(self) -> DataLoader:

@@ -73,12 +73,17 @@ def apply_to_label(label: np.ndarray, params: ClipParams, out_hw: tuple[int, int
 
 
 def normalize(images: Sequence[np.ndarray], mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
-    """uint8 RGB images -> float32 [T, 3, H, W], (x / 255 - mean) / std."""
+    """uint8 RGB images -> float32 [T, 3, H, W], (x / 255 - mean) / std.
+
+    Done in numpy, single-threaded: torch's intra-op threads on these small tensors stall under CPU contention
+    (6x slower with num_workers=0 on a loaded 2-core machine)."""
     # images: T x [H, W, 3] uint8 -> [T, 3, H, W] float32
-    x = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().div_(255.0)
-    mean_t = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1)
-    std_t = torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1)
-    return x.sub_(mean_t).div_(std_t).contiguous()
+    x = np.stack(images)
+    out = np.empty((x.shape[0], 3, x.shape[1], x.shape[2]), np.float32)
+    for c in range(3):
+        np.multiply(x[..., c], np.float32(1.0 / (255.0 * std[c])), out=out[:, c], casting="unsafe")
+        out[:, c] -= np.float32(mean[c] / std[c])
+    return torch.from_numpy(out)
 
 
 def denormalize(frames: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> torch.Tensor:
