@@ -10,4 +10,5 @@ check_val_every_n_epoch: 1
 num_sanity_val_steps: 0
 deterministic: false
 enable_model_summary: false
+enable_progress_bar: true
 default_root_dir: ${paths.output_dir}

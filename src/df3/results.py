@@ -29,7 +29,7 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
 def rows_table(rows: Sequence[Mapping]) -> str:
     """One evaluation's rows: method × horizon with mIoU, MO-mIoU and feature cosine."""
     body = [(METHOD_NAMES.get(r["method"], r["method"]), r["horizon"], r.get("miou"), r.get("mo_miou"),
-             None if r.get("feature_cos") is None else round(r["feature_cos"], 4)) for r in rows]
+             "–" if r.get("feature_cos") is None else f"{r['feature_cos']:.3f}") for r in rows]
     return markdown_table(["method", "horizon", "mIoU", "MO-mIoU", "feature cos"], body)
 
 

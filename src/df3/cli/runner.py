@@ -118,7 +118,7 @@ def evaluate(cfg: DictConfig | Mapping) -> dict:
         raise ValueError(f"{cfg['checkpoint']} was trained without a stage-1 segmenter (stage.segmenter_ckpt): "
                          "it has no task queries to score mIoU with")
     dm = build_datamodule(run_cfg, module.backbone)
-    trainer = build_trainer({**cfg, "logger": None}, with_callbacks=False, enable_progress_bar=True)
+    trainer = build_trainer({**cfg, "logger": None}, with_callbacks=False)
     trainer.validate(module, datamodule=dm)
     out = Path(cfg["output_dir"])
     out.mkdir(parents=True, exist_ok=True)

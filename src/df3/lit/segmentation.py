@@ -8,7 +8,6 @@ import hydra
 import lightning as L
 import torch
 
-from df3.data.cityscapes import CLASS_NAMES
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
@@ -55,7 +54,7 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
         labels = label_windows(batch["label"], self.window, self.stride)
         losses = self.segmenter.loss(self.segmenter(tokens), labels)
         check_finite(losses["loss"], self)
-        self.log_dict({f"train/{k}": v for k, v in losses.items()}, prog_bar=False, batch_size=len(labels))
+        self.log_dict({f"train/{k}": v for k, v in losses.items() if k != "loss"}, batch_size=len(labels))
         self.log("train/loss", losses["loss"], prog_bar=True, batch_size=len(labels))
         return losses["loss"]
 
@@ -78,5 +77,3 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
         o = self.cfg["stage"]["optim"]
         return paper_optimizer(self, self.segmenter.parameters(), o["lr"], o["weight_decay"], o["warmup"])
 
-
-__all__ = ["SegmentationModule", "CLASS_NAMES"]

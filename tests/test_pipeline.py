@@ -1,0 +1,184 @@
+"""Training and evaluation through the real entry points: Hydra composition, Lightning runs, sweeps, resume,
+determinism, DDP on CPU, the NaN guard, and the tiny demo preset."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+
+from df3.config import CONF_DIR
+
+BIN = Path(sys.executable).parent
+
+# A tiny world and a tiny random-init DINOv3-architecture backbone: plumbing, not learning.
+TINY = [
+    "backbone=tiny", "backbone.checkpoint=null", "backbone.context_layer=2",
+    "backbone.model_kwargs.embed_dim=64", "backbone.model_kwargs.depth=3", "backbone.model_kwargs.num_heads=2",
+    "data.image_size=[64,128]", "data.synthetic.image_size=[64,128]",
+    "data.synthetic.num_sequences.train=4", "data.synthetic.num_sequences.val=2", "data.synthetic.num_objects=[2,3]",
+    "data.batch_size=2", "data.num_workers=0", "segmenter.num_queries=8", "segmenter.loss.num_points=256",
+    "fusion.radii=[1,2]", "callbacks.progress_bar=null", "trainer.enable_progress_bar=false",
+    "trainer.log_every_n_steps=1",
+]
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("data")
+
+
+def run_cli(name: str, *args: str, cwd: Path, env_extra: dict | None = None, check: bool = True):
+    env = {**os.environ, "PYTHONHASHSEED": "0", **(env_extra or {})}
+    proc = subprocess.run([str(BIN / name), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{name} {' '.join(args)} failed ({proc.returncode}):\n{proc.stdout[-3000:]}\n"
+                             f"{proc.stderr[-6000:]}")
+    return proc
+
+
+def compose_train(overrides: list[str]):
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        return compose("train", overrides=overrides)
+
+
+@pytest.fixture(scope="module")
+def seg_ckpt(tmp_path_factory, data_dir):
+    """A stage-1 run through the df3-train console script; its checkpoint feeds stage 2."""
+    cwd = tmp_path_factory.mktemp("seg")
+    run_cli("df3-train", "stage=segmentation", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=3",
+            "hydra.run.dir=run", cwd=cwd)
+    ckpt = cwd / "run" / "checkpoints" / "last.ckpt"
+    assert ckpt.is_file()
+    summary = json.loads((cwd / "run" / "metrics.json").read_text())
+    assert summary["global_step"] == 3 and 0 <= summary["metrics"]["val/miou"] <= 100
+    sd = torch.load(ckpt, weights_only=True)["state_dict"]
+    assert sd and not any(k.startswith("backbone.") or ".backbone." in k for k in sd)  # the frozen ViT is not saved
+    return ckpt
+
+
+def test_every_experiment_composes():
+    for path in sorted((CONF_DIR / "experiment").glob("*.yaml")):
+        for stage in ("segmentation", "forecasting"):
+            cfg = compose_train([f"experiment={path.stem}", f"stage={stage}", "paths.output_dir=/tmp/x"])
+            if path.stem in ("ablation_fusion", "ablation_radius"):
+                assert cfg.stage.name == "forecasting"  # the ablations pin stage 2
+            resolved = OmegaConf.to_container(cfg, resolve=True)
+            assert resolved["backbone"]["_target_"] == "df3.backbone.FrozenViT", path.name
+            assert resolved["trainer"]["max_epochs"] >= 1
+    paper = compose_train(["experiment=paper_table1", "stage=forecasting", "paths.output_dir=/tmp/x"])
+    assert paper.backbone.name == "vit_base_patch16_dinov3" and list(paper.data.image_size) == [768, 1536]
+    assert list(paper.window.size) == [768, 768] and paper.trainer.max_epochs == 400
+    assert paper.stage.optim.lr == 5e-5 and list(paper.fusion.radii) == [1, 2, 4, 8]
+
+
+def test_forecasting_train_then_eval_cli(tmp_path, data_dir, seg_ckpt):
+    run_cli("df3-train", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=3",
+            f"stage.segmenter_ckpt={seg_ckpt}", "hydra.run.dir=run", cwd=tmp_path)
+    results = json.loads((tmp_path / "run" / "results.json").read_text())
+    methods = {(r["method"], r["horizon"]) for r in results["rows"]}
+    assert methods == {(m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
+    ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
+    run_cli("df3-eval", f"checkpoint={ckpt}", "horizon=mid", "output_dir=ev", "hydra.run.dir=evrun", cwd=tmp_path)
+    ev = json.loads((tmp_path / "ev" / "results.json").read_text())
+    assert {r["horizon"] for r in ev["rows"]} == {"mid"}
+    for r in ev["rows"]:
+        assert 0 <= r["miou"] <= 100 and 0 <= r["mo_miou"] <= 100
+    assert "| method |" in (tmp_path / "ev" / "results.md").read_text()
+    # the eval of the same checkpoint reproduces the training run's last validation rows
+    by = {(r["method"], r["horizon"]): r for r in results["rows"]}
+    for r in ev["rows"]:
+        assert r["miou"] == pytest.approx(by[(r["method"], "mid")]["miou"], abs=1e-4)
+
+
+def test_multirun_sweep_and_report(tmp_path, data_dir, seg_ckpt):
+    """Two fusion jobs plus one that fails (unknown fusion): the sweep keeps going, df3-report tabulates."""
+    run_cli("df3-train", "-m", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=2",
+            f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "fusion=concat,warp_xcorr",
+            "hydra.sweep.dir=sweep", cwd=tmp_path)
+    run_cli("df3-train", "-m", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=2",
+            f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "fusion.name=nope,attn",
+            "hydra.sweep.dir=sweep2", cwd=tmp_path)
+    assert (tmp_path / "sweep2" / "0" / "error.txt").is_file()
+    assert "nope" in (tmp_path / "sweep2" / "0" / "error.txt").read_text()
+    assert (tmp_path / "sweep2" / "1" / "results.json").is_file()  # the job after the failure still ran
+    out = run_cli("df3-report", str(tmp_path), cwd=tmp_path).stdout
+    assert "table2_fusion" in out and "| concat |" in out and "| warp_xcorr |" in out and "| attn |" in out
+    assert "failed jobs" in out
+    assert (tmp_path / "table2_fusion.csv").read_text().count("\n") == 4  # header + 3 fusion modes
+
+
+def _train_inproc(tmp: Path, data_dir: Path, extra: list[str]):
+    from df3.cli.runner import train
+
+    cfg = compose_train(["stage=segmentation", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp}",
+                         "logger=csv", *extra])
+    return train(cfg)
+
+
+def test_resume_continues_from_saved_step(tmp_path, data_dir):
+    first = _train_inproc(tmp_path / "a", data_dir, ["trainer.max_steps=2"])
+    assert first["global_step"] == 2
+    resumed = _train_inproc(tmp_path / "b", data_dir, ["trainer.max_steps=4", f"ckpt_path={first['checkpoint']}"])
+    assert resumed["global_step"] == 4
+    steps = [int(line.split(",")[0]) for line in (tmp_path / "b" / "csv" / "metrics.csv").read_text().splitlines()[1:]
+             if line.split(",")[0].isdigit()]
+    assert steps and min(steps) >= 2  # the resumed run logged only steps after the saved one
+
+
+def test_same_seed_same_metrics(tmp_path, data_dir):
+    a = _train_inproc(tmp_path / "a", data_dir, ["trainer.max_steps=3"])["metrics"]
+    b = _train_inproc(tmp_path / "b", data_dir, ["trainer.max_steps=3"])["metrics"]
+    assert a["val/miou"] == b["val/miou"] and a["train/loss"] == b["train/loss"]
+
+
+def test_nan_loss_stops_with_step_and_keeps_last_good_checkpoint(tmp_path, data_dir):
+    import lightning as L
+
+    from df3.cli.runner import build_datamodule
+    from df3.lit.segmentation import SegmentationModule
+
+    cfg = compose_train(["stage=segmentation", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}"])
+    module = SegmentationModule(OmegaConf.to_container(cfg, resolve=True))
+    dm = build_datamodule(OmegaConf.to_container(cfg, resolve=True), module.backbone)
+    original = module.training_step
+
+    def poisoned(batch, batch_idx):
+        if module.global_step == 2:
+            batch = {**batch, "frames": batch["frames"] * float("nan")}
+        return original(batch, batch_idx)
+
+    module.training_step = poisoned
+    ckpt_cb = L.pytorch.callbacks.ModelCheckpoint(dirpath=tmp_path / "ck", save_last=True, every_n_train_steps=1)
+    trainer = L.Trainer(max_steps=10, logger=False, callbacks=[ckpt_cb], enable_progress_bar=False,
+                        num_sanity_val_steps=0, limit_val_batches=0)
+    with pytest.raises(FloatingPointError, match="global step 2"):
+        trainer.fit(module, datamodule=dm)
+    last = torch.load(tmp_path / "ck" / "last.ckpt", weights_only=True)
+    assert last["global_step"] == 2
+    assert all(torch.isfinite(v).all() for v in last["state_dict"].values() if v.is_floating_point())
+
+
+def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg_ckpt):
+    """A tiny fit with two gloo processes, then eval of its checkpoint with one and with two processes."""
+    run_cli("df3-train", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer=ddp",
+            "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_steps=2", f"stage.segmenter_ckpt={seg_ckpt}",
+            "data.val_sets=[eval_short]", "hydra.run.dir=ddp", cwd=tmp_path)
+    ckpt = tmp_path / "ddp" / "checkpoints" / "last.ckpt"
+    assert ckpt.is_file()
+    # val has 2 sequences; batch 1 per process makes the two halves exact (no padded duplicates)
+    common = [f"checkpoint={ckpt}", "horizon=short", "data.val_batch_size=1"]
+    run_cli("df3-eval", *common, "output_dir=single", "hydra.run.dir=e1", cwd=tmp_path)
+    run_cli("df3-eval", *common, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "output_dir=double",
+            "hydra.run.dir=e2", cwd=tmp_path)
+    one = json.loads((tmp_path / "single" / "results.json").read_text())["rows"]
+    two = json.loads((tmp_path / "double" / "results.json").read_text())["rows"]
+    for a, b in zip(one, two, strict=True):
+        assert a["method"] == b["method"] and a["miou"] == pytest.approx(b["miou"], abs=1e-4)
