@@ -711,6 +711,7 @@ def generate(cfg: SyntheticCityConfig | Mapping | None, root: str | Path, verbos
     if _check_existing(root, cfg):
         if verbose:
             print(f"{root} already holds this synthetic world ({MARKER} matches); nothing to do")
+            print(format_statistics(json.loads((root / MARKER).read_text())["motion"]))
         return root
     root.parent.mkdir(parents=True, exist_ok=True)
     _clean_leftovers(root)
