@@ -1,0 +1,50 @@
+# df3-bench: what one forecast costs (GFLOPs, parameters, latency, peak memory) for DF³ and its baselines.
+#   df3-bench bench=paper bench.measure=[flops,params]    # paper scale, counted on the meta device: instant
+#   df3-bench bench=small                                 # everything, on this machine
+#   df3-bench bench=paper bench.repeats=2 bench.warmup=1 bench.only=[df3_warp_xcorr,df3_streaming,foresight]
+# Writes bench.json + bench.md to the Hydra run dir, or bench.output=PATH/bench.json.
+defaults:
+  - _self_
+  - bench: small
+  # the fusion variants with their training defaults (conf/fusion/), e.g. bench.fusions.xcorr.radii=[1,2]
+  - fusion@bench.fusions.concat: concat
+  - fusion@bench.fusions.attn: attn
+  - fusion@bench.fusions.warp: warp
+  - fusion@bench.fusions.xcorr: xcorr
+  - fusion@bench.fusions.warp_xcorr: warp_xcorr
+
+bench:
+  # name -> pipeline (df3.bench.PIPELINES) and its options; `fusion` names an entry of bench.fusions
+  methods:
+    df3_concat: {pipeline: df3, fusion: concat}
+    df3_attn: {pipeline: df3, fusion: attn}
+    df3_warp: {pipeline: df3, fusion: warp}
+    df3_xcorr: {pipeline: df3, fusion: xcorr}
+    df3_warp_xcorr: {pipeline: df3, fusion: warp_xcorr}
+    df3_streaming: {pipeline: df3_streaming, fusion: warp_xcorr}   # per new frame, context_attention=frame
+    copy_last: {pipeline: copy_last}                               # encodes only the last frame
+    foresight: {pipeline: foresight}                               # DINO-Foresight-style, all T frames
+    foresight_cached: {pipeline: foresight_cached}                 # the same with earlier frames' features cached
+  only: null                 # a list of method names to run a subset
+  measure: [flops, params, latency, memory]
+  batch_size: 1
+  repeats: 10                # timed rounds (round-robin over methods) after `warmup` untimed ones
+  warmup: 2
+  device: auto               # auto = cuda if available, else cpu
+  memory_jobs: 1             # CPU peak-RSS subprocesses run at a time (RSS is per process; timing is not affected)
+  output: null               # PATH (a .json file or a directory); null = the Hydra run directory
+  seed: 0
+  ratios_vs: foresight
+  targets_preset: paper      # the preset the targets are set for
+  targets:                   # ratio method / ratios_vs must be <= max
+    gflops: {method: df3_warp_xcorr, metric: gflops, max: 0.5, paper: 0.64}
+    streaming_gflops: {method: df3_streaming, metric: gflops, max: 0.25}
+    params: {method: df3_warp_xcorr, metric: params, max: 0.5, paper: 0.59}
+    latency: {method: df3_warp_xcorr, metric: latency, max: 0.4, paper: 0.30}
+    peak_mem: {method: df3_warp_xcorr, metric: peak_mem, max: 0.4, paper: 0.33}
+
+hydra:
+  run:
+    dir: outputs/bench/${bench.preset}/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,128 @@
+"""df3-bench: FLOPs that match the formulas, stages that add up, streaming cheaper than a full forecast, the
+backbone counted once, and the real entry point writing the report on a tiny small-preset run."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
+from torch.utils.flop_counter import FlopCounterMode
+
+from conftest import TINY
+from df3.attention import block_forward
+from df3.backbone import FrozenViT
+from df3.bench import Meter, build, count_flops, count_params, measure_latency, run_bench
+from df3.config import conf_dir
+
+TINY_OVERRIDES = [
+    "bench.backbone.model_kwargs={embed_dim:48,depth:4,num_heads:2}", "bench.backbone.context_layer=2",
+    "bench.image_size=[64,128]", "bench.window=[64,64]", "bench.segmenter.num_queries=10",
+    "bench.foresight={pca_dim:48,depth:2,hidden_dim:48,num_heads:4}", "bench.dpt={features:16,out_channels:[8,16,32,32]}",
+    "bench.fusions.xcorr.radii=[1,2]", "bench.fusions.warp_xcorr.radii=[1,2]",
+]
+
+
+def tiny_cfg(*overrides) -> dict:
+    with initialize_config_dir(conf_dir(), version_base="1.3"):
+        cfg = compose("bench", overrides=["bench=small", *TINY_OVERRIDES, *overrides])
+    return OmegaConf.to_container(cfg.bench, resolve=True)
+
+
+def block_flops(n: int, C: int) -> int:
+    """One pre-norm ViT block on n tokens: qkv, attention (QK^T and AV), proj, 4x MLP; 2 FLOPs per MAC."""
+    return 2 * n * C * 3 * C + 4 * n * n * C + 2 * n * C * C + 2 * n * C * 4 * C * 2
+
+
+def test_vit_block_flops_match_the_formula_on_meta():
+    source, name, kwargs = TINY["dinov3"]
+    with torch.device("meta"):
+        bb = FrozenViT(source, name, context_layer=2, model_kwargs=kwargs)
+    grid = (4, 6)
+    n, C = bb.num_tokens(grid), bb.embed_dim
+    blk = bb.blocks[0]
+    assert type(blk).__name__ == "EvaBlock"
+    x = torch.empty(1, n, C, device="meta")
+    with FlopCounterMode(display=False) as counter:
+        block_forward(blk, x, bb.rope(bb.positions(grid, device="meta"), grid))
+    assert counter.get_total_flops() == block_flops(n, C)
+
+
+def test_stages_add_up_and_follow_what_each_method_encodes():
+    cfg = tiny_cfg()
+    names = ["df3_warp_xcorr", "df3_streaming", "copy_last", "foresight", "foresight_cached"]
+    pipes = build(cfg, names, "meta")
+    flops = {n: count_flops(p, batch=1) for n, p in pipes.items()}
+    for n, f in flops.items():
+        assert f["gflops"] == pytest.approx(sum(f["flops_breakdown"].values())), n
+        assert all(v >= 0 for v in f["flops_breakdown"].values()), n
+    T, nw = cfg["num_context"], 2
+    bb = pipes["df3_warp_xcorr"].backbone
+    N = bb.num_tokens(bb.grid_size(cfg["window"]))
+    df3, stream, copy = (flops[n]["flops_breakdown"] for n in ("df3_warp_xcorr", "df3_streaming", "copy_last"))
+    # every context frame of every window through the context blocks
+    assert df3["context_blocks"] == pytest.approx(T * nw * bb.context_layer * block_flops(N, bb.embed_dim) / 1e9)
+    assert copy["context_blocks"] == pytest.approx(df3["context_blocks"] / T)  # copy-last encodes the last frame
+    assert stream["context_blocks"] == pytest.approx(df3["context_blocks"] / T)  # streaming: one new frame
+    assert stream["context_pass"] > 0 and df3["fusion"] > 0 and stream["fusion"] == pytest.approx(df3["fusion"])
+    assert flops["df3_streaming"]["gflops"] < flops["df3_warp_xcorr"]["gflops"]
+    fs, fc = flops["foresight"]["flops_breakdown"], flops["foresight_cached"]["flops_breakdown"]
+    assert fc["backbone_blocks"] == pytest.approx(fs["backbone_blocks"] / T)
+    assert fc["predictor"] == pytest.approx(fs["predictor"])  # its predictor still sees all T+1 frames
+
+
+def test_parameters_count_the_shared_backbone_once():
+    cfg = tiny_cfg()
+    pipes = build(cfg, ["df3_warp_xcorr", "foresight"], "meta")
+    df3, fs = pipes["df3_warp_xcorr"], pipes["foresight"]
+    backbone = sum(p.numel() for p in df3.backbone.parameters())
+    own = sum(p.numel() for m in (df3.forecaster, df3.segmenter) for n, p in m.named_parameters()
+              if not n.startswith("backbone."))
+    counted = count_params(df3)
+    assert counted["params_total"] == backbone + own
+    assert counted["params_trainable"] == own  # the frozen backbone is not trainable
+    f = count_params(fs)
+    assert f["params_trainable"] == f["params_total"] - backbone > 0
+
+
+def test_latency_runs_the_streaming_paths_on_real_tensors():
+    cfg = tiny_cfg()
+    pipes = build(cfg, ["df3_streaming", "foresight_cached"], "cpu")
+    lat = measure_latency(pipes, batch=1, device=torch.device("cpu"), repeats=2, warmup=1)
+    assert all(r["latency_ms"] > 0 and r["latency_repeats"] == 2 for r in lat.values())
+    assert len(pipes["df3_streaming"].stream.frames) == cfg["num_context"]  # the ring buffer stays at T
+    out = pipes["df3_streaming"].run(pipes["df3_streaming"].inputs(1, "cpu"), Meter())
+    assert out.shape == (1, cfg["num_classes"], *cfg["image_size"])
+
+
+def test_small_preset_entry_point_writes_the_report(tmp_path, monkeypatch):
+    from df3.cli.bench import main
+
+    out = tmp_path / "bench.json"
+    argv = ["df3-bench", "bench=small", *TINY_OVERRIDES, "bench.only=[df3_warp_xcorr,foresight]", "bench.repeats=2",
+            "bench.warmup=1", "bench.memory_jobs=2", f"bench.output={out}", f"hydra.run.dir={tmp_path / 'run'}"]
+    monkeypatch.setattr(sys, "argv", argv)
+    main()
+    report = json.loads(out.read_text())
+    assert (tmp_path / "bench.md").read_text().startswith("# df3-bench")
+    for key in ("device", "preset", "methods", "ratios_vs", "ratios", "targets", "memory_measure"):
+        assert report[key], key
+    assert report["preset"] == "small" and report["ratios_vs"] == "foresight"
+    for name, r in report["methods"].items():
+        for key in ("gflops", "params_total", "params_trainable", "latency_ms", "latency_spread_ms", "peak_mem_mb"):
+            assert isinstance(r[key], (int, float)) and r[key] > 0, (name, key)
+        assert r["flops_breakdown"] and all(v >= 0 for v in r["flops_breakdown"].values())
+        assert set(report["ratios"][name]) == {"gflops", "params", "latency", "peak_mem"}
+    assert report["ratios"]["foresight"]["gflops"] == 1.0
+    assert report["targets"]["gflops"]["met"] in (True, False)
+    assert report["targets"]["streaming_gflops"]["met"] is None  # df3_streaming was not run
+
+
+def test_bench_module_imports_torch_only_and_refuses_unknown_methods():
+    code = ("import sys, df3.bench; heavy = [m for m in ('timm', 'transformers', 'hydra', 'lightning', 'omegaconf') "
+            "if m in sys.modules]; print(heavy)")
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+    with pytest.raises(ValueError, match="unknown methods"):
+        run_bench({**tiny_cfg(), "only": ["df3_nope"]}, echo=False)
