@@ -253,7 +253,8 @@ def context_block(
     """Context rows of the structured mask: context attends to context only, never to queries.
 
     ctx: [B, T*N, C] (frames concatenated); rope: per-token over T*N; ``context_attention``:
-    ``joint`` (across all T frames, the paper) or ``frame`` (within each frame; cacheable per frame).
+    ``joint`` (across all T frames, the paper), ``frame`` (within each frame; cacheable per frame) or ``causal``
+    (frame t attends to frames <= t: every step of a window supervised in one pass, see DF3Forecaster.forward_all).
     Returns the block's output for the context and the keys/values the queries attend to.
     """
     ops = block_ops(block)
@@ -265,9 +266,20 @@ def context_block(
         per_frame = lambda t: t.reshape(B, H, num_frames, S // num_frames, D).transpose(1, 2).flatten(0, 1)  # noqa: E731
         o = F.scaled_dot_product_attention(per_frame(q), per_frame(k), per_frame(v))
         o = o.reshape(B, num_frames, H, S // num_frames, D).transpose(1, 2).reshape(B, H, S, D)
+    elif context_attention == "causal":  # one unmasked call per frame over the frames up to it
+        n = q.shape[2] // num_frames
+        o = torch.cat([F.scaled_dot_product_attention(q[:, :, t * n:(t + 1) * n], k[:, :, :(t + 1) * n],
+                                                      v[:, :, :(t + 1) * n]) for t in range(num_frames)], 2)
     else:
-        raise ValueError(f"context_attention={context_attention!r}; expected 'joint' or 'frame'")
+        raise ValueError(f"context_attention={context_attention!r}; expected 'joint', 'frame' or 'causal'")
     return _finish(ops, ctx, xn, o), ContextKV(k, v)
+
+
+def context_kv(block: nn.Module, ctx: torch.Tensor, rope: Rope | None) -> ContextKV:
+    """Keys/values of the context at a block's input without running the block (the last terminal block:
+    queries read its keys, nobody reads its context output). ctx: [B, S, C]."""
+    _, _, k, v = _project(block_ops(block), ctx, rope)
+    return ContextKV(k, v)
 
 
 def query_block(

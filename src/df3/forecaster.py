@@ -1,0 +1,335 @@
+"""The DF³ forecaster: prediction queries in the frozen terminal blocks, then a context fusion back to L1.
+
+``[Q_pred ; F_L1(I_1) ... F_L1(I_T)]`` runs through the terminal blocks with the paper's structured mask, as
+``context_block`` + ``query_block`` per block (context rows never see the queries; the queries see every token).
+The queries' outputs are deeper than L1; the fusion (``df3.fusion``, MACF by default) maps them back to the L1
+features of frame T+1 around an L1 proposal from the context. No final norm is applied to the queries: it belongs
+to the last block's output space, while the target is the un-normalised residual stream at ``context_layer``.
+
+Also here: the autoregressive ``rollout``, every-step supervision in one pass (``forward_all``) and the streaming
+path (``StreamingContext``, ``stream_push``, ``forecast_stream``). ``python -m df3.forecaster --report`` prints the
+numbers quoted in docs/forecaster.md.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from df3.attention import ContextKV, context_block, context_kv, query_block
+from df3.backbone import FrozenViT, param_count
+from df3.fusion import build_fusion
+
+CONTEXT_ATTENTION = ("joint", "frame")
+
+
+@dataclass
+class StreamingContext:
+    """A ring buffer of the last T frames for ``DF3Forecaster.forecast_stream``.
+
+    ``frames``: L1 tokens [B, N, C] per frame, oldest first. ``kv`` (context_attention="frame" only): per frame,
+    each terminal block's context keys/values. In frame mode a frame's states do not depend on the other frames,
+    so a new frame costs one context pass of that frame alone; in joint mode only the L1 tokens are kept.
+    """
+
+    num_context: int
+    context_attention: str
+    frames: list[torch.Tensor] = field(default_factory=list)
+    kv: list[list[ContextKV]] = field(default_factory=list)
+
+    @property
+    def ready(self) -> bool:
+        return len(self.frames) == self.num_context
+
+    def context(self) -> torch.Tensor:
+        # -> [B, T, N, C]
+        return torch.stack(self.frames, 1)
+
+
+class DF3Forecaster(nn.Module):
+    """Forecast the next frame's L1 tokens from T context frames' L1 tokens, inside the frozen ViT.
+
+    Args:
+        backbone: the frozen ViT (never trained; its terminal blocks run the queries).
+        image_size: (H, W) the forecaster works at (the window size); grid = backbone.grid_size(image_size).
+        num_context: T, context frames per forecast (>= 2: the fusion reads the two latest).
+        fusion: ``{"name": <fusion>, **hyper-parameters}`` (conf/fusion/*.yaml); None = warp_xcorr defaults.
+        context_attention: ``joint`` (context tokens attend across all T frames, the paper) or ``frame`` (within
+            their own frame only: the encoder's native regime, and the per-frame states can be cached).
+        query_init_std: std of the truncated-normal init of the prediction queries.
+    """
+
+    def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
+                 fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02):
+        super().__init__()
+        if context_attention not in CONTEXT_ATTENTION:
+            raise ValueError(f"model.context_attention={context_attention!r}; expected one of {CONTEXT_ATTENTION}")
+        if num_context < 2:
+            raise ValueError(f"model.num_context={num_context}: expected >= 2 (the fusion reads frames T and T-1)")
+        self.backbone = backbone
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.grid = backbone.grid_size(self.image_size)
+        self.num_prefix = backbone.num_prefix_tokens
+        self.num_tokens = backbone.num_tokens(self.grid)
+        self.num_context = int(num_context)
+        self.context_attention = context_attention
+        dim = backbone.embed_dim
+        self.prediction_queries = nn.Parameter(torch.empty(self.num_tokens, dim))
+        nn.init.trunc_normal_(self.prediction_queries, std=query_init_std, a=-2 * query_init_std,
+                              b=2 * query_init_std)
+        self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context)
+
+    # --- checks --------------------------------------------------------------------------------------------
+    def _check_tokens(self, tokens: torch.Tensor, what: str, dims: int) -> None:
+        shape = tuple(tokens.shape)
+        expected = "[B, T, N, C]" if dims == 4 else "[B, N, C]"
+        if tokens.dim() != dims or shape[-1] != self.backbone.embed_dim:
+            raise ValueError(f"{what}: expected {expected} with C={self.backbone.embed_dim}, got {shape}")
+        if shape[-2] != self.num_tokens:
+            raise ValueError(f"{what}: N={shape[-2]} tokens, but the forecaster works at image_size="
+                             f"{self.image_size} (grid {self.grid}, {self.num_prefix} prefix) = {self.num_tokens}")
+
+    def _check_context(self, context: torch.Tensor, num_frames: int | None = None) -> None:
+        self._check_tokens(context, "context", 4)
+        T = self.num_context if num_frames is None else num_frames
+        if context.shape[1] != T:
+            raise ValueError(f"context: T={context.shape[1]} frames, expected {T} (model.num_context="
+                             f"{self.num_context}{' plus the target' if num_frames is not None else ''})")
+
+    # --- the structured pass ------------------------------------------------------------------------------
+    def _queries(self, batch: int, device) -> tuple[torch.Tensor, object]:
+        """Prediction queries [B, N, C] with their cell's position (abs. embedding or RoPE), prefix none."""
+        pos = self.backbone.positions(self.grid, device=device)
+        q = self.backbone.add_positions(self.prediction_queries.expand(batch, -1, -1), pos, self.grid)
+        return q, self.backbone.rope(pos, self.grid)
+
+    def context_pass(self, context_tokens: torch.Tensor, num_frames: int, mode: str,
+                     keep_states: bool = False) -> tuple[list[ContextKV], list[torch.Tensor]]:
+        """The context rows of the structured mask through every terminal block.
+
+        context_tokens: [B, T*N, C]. Returns each block's context keys/values (what the queries attend to) and,
+        with ``keep_states``, the context tokens after every block (the last block's context output is otherwise
+        skipped: nothing reads it).
+        """
+        rope = self.backbone.rope(self.backbone.positions(self.grid, num_frames, context_tokens.device), self.grid)
+        blocks = self.backbone.terminal_blocks
+        kvs, states, x = [], [], context_tokens
+        for i, blk in enumerate(blocks):
+            if i == len(blocks) - 1 and not keep_states:
+                kvs.append(context_kv(blk, x, rope))
+                break
+            x, kv = context_block(blk, x, rope, num_frames, mode)
+            kvs.append(kv)
+            states.append(x)
+        return kvs, states
+
+    def query_pass(self, kvs: list[ContextKV], batch: int) -> torch.Tensor:
+        """The query rows: prediction queries through every terminal block, attending to [queries ; context]."""
+        q, rope = self._queries(batch, kvs[0].k.device)
+        for blk, kv in zip(self.backbone.terminal_blocks, kvs, strict=True):
+            q = query_block(blk, q, rope, kv)
+        return q  # [B, N, C]
+
+    def structured_pass(self, context: torch.Tensor, keep_context_states: bool = False):
+        """Terminal-block outputs of the queries [B, N, C] (and the context states after every block, if asked)."""
+        # context: [B, T, N, C]
+        self._check_context(context)
+        kvs, states = self.context_pass(context.flatten(1, 2), context.shape[1], self.context_attention,
+                                        keep_context_states)
+        return self.query_pass(kvs, context.shape[0]), (states if keep_context_states else None)
+
+    def _readout(self, q: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        # q: [B, N, C] query outputs; context: [B, T, N, C] -> forecast L1 tokens [B, N, C]
+        P = self.num_prefix
+        patch, prefix = self.fusion(q[:, P:], q[:, :P], context)
+        return torch.cat([prefix, patch], 1)
+
+    # --- forecasting -------------------------------------------------------------------------------------
+    def forward(self, context: torch.Tensor) -> torch.Tensor:
+        """Forecast frame T+1. context: [B, T, N, C] L1 tokens -> forecast [B, N, C], same layout."""
+        q, _ = self.structured_pass(context)
+        return self._readout(q, context)
+
+    def rollout(self, context: torch.Tensor, steps: int) -> torch.Tensor:
+        """Autoregressive forecasts: append each forecast, drop the oldest frame. -> [B, steps, N, C].
+
+        Runs on the streaming path, so in frame mode each step adds only one frame's context pass.
+        """
+        # context: [B, T, N, C]
+        self._check_context(context)
+        if steps < 1:
+            raise ValueError(f"rollout steps={steps}: expected >= 1")
+        state = self.init_stream()
+        for t in range(context.shape[1]):
+            self.stream_push(state, context[:, t])
+        forecasts = []
+        for step in range(steps):
+            forecasts.append(self.forecast_stream(state))
+            if step < steps - 1:
+                self.stream_push(state, forecasts[-1])
+        return torch.stack(forecasts, 1)
+
+    def forward_all(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Every-step supervision (the paper's E_t over t = 1..T) in one context pass.
+
+        frames: [B, T+1, N, C] = the T context frames then the target. Returns ``(forecasts, targets)``, both
+        [B, T, N, C]: ``forecasts[:, t]`` predicts ``frames[:, t+1]`` from frames 0..t only. One query set per
+        step attends to the context keys of frames <= t; its fusion sees the window left-padded with frame 0
+        (at t = 0 the two latest frames coincide: no motion). Context rows attend per frame (frame mode, exact:
+        the last step equals ``forward``) or frame-causally (joint mode: frame j sees frames <= j, so that no
+        step sees the future; the last step then differs from ``forward``'s fully joint context).
+        """
+        self._check_context(frames, self.num_context + 1)
+        B, T = frames.shape[0], self.num_context
+        context, N = frames[:, :T], frames.shape[2]
+        mode = "frame" if self.context_attention == "frame" else "causal"
+        kvs, _ = self.context_pass(context.flatten(1, 2), T, mode)
+        q = torch.stack([self.query_pass([ContextKV(kv.k[:, :, :(t + 1) * N], kv.v[:, :, :(t + 1) * N])
+                                          for kv in kvs], B) for t in range(T)], 1)  # [B, T, N, C]
+        steps = torch.arange(T, device=frames.device)
+        window = (steps[:, None] + steps[None, :] - (T - 1)).clamp(min=0)  # [T steps, T frames]
+        forecasts = self._readout(q.flatten(0, 1), context[:, window].flatten(0, 1)).unflatten(0, (B, T))
+        return forecasts, frames[:, 1:]
+
+    # --- streaming ---------------------------------------------------------------------------------------
+    def init_stream(self) -> StreamingContext:
+        """An empty stream state for this forecaster."""
+        return StreamingContext(self.num_context, self.context_attention)
+
+    def stream_push(self, state: StreamingContext, l1_tokens: torch.Tensor) -> StreamingContext:
+        """Add one frame's L1 tokens [B, N, C] (e.g. ``backbone.encode(image)``), dropping the oldest beyond T."""
+        self._check_tokens(l1_tokens, "stream_push(l1_tokens)", 3)
+        if state.num_context != self.num_context or state.context_attention != self.context_attention:
+            raise ValueError(f"stream state was made for num_context={state.num_context}, context_attention="
+                             f"{state.context_attention!r}; this forecaster has {self.num_context}, "
+                             f"{self.context_attention!r}")
+        if state.frames and state.frames[-1].shape[0] != l1_tokens.shape[0]:
+            raise ValueError(f"stream_push: batch {l1_tokens.shape[0]}, but the stream holds batch "
+                             f"{state.frames[-1].shape[0]}")
+        state.frames = [*state.frames, l1_tokens][-self.num_context:]
+        if self.context_attention == "frame":
+            kvs, _ = self.context_pass(l1_tokens, 1, "frame")
+            state.kv = [*state.kv, kvs][-self.num_context:]
+        return state
+
+    def forecast_stream(self, state: StreamingContext) -> torch.Tensor:
+        """Forecast the frame after the stream's last T frames -> [B, N, C]; equals ``forward(state.context())``."""
+        if not state.ready:
+            raise ValueError(f"forecast_stream: the stream holds {len(state.frames)} frame(s), the forecaster "
+                             f"needs model.num_context={self.num_context}")
+        context = state.context()
+        if self.context_attention == "frame":
+            kvs = [ContextKV.cat([frame[i] for frame in state.kv]) for i in range(len(state.kv[0]))]
+        else:
+            kvs, _ = self.context_pass(context.flatten(1, 2), self.num_context, "joint")
+        return self._readout(self.query_pass(kvs, context.shape[0]), context)
+
+    # --- parameters --------------------------------------------------------------------------------------
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """The prediction queries and the fusion; the backbone is frozen."""
+        return [p for p in self.parameters() if p.requires_grad]
+
+    def num_trainable_parameters(self) -> int:
+        return sum(p.numel() for p in self.trainable_parameters())
+
+    def extra_repr(self) -> str:
+        return (f"grid={self.grid}, num_context={self.num_context}, context_attention={self.context_attention}, "
+                f"fusion={self.fusion.name}, trainable={self.num_trainable_parameters()}, "
+                f"backbone={param_count(self.backbone)}")
+
+
+# --------------------------------------------------------------------------------------------------------
+# python -m df3.forecaster --report
+# --------------------------------------------------------------------------------------------------------
+
+
+def _flops(fn, *args) -> int:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as counter:
+        fn(*args)
+    return counter.get_total_flops()
+
+
+def report(repeats: int = 20, threads: int | None = None) -> dict:
+    """The numbers in docs/forecaster.md: ViT-B/16 parameter budget and FLOPs (meta device), tiny CPU latency."""
+    import statistics
+    import time
+
+    from omegaconf import OmegaConf
+
+    from df3.config import CONF_DIR
+
+    fusion = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "fusion" / "warp_xcorr.yaml"))
+    model = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "model" / "df3.yaml"))
+    model.pop("_target_")
+    out = {}
+    with torch.device("meta"):
+        bb = FrozenViT("timm", "vit_base_patch16_dinov3", context_layer=8)
+        fc = DF3Forecaster(bb, (768, 768), fusion=fusion, **model)
+        ctx = torch.empty(1, fc.num_context, fc.num_tokens, bb.embed_dim)
+        out["vitb_trainable"] = fc.num_trainable_parameters()
+        out["vitb_backbone"] = param_count(bb)
+        out["vitb_queries"] = fc.prediction_queries.numel()
+        out["vitb_fusion"] = param_count(fc.fusion, trainable_only=True)
+        out["vitb_gflops_forward"] = _flops(fc, ctx) / 1e9
+        out["vitb_gflops_forward_all"] = _flops(fc.forward_all, torch.empty(1, fc.num_context + 1, *ctx.shape[2:])) / 1e9
+        out["vitb_gflops_encode"] = _flops(bb.encode, torch.empty(1, 3, 768, 768)) / 1e9
+        fc_frame = DF3Forecaster(bb, (768, 768), fusion=fusion, **{**model, "context_attention": "frame"})
+        out["vitb_gflops_forward_frame"] = _flops(fc_frame, ctx) / 1e9
+        state = fc_frame.init_stream()
+        for t in range(fc_frame.num_context - 1):
+            fc_frame.stream_push(state, ctx[:, t])
+        out["vitb_gflops_stream_step_frame"] = _flops(
+            lambda: fc_frame.forecast_stream(fc_frame.stream_push(state, ctx[:, -1]))) / 1e9
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    bb = FrozenViT("timm", "vit_small_patch16_dinov3", context_layer=3,
+                   model_kwargs=dict(embed_dim=192, depth=6, num_heads=3))
+    fc = DF3Forecaster(bb, (128, 256), fusion=fusion, **model).eval()
+    ctx = bb.encode_context(torch.randn(1, fc.num_context, 3, 128, 256))
+    times = []
+    with torch.no_grad():
+        for i in range(repeats + 3):
+            t0 = time.perf_counter()
+            fc(ctx)
+            if i >= 3:
+                times.append(time.perf_counter() - t0)
+    out["tiny_forward_ms_median"] = 1e3 * statistics.median(times)
+    out["tiny_gflops_forward"] = _flops(fc, ctx) / 1e9
+    out["tiny_trainable"] = fc.num_trainable_parameters()
+    out["torch_threads"] = torch.get_num_threads()
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser(prog="python -m df3.forecaster", description=__doc__.splitlines()[0])
+    parser.add_argument("--report", action="store_true", help="print the parameter budget, FLOPs and latency")
+    parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads for the latency (default: torch's)")
+    args = parser.parse_args(argv)
+    if not args.report:
+        parser.print_help()
+        return
+    r = report(args.repeats, args.threads)
+    print("ViT-B/16 DINOv3, context_layer=8, 768x768 window, T=4, warp_xcorr (meta device):")
+    print(f"  trainable parameters {r['vitb_trainable'] / 1e6:.2f} M (queries {r['vitb_queries'] / 1e6:.2f} M, "
+          f"fusion {r['vitb_fusion'] / 1e6:.2f} M) = {100 * r['vitb_trainable'] / r['vitb_backbone']:.1f}% of the "
+          f"backbone's {r['vitb_backbone'] / 1e6:.2f} M")
+    print(f"  GFLOPs (FlopCounterMode, 2 per multiply-add): forward {r['vitb_gflops_forward']:.1f} (joint), "
+          f"{r['vitb_gflops_forward_frame']:.1f} (frame); forward_all (supervise=all, joint) "
+          f"{r['vitb_gflops_forward_all']:.1f}; streaming step in frame mode (push one frame + forecast) "
+          f"{r['vitb_gflops_stream_step_frame']:.1f}; encode one frame to L1 {r['vitb_gflops_encode']:.1f}")
+    print(f"tiny (embed 192, depth 6, context_layer=3), 128x256, T=4, B=1, CPU, {r['torch_threads']} threads:")
+    print(f"  forward median of {args.repeats} after warm-up: {r['tiny_forward_ms_median']:.1f} ms "
+          f"({r['tiny_gflops_forward']:.2f} GFLOPs, {r['tiny_trainable'] / 1e6:.2f} M trainable)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,69 @@
+"""Flow-based warp branch, and the ``warp`` ablation (the flow branch alone, with the same gating as MACF).
+
+Sign convention: a flow Delta p = (dx, dy), in patch units, is the displacement of the content between frame T
+and the forecast frame, given at the *destination* cell. The warp samples backwards,
+``warped(y, x) = f_T(y - dy, x - dx)`` (bilinear, align_corners=True on the h x w grid, border replicated), so a
+constant flow of one patch to the right (dx = +1) moves the map one patch to the right.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from df3.fusion.base import ContextFusion, register_fusion
+from df3.fusion.layers import MLP, Gate, to_map, to_tokens
+
+
+def _normalise(coord: torch.Tensor, size: int) -> torch.Tensor:
+    # cell coordinate in [0, size - 1] -> grid_sample's [-1, 1] with align_corners=True (a 1-cell side -> 0)
+    return coord * (2.0 / (size - 1)) - 1.0 if size > 1 else torch.zeros_like(coord)
+
+
+def warp(fmap: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
+    """Move ``fmap`` by ``flow``: output(y, x) = fmap(y - dy, x - dx). fmap: [B, C, h, w]; flow: [B, 2, h, w]."""
+    _, _, h, w = fmap.shape
+    ys = torch.arange(h, device=flow.device, dtype=flow.dtype)[None, :, None]
+    xs = torch.arange(w, device=flow.device, dtype=flow.dtype)[None, None, :]
+    grid = torch.stack([_normalise(xs - flow[:, 0], w), _normalise(ys - flow[:, 1], h)], -1)  # [B, h, w, (x, y)]
+    return F.grid_sample(fmap, grid.to(fmap.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+
+
+class WarpBranch(nn.Module):
+    """Delta p = MLP_flow(q_patch); M_warp = MLP_warp(warp(f_T, Delta p) - q_patch), MLP_warp(x) = x + mlp(x).
+
+    Starts with zero flow and MLP_warp = identity, so M_warp = f_T - q_patch at init.
+    """
+
+    def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int):
+        super().__init__()
+        self.grid = tuple(grid)
+        self.mlp_flow = MLP([dim], hidden_dim, 2, zero_init=True)
+        self.mlp_warp = MLP([dim], hidden_dim, dim, zero_init=True)
+
+    def flow(self, q_patch: torch.Tensor) -> torch.Tensor:
+        # q_patch: [B, hw, C] -> flow [B, hw, 2] = (dx, dy) in patches
+        return self.mlp_flow(q_patch)
+
+    def forward(self, q_patch: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+        # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]
+        warped = to_tokens(warp(to_map(last, self.grid), to_map(self.flow(q_patch), self.grid)))
+        offset = warped - q_patch
+        return offset + self.mlp_warp(offset)
+
+
+@register_fusion("warp")
+class WarpFusion(ContextFusion):
+    """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x)."""
+
+    def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0):
+        super().__init__(dim, grid, num_prefix, num_context, hidden_dim)
+        self.warp = WarpBranch(dim, self.grid, self.hidden_dim)
+        self.gate = Gate(dim, gate_init)
+        self.mlp_fuse = MLP([dim], self.hidden_dim, dim, zero_init=True)
+
+    def fuse_patch(self, q_patch, context):
+        # q_patch: [B, hw, C]; context: [B, T, N, C] -> [B, hw, C]
+        m_warp = self.warp(q_patch, self.patches(context)[:, -1])
+        return q_patch + self.gate(q_patch) * (m_warp + self.mlp_fuse(m_warp))

@@ -1,0 +1,34 @@
+"""MACF, the paper's motion-aware context fusion: the warp branch and the cross-correlation branch, gated.
+
+patch = q + sigmoid(G(q)) * MLP_fuse([M_warp, M_xcorr]), MLP_fuse([a, m]) = a + mlp([a, m]) (starts at M_warp,
+i.e. at f_T warped by a zero flow minus q: an untrained forecaster is copy-last up to the gate, sigmoid(4) = 0.98).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from df3.fusion.base import ContextFusion, register_fusion
+from df3.fusion.layers import MLP, Gate
+from df3.fusion.warp import WarpBranch
+from df3.fusion.xcorr import XcorrBranch
+
+
+@register_fusion("warp_xcorr")
+class WarpXcorrFusion(ContextFusion):
+    """Motion-aware context fusion (MACF): coarse flow warping + fine-grained latent cross-correlation."""
+
+    def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
+                 radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0):
+        super().__init__(dim, grid, num_prefix, num_context, hidden_dim)
+        self.warp = WarpBranch(dim, self.grid, self.hidden_dim)
+        self.xcorr = XcorrBranch(dim, self.grid, self.hidden_dim, radii, tau)
+        self.gate = Gate(dim, gate_init)
+        self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)
+
+    def fuse_patch(self, q_patch, context):
+        # q_patch: [B, hw, C]; context: [B, T, N, C] -> [B, hw, C]
+        frames = self.patches(context)
+        m_warp = self.warp(q_patch, frames[:, -1])
+        m_xcorr = self.xcorr(frames[:, -1], frames[:, -2])
+        return q_patch + self.gate(q_patch) * (m_warp + self.mlp_fuse(m_warp, m_xcorr))

@@ -1,0 +1,65 @@
+"""The feature loss that trains the forecaster: cosine + Huber on L1 features, plus a patch InfoNCE term.
+
+loss = L_sim + lambda_nce * L_nce, with L_sim = 1 - cos + lambda_huber * Huber (the paper's objective) computed on
+the patch tokens and on the prefix tokens separately and averaged with equal weight (a per-token average would
+let the h*w patches drown the handful of prefix tokens the paper also supervises). L_nce: every forecast patch
+token must pick its own location among all locations of the same sample's true target.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+SUPERVISE = ("last", "all")
+
+
+class FeatureLoss(nn.Module):
+    """Feature-level supervision of a forecast against the true L1 features of the target frame(s).
+
+    Args:
+        num_prefix_tokens: P, prefix tokens at the start of every token sequence.
+        lambda_huber, lambda_nce: weights of the Huber and InfoNCE terms (the paper: 0.5, 0.5).
+        nce_temperature: softmax temperature of the InfoNCE logits (cosine / temperature).
+        huber_delta: where the Huber loss turns from quadratic to linear.
+        supervise: ``last`` (the forecast of frame T+1: ``forecaster(context)``) or ``all`` (every step of the
+            window: ``forecaster.forward_all(frames)``); read by the training loop, the loss accepts both shapes.
+    forward(pred, target): [B, N, C] or [B, K, N, C] -> dict(loss, cos, huber, nce) of scalars, where ``cos`` is
+    the 1 - cos term and ``huber`` the unweighted Huber term (both averaged over patch and prefix parts).
+    """
+
+    def __init__(self, num_prefix_tokens: int, lambda_huber: float = 0.5, lambda_nce: float = 0.5,
+                 nce_temperature: float = 0.1, huber_delta: float = 1.0, supervise: str = "last"):
+        super().__init__()
+        if supervise not in SUPERVISE:
+            raise ValueError(f"loss.supervise={supervise!r}; expected one of {SUPERVISE}")
+        if nce_temperature <= 0:
+            raise ValueError(f"loss.nce_temperature={nce_temperature}: expected > 0")
+        self.num_prefix_tokens = int(num_prefix_tokens)
+        self.lambda_huber, self.lambda_nce = float(lambda_huber), float(lambda_nce)
+        self.nce_temperature, self.huber_delta = float(nce_temperature), float(huber_delta)
+        self.supervise = supervise
+
+    def forward(self, pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
+        # pred, target: [B, N, C] or [B, K, N, C] (K supervised steps, flattened into the batch)
+        if pred.shape != target.shape or pred.dim() not in (3, 4):
+            raise ValueError(f"FeatureLoss: pred {tuple(pred.shape)} and target {tuple(target.shape)} must both be "
+                             "[B, N, C] or [B, K, N, C]")
+        if pred.dim() == 4:
+            pred, target = pred.flatten(0, 1), target.flatten(0, 1)
+        P = self.num_prefix_tokens
+        parts = [(pred[:, P:], target[:, P:])] + ([(pred[:, :P], target[:, :P])] if P else [])
+        cos = torch.stack([(1 - F.cosine_similarity(p, t, dim=-1)).mean() for p, t in parts]).mean()
+        huber = torch.stack([F.huber_loss(p, t, delta=self.huber_delta) for p, t in parts]).mean()
+        nce = self.info_nce(pred[:, P:], target[:, P:])
+        loss = cos + self.lambda_huber * huber + self.lambda_nce * nce
+        return {"loss": loss, "cos": cos, "huber": huber, "nce": nce}
+
+    def info_nce(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """InfoNCE over locations: positive = same cell of the true target, negatives = its other cells."""
+        # pred, target: [B, hw, C] -> scalar
+        logits = F.normalize(pred, dim=-1) @ F.normalize(target, dim=-1).transpose(1, 2) / self.nce_temperature
+        B, S, _ = logits.shape
+        labels = torch.arange(S, device=logits.device).expand(B, S)
+        return F.cross_entropy(logits.flatten(0, 1), labels.flatten())
