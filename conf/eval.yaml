@@ -12,5 +12,9 @@ horizon: both
 stage:
   name: eval
   epochs: 1
-data: {}          # overrides merged into the checkpoint's data config
+data:            # overrides merged into the checkpoint's data config (null = keep the checkpoint's)
+  root: null
+  val_batch_size: null
+  max_val_samples: null
+  num_workers: null
 output_dir: ${paths.output_dir}

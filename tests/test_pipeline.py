@@ -25,7 +25,7 @@ TINY = [
     "data.image_size=[64,128]", "data.synthetic.image_size=[64,128]",
     "data.synthetic.num_sequences.train=4", "data.synthetic.num_sequences.val=2", "data.synthetic.num_objects=[2,3]",
     "data.batch_size=2", "data.num_workers=0", "segmenter.num_queries=8", "segmenter.loss.num_points=256",
-    "fusion.radii=[1,2]", "callbacks.progress_bar=null", "trainer.enable_progress_bar=false",
+    "callbacks.progress_bar=null", "trainer.enable_progress_bar=false",
     "trainer.log_every_n_steps=1",
 ]
 
@@ -66,10 +66,12 @@ def seg_ckpt(tmp_path_factory, data_dir):
 
 def test_every_experiment_composes():
     for path in sorted((CONF_DIR / "experiment").glob("*.yaml")):
+        pinned = {"ablation_fusion": "forecasting", "ablation_radius": "forecasting", "pretrain_tiny": "pretrain"}
+        cfg = compose_train([f"experiment={path.stem}", "paths.output_dir=/tmp/x"])
+        if path.stem in pinned:
+            assert cfg.stage.name == pinned[path.stem], path.name
         for stage in ("segmentation", "forecasting"):
             cfg = compose_train([f"experiment={path.stem}", f"stage={stage}", "paths.output_dir=/tmp/x"])
-            if path.stem in ("ablation_fusion", "ablation_radius"):
-                assert cfg.stage.name == "forecasting"  # the ablations pin stage 2
             resolved = OmegaConf.to_container(cfg, resolve=True)
             assert resolved["backbone"]["_target_"] == "df3.backbone.FrozenViT", path.name
             assert resolved["trainer"]["max_epochs"] >= 1
@@ -99,15 +101,15 @@ def test_forecasting_train_then_eval_cli(tmp_path, data_dir, seg_ckpt):
 
 
 def test_multirun_sweep_and_report(tmp_path, data_dir, seg_ckpt):
-    """Two fusion jobs plus one that fails (unknown fusion): the sweep keeps going, df3-report tabulates."""
+    """Two fusion jobs, then a sweep whose first job fails (T=1 context frame): the sweep keeps going."""
     run_cli("df3-train", "-m", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=2",
             f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "fusion=concat,warp_xcorr",
             "hydra.sweep.dir=sweep", cwd=tmp_path)
     run_cli("df3-train", "-m", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=2",
-            f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "fusion.name=nope,attn",
+            f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "fusion=attn", "model.num_context=1,4",
             "hydra.sweep.dir=sweep2", cwd=tmp_path)
     assert (tmp_path / "sweep2" / "0" / "error.txt").is_file()
-    assert "nope" in (tmp_path / "sweep2" / "0" / "error.txt").read_text()
+    assert "num_context" in (tmp_path / "sweep2" / "0" / "error.txt").read_text()
     assert (tmp_path / "sweep2" / "1" / "results.json").is_file()  # the job after the failure still ran
     out = run_cli("df3-report", str(tmp_path), cwd=tmp_path).stdout
     assert "table2_fusion" in out and "| concat |" in out and "| warp_xcorr |" in out and "| attn |" in out

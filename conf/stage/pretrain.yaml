@@ -4,7 +4,7 @@ stage:
   name: pretrain
   epochs: ${schedule.pretrain.epochs}
   module: df3.lit.pretrain.PretrainModule
-  monitor: val/probe_miou
+  monitor: val/miou
   objective: masked_segmentation
   mask_ratio: [0.0, 0.6]     # share of patch tokens replaced by a mask token, drawn per batch
   aux_weight: 0.5            # weight of the linear read-out of L1 (block context_layer) features

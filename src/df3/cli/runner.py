@@ -103,7 +103,7 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
     run_cfg = ckpt.get("hyper_parameters", {}).get("cfg")
     if not run_cfg or run_cfg.get("stage", {}).get("name") != "forecasting":
         raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
-    run_cfg["data"].update(dict(data_overrides or {}))
+    run_cfg["data"].update({k: v for k, v in dict(data_overrides or {}).items() if v is not None})
     run_cfg["data"]["val_sets"] = HORIZON_SETS[horizon]
     module = ForecastingModule(run_cfg, from_checkpoint=True)
     module.load_state_dict(ckpt["state_dict"])
