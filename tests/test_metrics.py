@@ -36,8 +36,13 @@ def test_hand_computed_confusion_matrix():
 
 def test_logits_and_ids_give_the_same_result_and_updates_accumulate():
     pred, target = _pair()
-    logits = torch.nn.functional.one_hot(pred, 3).permute(0, 3, 1, 2).float() * 3 + 0.1 * torch.randn(1, 3, 2, 5)
-    a, b = SegmentationMetrics(num_classes=3, moving_class_ids=()), SegmentationMetrics(num_classes=3, moving_class_ids=())
+    logits = torch.nn.functional.one_hot(pred, 3).permute(0, 3, 1, 2).float() * 3 + 0.1 * torch.randn(
+        1, 3, 2, 5
+    )
+    a, b = (
+        SegmentationMetrics(num_classes=3, moving_class_ids=()),
+        SegmentationMetrics(num_classes=3, moving_class_ids=()),
+    )
     a.update(pred, target)
     a.update(pred, target)
     b.update(torch.cat([logits, logits]), torch.cat([target, target]))
@@ -59,7 +64,7 @@ def test_ignored_pixels_count_nowhere():
 
 
 def test_absent_classes_are_excluded_from_the_means():
-    """19 Cityscapes classes, only road (0) and car (13) occur and are predicted perfectly: mIoU = MO-mIoU = 100.
+    """19 Cityscapes classes, only road (0) and car (13) occur, predicted perfectly: mIoU = MO-mIoU = 100.
     A class predicted but absent from the ground truth (person) does count, with IoU 0."""
     target = torch.zeros(1, 4, 4, dtype=torch.long)
     target[:, 2:, 2:] = 13

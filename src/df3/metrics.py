@@ -1,13 +1,13 @@
-"""Segmentation metrics, in one place: mIoU, MO-mIoU, per-class IoU and pixel accuracy from one confusion matrix.
+"""Segmentation metrics in one place: mIoU, MO-mIoU, per-class IoU, pixel accuracy from one confusion matrix.
 
 Built on torchmetrics' ``MulticlassConfusionMatrix`` (its state is summed across DDP ranks by torchmetrics).
 All values are percentages (0-100).
 
-Which classes are averaged: a class enters mIoU when its union is non-zero over the whole evaluated set, i.e. it
-occurs in the ground truth or is predicted on a non-ignored pixel. On Cityscapes val every one of the 19 classes
-occurs, so this is the standard mIoU; on the synthetic world only some do, and averaging the absent classes in as
-IoU 0 (or dropping predicted-but-absent classes) would be wrong. A class never seen nor predicted has IoU NaN in
-``per_class``. MO-mIoU is the same average over the moving-object classes (``MOVING_CLASS_IDS``).
+Which classes are averaged: a class enters mIoU when its union is non-zero over the whole evaluated set,
+i.e. it occurs in the ground truth or is predicted on a non-ignored pixel. On Cityscapes val all 19 classes
+occur, so this is the standard mIoU; on the synthetic world only some do, and averaging the absent classes in
+as IoU 0 (or dropping predicted-but-absent classes) would be wrong. A class neither seen nor predicted
+has NaN in ``per_class``. MO-mIoU is the same average over the moving-object classes (``MOVING_CLASS_IDS``).
 """
 
 from __future__ import annotations
@@ -23,12 +23,15 @@ from df3.data.cityscapes import CLASS_NAMES, IGNORE_INDEX, MOVING_CLASS_IDS, NUM
 def _present_mean(values: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
     """Mean of ``values`` over ``present`` entries; NaN when none is present."""
     n = present.sum()
-    return torch.where(n > 0, (values * present).sum() / n.clamp(min=1), torch.full_like(values[0], float("nan")))
+    return torch.where(
+        n > 0, (values * present).sum() / n.clamp(min=1), torch.full_like(values[0], float("nan"))
+    )
 
 
-def scores_from_confusion(confmat: torch.Tensor, class_names: Sequence[str],
-                          moving_class_ids: Sequence[int]) -> dict:
-    """mIoU, MO-mIoU, per-class IoU and pixel accuracy (percent) of a confusion matrix [K, K] (rows = target)."""
+def scores_from_confusion(
+    confmat: torch.Tensor, class_names: Sequence[str], moving_class_ids: Sequence[int]
+) -> dict:
+    """mIoU, MO-mIoU, per-class IoU, pixel accuracy (percent) of a confusion matrix [K, K] (rows = target)."""
     cm = confmat.double()
     tp = cm.diagonal()
     union = cm.sum(0) + cm.sum(1) - tp
@@ -38,7 +41,9 @@ def scores_from_confusion(confmat: torch.Tensor, class_names: Sequence[str],
     moving = torch.zeros_like(present)
     moving[list(moving_class_ids)] = True
     total = cm.sum()
-    pixel_acc = torch.where(total > 0, tp.sum() / total.clamp(min=1) * 100, torch.full_like(total, float("nan")))
+    pixel_acc = torch.where(
+        total > 0, tp.sum() / total.clamp(min=1) * 100, torch.full_like(total, float("nan"))
+    )
     # counts in float64 (exact up to 2^53 pixels), results in float32 (what loggers and every device accept)
     return dict(
         miou=_present_mean(iou0, present).float(),
@@ -52,8 +57,9 @@ class SegmentationMetrics(MulticlassConfusionMatrix):
     """A confusion matrix over the train classes (``ignore_index`` pixels dropped) whose ``compute`` gives
     ``dict(miou, mo_miou, per_class={name: IoU}, pixel_acc)`` in percent.
 
-    ``update(preds, target)``: preds [B, H, W] class ids or [B, K, H, W] scores (argmax taken), target [B, H, W].
-    ``class_names`` and ``moving_class_ids`` default to Cityscapes' for 19 classes (otherwise generic names, no MO).
+    ``update(preds, target)``: preds [B, H, W] class ids or [B, K, H, W] scores (argmax taken), target
+    [B, H, W]. ``class_names`` and ``moving_class_ids`` default to Cityscapes' for 19 classes (otherwise
+    generic names and no moving classes).
     """
 
     def __init__(
@@ -65,11 +71,17 @@ class SegmentationMetrics(MulticlassConfusionMatrix):
         validate_args: bool = True,
         **kwargs,
     ):
-        super().__init__(num_classes=num_classes, ignore_index=ignore_index, validate_args=validate_args, **kwargs)
+        super().__init__(
+            num_classes=num_classes, ignore_index=ignore_index, validate_args=validate_args, **kwargs
+        )
         if class_names is None:
-            class_names = CLASS_NAMES if num_classes == NUM_CLASSES else tuple(f"class_{k}" for k in range(num_classes))
+            class_names = (
+                CLASS_NAMES if num_classes == NUM_CLASSES else tuple(f"class_{k}" for k in range(num_classes))
+            )
         if len(class_names) != num_classes:
-            raise ValueError(f"metrics.class_names has {len(class_names)} names; expected num_classes={num_classes}")
+            raise ValueError(
+                f"metrics.class_names has {len(class_names)} names; expected num_classes={num_classes}"
+            )
         if moving_class_ids is None:
             moving_class_ids = MOVING_CLASS_IDS if num_classes == NUM_CLASSES else ()
         bad = [k for k in moving_class_ids if not 0 <= k < num_classes]
@@ -81,8 +93,10 @@ class SegmentationMetrics(MulticlassConfusionMatrix):
     def update(self, preds: torch.Tensor, target: torch.Tensor) -> None:
         # preds: [B, H, W] ids or [B, K, H, W] scores; target: [B, H, W]
         if preds.shape[-2:] != target.shape[-2:] or preds.dim() not in (target.dim(), target.dim() + 1):
-            raise ValueError(f"metrics.update: preds {tuple(preds.shape)} do not match target {tuple(target.shape)}; "
-                             "expected [B, H, W] ids or [B, K, H, W] scores for a [B, H, W] target")
+            raise ValueError(
+                f"metrics.update: preds {tuple(preds.shape)} do not match target {tuple(target.shape)}; "
+                "expected [B, H, W] ids or [B, K, H, W] scores for a [B, H, W] target"
+            )
         super().update(preds, target)
 
     def compute(self) -> dict:
