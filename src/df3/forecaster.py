@@ -254,6 +254,45 @@ def _flops(fn, *args) -> int:
     return counter.get_total_flops()
 
 
+def _xcorr_peak_heap_mib(grid=(48, 48), dim=768, radii=(1, 2, 4, 8)) -> float | None:
+    """Peak live CPU heap (glibc mallinfo2, sampled after every op) of the cross-correlation branch, forward +
+    backward, B=1, over what was live before. None where glibc is not the allocator."""
+    import ctypes
+
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    from df3.fusion.xcorr import XcorrBranch
+
+    class Info(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                    "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallinfo2.restype = Info
+    except (OSError, AttributeError):
+        return None
+
+    def live() -> int:
+        info = libc.mallinfo2()
+        return info.uordblks + info.hblkhd
+
+    class Peak(TorchDispatchMode):
+        peak = 0
+
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            self.peak = max(self.peak, live())
+            return out
+
+    branch = XcorrBranch(dim, grid, dim // 2, radii, tau=0.1)
+    last, prev = torch.randn(1, grid[0] * grid[1], dim), torch.randn(1, grid[0] * grid[1], dim)
+    before = live()
+    with Peak() as probe:
+        branch(last, prev).square().mean().backward()
+    return (probe.peak - before) / 2**20
+
+
 def report(repeats: int = 20, threads: int | None = None) -> dict:
     """The numbers in docs/forecaster.md: ViT-B/16 parameter budget and FLOPs (meta device), tiny CPU latency."""
     import statistics
@@ -301,6 +340,8 @@ def report(repeats: int = 20, threads: int | None = None) -> dict:
                 times.append(time.perf_counter() - t0)
     out["tiny_forward_ms_median"] = 1e3 * statistics.median(times)
     out["tiny_gflops_forward"] = _flops(fc, ctx) / 1e9
+    out["xcorr_peak_mib"] = _xcorr_peak_heap_mib()
+    out["xcorr_unfold_mib"] = sum((2 * r + 1) ** 2 for r in (1, 2, 4, 8)) * 48 * 48 * 768 * 4 / 2**20
     out["tiny_trainable"] = fc.num_trainable_parameters()
     out["torch_threads"] = torch.get_num_threads()
     return out
@@ -329,6 +370,9 @@ def main(argv: list[str] | None = None) -> None:
     print(f"tiny (embed 192, depth 6, context_layer=3), 128x256, T=4, B=1, CPU, {r['torch_threads']} threads:")
     print(f"  forward median of {args.repeats} after warm-up: {r['tiny_forward_ms_median']:.1f} ms "
           f"({r['tiny_gflops_forward']:.2f} GFLOPs, {r['tiny_trainable'] / 1e6:.2f} M trainable)")
+    peak = "n/a (not glibc)" if r["xcorr_peak_mib"] is None else f"{r['xcorr_peak_mib']:.0f} MiB"
+    print(f"cross-correlation branch, 48x48 patches, C=768, radii 1,2,4,8, B=1, forward + backward, CPU: peak "
+          f"heap {peak} (an unfold of every window would hold {r['xcorr_unfold_mib']:.0f} MiB by itself)")
 
 
 if __name__ == "__main__":
