@@ -266,11 +266,16 @@ def test_loss_skips_unlabelled_images_and_is_finite():
         semantic_targets(torch.full((1, 4, 4), 19), 19)
 
 
-def test_without_masked_attention_one_prediction():
-    seg = _seg(tiny_backbone(), masked_attn=False).train()
+def test_without_masked_attention_one_prediction_and_a_default_loss_on_demand():
+    """masked_attn=False: only the final prediction. Without a loss given, EoMT's default is built when first
+    needed (inference never builds it)."""
+    seg = EoMTSegmenter(tiny_backbone(), (64, 128), num_queries=16, masked_attn=False).train()
     out = seg(torch.randn(2, seg.backbone.num_tokens(seg.grid), 64))
     assert len(out["mask_logits"]) == len(out["class_logits"]) == 1
     assert out["mask_logits"][0].shape == (2, 16, 16, 32) and out["class_logits"][0].shape == (2, 16, 20)
+    assert seg.criterion is None
+    assert torch.isfinite(seg.loss(out, torch.randint(0, 19, (2, 64, 128)))["loss"])
+    assert seg.criterion.m2f.num_points == 12544 and seg.criterion.num_classes == 19
 
 
 def test_flops_on_meta_device():

@@ -174,7 +174,7 @@ class EoMTSegmenter(nn.Module):
         mask_annealing_start, mask_annealing_end: per terminal block, the fractions of training between which
             its masking probability falls from 1 to 0 (default: EoMT's staggered ``eomt_annealing_windows``).
         poly_power: exponent of the polynomial decay (EoMT: 0.9).
-        loss: a ``MaskClassificationLoss`` (or its kwargs); default: one with ``num_classes``.
+        loss: a ``MaskClassificationLoss`` (or its kwargs); default: EoMT's, built on the first ``loss`` call.
     """
 
     def __init__(
@@ -228,15 +228,14 @@ class EoMTSegmenter(nn.Module):
         # Python floats, not a buffer: whether a block masks is decided without reading tensor data (meta).
         self.attn_mask_probs: tuple[float, ...] = (1.0,) * K
 
-        if loss is None:
-            loss = MaskClassificationLoss(num_classes=num_classes)
-        elif isinstance(loss, Mapping):
+        if isinstance(loss, Mapping):
             loss = MaskClassificationLoss(**{"num_classes": num_classes, **loss})
-        if loss.num_classes != num_classes:
+        if loss is not None and loss.num_classes != num_classes:
             raise ValueError(
                 f"segmenter.loss.num_classes={loss.num_classes} but segmenter.num_classes={num_classes}"
             )
-        self.criterion = loss
+        # loss=None: a default one is built on the first ``loss`` call, so inference never imports it
+        self.criterion: MaskClassificationLoss | None = loss
 
     # --- masked-attention annealing ----------------------------------------------------------------------
     def set_mask_annealing(self, progress: float) -> None:
@@ -333,6 +332,8 @@ class EoMTSegmenter(nn.Module):
         self, outputs: Mapping[str, Sequence[torch.Tensor]], labels: torch.Tensor
     ) -> dict[str, torch.Tensor]:
         """Deep-supervised mask-classification loss of ``forward``'s outputs against labels [B, H, W]."""
+        if self.criterion is None:
+            self.criterion = MaskClassificationLoss(num_classes=self.num_classes).to(labels.device)
         return self.criterion(outputs, labels)
 
     # --- inference -----------------------------------------------------------------------------------------
