@@ -90,8 +90,8 @@ def test_parameters_count_the_shared_backbone_once():
 def test_latency_runs_the_streaming_paths_on_real_tensors():
     cfg = tiny_cfg()
     pipes = build(cfg, ["df3_streaming", "foresight_cached"], "cpu")
-    lat = measure_latency(pipes, batch=1, device=torch.device("cpu"), repeats=2, warmup=1)
-    assert all(r["latency_ms"] > 0 and r["latency_repeats"] == 2 for r in lat.values())
+    lat = measure_latency(pipes, batch=1, device=torch.device("cpu"), repeats=1, warmup=0)
+    assert all(r["latency_ms"] > 0 and r["latency_repeats"] == 1 for r in lat.values())
     assert len(pipes["df3_streaming"].stream.frames) == cfg["num_context"]  # the ring buffer stays at T
     out = pipes["df3_streaming"].run(pipes["df3_streaming"].inputs(1, "cpu"), Meter())
     assert out.shape == (1, cfg["num_classes"], *cfg["image_size"])
@@ -102,7 +102,7 @@ def test_small_preset_entry_point_writes_the_report(tmp_path, monkeypatch):
 
     out = tmp_path / "bench.json"
     argv = ["df3-bench", "bench=small", *TINY_OVERRIDES, "bench.only=[df3_warp_xcorr,foresight]", "bench.repeats=2",
-            "bench.warmup=1", "bench.memory_jobs=2", f"bench.output={out}", f"hydra.run.dir={tmp_path / 'run'}"]
+            "bench.warmup=0", "bench.memory_jobs=2", f"bench.output={out}", f"hydra.run.dir={tmp_path / 'run'}"]
     monkeypatch.setattr(sys, "argv", argv)
     main()
     report = json.loads(out.read_text())

@@ -155,3 +155,48 @@ def test_baseline_runs_on_meta_and_refuses_wrong_inputs():
     frames = torch.empty(1, 3, 3, *SIZE, device="meta")
     out = head(mf(mf.features(frames)), GRID, SIZE)
     assert out.is_meta and out.shape == (1, 19, *SIZE)
+
+
+class _Clips(torch.utils.data.Dataset):
+    """Forecasting items in the datamodule's layout: T context frames, one target frame, its label."""
+
+    def __init__(self, n: int, T: int = 3):
+        g = torch.Generator().manual_seed(0)
+        self.items = [{"frames": torch.randn(T, 3, *SIZE, generator=g), "target_frames": torch.randn(1, 3, *SIZE, generator=g),
+                       "label": torch.randint(0, 19, SIZE, generator=g)} for _ in range(n)]
+
+    def __len__(self):
+        return len(self.items)
+
+    def __getitem__(self, i):
+        return self.items[i]
+
+
+def test_lightning_module_fits_the_pca_trains_and_scores_its_rows():
+    import lightning as L
+
+    from df3.baselines.foresight_module import ForesightModule
+
+    source, name, kwargs = TINY["dinov3"]
+    cfg = {
+        "backbone": {"_target_": "df3.backbone.FrozenViT", "source": source, "name": name, "context_layer": 2,
+                     "model_kwargs": kwargs},
+        "data": {"image_size": list(SIZE), "val_sets": ["eval_short"]},
+        "window": {"size": None, "stride": None},
+        "model": {"_target_": "df3.baselines.foresight.ForesightForecaster", "num_context": 3, "pca_dim": 32,
+                  "depth": 1, "hidden_dim": 24, "num_heads": 2},
+        "stage": {"optim": {"lr": 1e-3, "weight_decay": 0.0, "warmup": 0}, "pca_batches": 2,
+                  "dpt": {"features": 8, "out_channels": [8, 8, 16, 16]}},
+    }
+    module = ForesightModule(cfg)
+    frozen = {n: p.clone() for n, p in module.backbone.named_parameters()}
+    head_before = module.head.classifier[-1].weight.clone()
+    loader = lambda: torch.utils.data.DataLoader(_Clips(4), batch_size=2)  # noqa: E731
+    trainer = L.Trainer(max_steps=2, limit_val_batches=1, num_sanity_val_steps=0, logger=False, accelerator="cpu",
+                        enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
+    trainer.fit(module, train_dataloaders=loader(), val_dataloaders=[loader()])
+    assert bool(module.forecaster.pca.fitted)
+    assert not torch.equal(module.head.classifier[-1].weight, head_before)
+    assert all(torch.equal(p, frozen[n]) for n, p in module.backbone.named_parameters())
+    assert [r["method"] for r in module.rows] == ["oracle", "copy_last", "foresight"]
+    assert all(0.0 <= r["miou"] <= 100.0 for r in module.rows)
