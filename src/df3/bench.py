@@ -481,8 +481,7 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
 
 
 # What a peak-RSS child has imported before its baseline RSS is read (a name that fails to import is skipped).
-CHILD_PRELOAD = ["df3.bench", "df3.backbone", "df3.segmenter", "df3.forecaster", "df3.baselines",
-                 "transformers.models.mask2former.modeling_mask2former"]
+CHILD_PRELOAD = ["df3.bench", "df3.backbone", "df3.segmenter", "df3.forecaster", "df3.baselines"]
 
 
 def measure_cpu_memory(cfg: Mapping, names: Iterable[str], jobs: int = 1) -> tuple[dict[str, float], str]:
