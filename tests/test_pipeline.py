@@ -3,6 +3,7 @@ determinism, DDP on CPU, the NaN guard, and the tiny demo preset."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import subprocess
@@ -130,9 +131,9 @@ def test_resume_continues_from_saved_step(tmp_path, data_dir):
     assert first["global_step"] == 2
     resumed = _train_inproc(tmp_path / "b", data_dir, ["trainer.max_steps=4", f"ckpt_path={first['checkpoint']}"])
     assert resumed["global_step"] == 4
-    steps = [int(line.split(",")[0]) for line in (tmp_path / "b" / "csv" / "metrics.csv").read_text().splitlines()[1:]
-             if line.split(",")[0].isdigit()]
-    assert steps and min(steps) >= 2  # the resumed run logged only steps after the saved one
+    with open(tmp_path / "b" / "csv" / "metrics.csv") as f:
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert steps and min(steps) >= 2 and max(steps) == 4  # the resumed run logged only steps after the saved one
 
 
 def test_same_seed_same_metrics(tmp_path, data_dir):
