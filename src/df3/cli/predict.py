@@ -1,0 +1,108 @@
+"""df3-predict input=<video|frame folder> checkpoint_dir=<dir> output=<dir>: stream a video through DF³.
+
+Writes ``prediction.mp4`` (current segmentation | forecast t+1 | forecast t+3, as overlays on the current frame),
+optionally one PNG per frame, and ``stream.json`` (per-frame readiness and latency, with a median/p90 summary).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig
+
+from df3.config import conf_dir
+
+log = logging.getLogger("df3.predict")
+VIDEO_FORMATS = (("prediction.mp4", "mp4v"), ("prediction.avi", "MJPG"))  # tried in order
+
+
+def open_video_writer(out_dir: Path, size_wh: tuple[int, int], fps: float):
+    """A cv2.VideoWriter for ``VIDEO_FORMATS``' first container/codec that opens here, and its path."""
+    import cv2
+
+    tried = []
+    for name, codec in VIDEO_FORMATS:
+        writer = cv2.VideoWriter(str(out_dir / name), cv2.VideoWriter_fourcc(*codec), float(fps), size_wh)
+        if writer.isOpened():
+            return writer, out_dir / name
+        writer.release()
+        tried.append(f"{name} ({codec})")
+    raise OSError(f"cv2.VideoWriter could not open any of {tried} in {out_dir}; use video=false png=true")
+
+
+def _progress(enabled: bool):
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    return Progress(TextColumn("df3-predict"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("{task.fields[status]}"), disable=not enabled, transient=False)
+
+
+def predict(cfg: DictConfig | dict) -> dict:
+    """Run the stream over ``cfg.input``; return what stream.json holds."""
+    import cv2
+
+    from df3.lit.common import plain
+    from df3.stream import FrameSource, StreamingForecaster, latency_summary
+    from df3.viz import stream_frame
+
+    cfg = plain(cfg)
+    checkpoint = cfg.get("checkpoint") or cfg.get("checkpoint_dir")
+    if not checkpoint:
+        raise ValueError("df3-predict: give checkpoint_dir=<dir with forecaster.ckpt> or checkpoint=<.ckpt>")
+    source = FrameSource(cfg["input"], cfg.get("max_frames"))  # a bad input fails before the model loads
+    stream = StreamingForecaster.from_checkpoint(checkpoint, horizons=cfg.get("horizons", (1, 3)),
+                                                 device=cfg.get("device", "cpu"), dtype=cfg.get("dtype"),
+                                                 on_size_change=cfg.get("on_size_change", "resize"))
+    out = Path(cfg["output"]).expanduser()
+    out.mkdir(parents=True, exist_ok=True)
+    if cfg.get("png"):
+        (out / "frames").mkdir(exist_ok=True)
+    fps = float(cfg.get("fps") or source.fps or 10.0)
+    report = {"input": str(source.path), "checkpoint": str(checkpoint), "output": str(out), "fps": fps,
+              "stream": stream.describe(), "video": None, "input_size": None, "error": None}
+    records: list[dict] = []
+    writer = None
+    try:
+        with _progress(cfg.get("progress", True)) as bar:
+            task = bar.add_task("frames", total=source.count, status="")
+            for image in source:
+                result = stream.push(image)
+                canvas = cv2.cvtColor(stream_frame(image, result, cfg.get("alpha", 0.5), cfg.get("tile_width"),
+                                                   stream.horizons), cv2.COLOR_RGB2BGR)
+                if cfg.get("video", True):
+                    if writer is None:
+                        writer, video_path = open_video_writer(out, (canvas.shape[1], canvas.shape[0]), fps)
+                        report["video"] = video_path.name
+                    writer.write(canvas)
+                if cfg.get("png"):
+                    cv2.imwrite(str(out / "frames" / f"{result.frame_index:06d}.png"), canvas)
+                report["input_size"] = list(result.input_size)
+                records.append({"index": result.frame_index, "ready": result.ready, "message": result.message,
+                                "timings": {k: round(v, 3) for k, v in result.timings.items()}})
+                bar.update(task, advance=1, status=f"{result.timings['total']:.0f} ms  {result.message}")
+    except Exception as err:
+        report["error"] = f"{type(err).__name__}: {err}"
+        raise
+    finally:
+        if writer is not None:
+            writer.release()
+        report["summary"] = latency_summary(records)
+        report["frames"] = records
+        (out / "stream.json").write_text(json.dumps(report, indent=2))
+    s = report["summary"]
+    log.info("%d frames (%d warming up); total per frame over %s: median %.1f ms, p90 %.1f ms; wrote %s",
+             s["frames"], s["warmup_frames"], s["over"], s.get("total_ms_median", float("nan")),
+             s.get("total_ms_p90", float("nan")), out)
+    return report
+
+
+@hydra.main(config_path=conf_dir(), config_name="predict", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    predict(cfg)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,458 @@
+"""DF³ in a perception loop: one camera frame in; its segmentation, the forecasts at t+1 / t+3 and theirs out.
+
+Each frame is encoded once (every window of it, folded into the batch: the stream state holds [B * nw, N, C])
+and pushed into the forecaster's stream (``DF3Forecaster.stream_push``; with ``context_attention=frame`` the
+terminal-block keys/values of each frame are cached too). t+1 is ``forecast_stream``; later horizons roll out on
+a copy of the stream's context, exactly as ``DF3Forecaster.rollout`` does, so the stream itself only ever holds
+true frames. Until T frames have arrived there is no forecast: a result says it is warming up instead.
+
+Also here: the frame sources ``df3-predict`` reads (a video file or a folder of frames).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from df3.data.transforms import apply_to_image, full_frame, normalize
+from df3.data.windows import WindowLayout, split_windows, stitch_windows
+
+SIZE_CHANGE_POLICIES = ("resize", "reject")
+# autocast dtype by config name; None = no autocast (float32)
+DTYPES: dict[str, torch.dtype | None] = {
+    "float32": None, "fp32": None, "32": None,
+    "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
+    "float16": torch.float16, "fp16": torch.float16, "16": torch.float16,
+}  # fmt: skip
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
+TIMING_KEYS = ("preprocess", "encode", "forecast", "segmentation", "hooks", "total")
+
+
+class FrameSizeError(ValueError):
+    """A frame whose size differs from the stream's first frame, with ``on_size_change=reject``."""
+
+
+class FrameReadError(OSError):
+    """An input that OpenCV cannot open, or a frame it cannot decode."""
+
+
+@dataclass
+class StreamResult:
+    """What ``StreamingForecaster.push`` returns for one frame.
+
+    Class maps are [H, W] int64 trainIds at the input frame's resolution, on the CPU; features are L1 tokens
+    [nw, N, C] (one row per window of the frame), on the stream's device. ``forecasts`` and
+    ``forecast_segmentations`` map a horizon (1 = t+1, 3 = t+3) to its forecast; both are empty while warming up.
+    ``timings`` are milliseconds: preprocess, encode, forecast, segmentation, hooks, total.
+    ``hooks`` maps each planner hook's name to what it returned for this result.
+    """
+
+    frame_index: int
+    ready: bool
+    message: str
+    input_size: tuple[int, int]
+    segmentation: torch.Tensor
+    features: torch.Tensor
+    forecasts: dict[int, torch.Tensor] = field(default_factory=dict)
+    forecast_segmentations: dict[int, torch.Tensor] = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    hooks: dict[str, Any] = field(default_factory=dict)
+
+
+PlannerHook = Callable[[StreamResult], Any]
+"""A planner hook: called with every ``StreamResult`` (ready or not, in frame order) right after the forecast.
+
+Whatever it returns is stored in ``result.hooks[name]`` (name = the hook's ``name`` attribute, else its
+``__name__``, else its class name). A hook must not modify the result's tensors. ``df3.planner.CostMapPlanner``
+is the example: image-space cost maps at t+1 and t+3.
+"""
+
+
+def hook_name(hook: PlannerHook) -> str:
+    return str(getattr(hook, "name", None) or getattr(hook, "__name__", None) or type(hook).__name__)
+
+
+def resolve_device(device: str | torch.device | None) -> torch.device:
+    """``auto`` = the first CUDA device if there is one, else the CPU."""
+    if device is None or str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={str(device)!r}, but torch sees no CUDA device; use device=cpu (or auto)")
+    return device
+
+
+def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype | None:
+    """The autocast dtype, or None for plain float32."""
+    if dtype is None or isinstance(dtype, torch.dtype):
+        return None if dtype in (None, torch.float32) else dtype
+    key = str(dtype).removeprefix("torch.")
+    if key not in DTYPES:
+        raise ValueError(f"dtype={dtype!r}; expected one of {sorted(DTYPES)}")
+    return DTYPES[key]
+
+
+def as_rgb_uint8(frame: np.ndarray | torch.Tensor) -> np.ndarray:
+    """One RGB frame as [H, W, 3] uint8: numpy HxWx3 uint8, or a tensor [3, H, W] (uint8, or float in [0, 1])."""
+    if isinstance(frame, torch.Tensor):
+        if frame.dim() != 3 or frame.shape[0] != 3:
+            raise ValueError(f"push(frame): a tensor frame must be [3, H, W] RGB, got shape {tuple(frame.shape)}")
+        frame = frame.detach().cpu()
+        if frame.is_floating_point():
+            lo, hi = float(frame.min()), float(frame.max())
+            if lo < 0.0 or hi > 1.0:
+                raise ValueError(f"push(frame): a float tensor frame must hold values in [0, 1], got [{lo:.3g}, "
+                                 f"{hi:.3g}] (pass uint8 for 0..255)")
+            frame = (frame * 255.0).round().to(torch.uint8)
+        elif frame.dtype != torch.uint8:
+            raise ValueError(f"push(frame): tensor dtype {frame.dtype}; expected uint8 or a float in [0, 1]")
+        return np.ascontiguousarray(frame.permute(1, 2, 0).numpy())
+    if isinstance(frame, np.ndarray):
+        if frame.ndim != 3 or frame.shape[2] != 3 or frame.dtype != np.uint8:
+            raise ValueError(f"push(frame): a numpy frame must be [H, W, 3] uint8 RGB, got shape {frame.shape} "
+                             f"dtype {frame.dtype}")
+        return frame
+    raise TypeError(f"push(frame): expected a numpy array [H, W, 3] uint8 or a tensor [3, H, W], got "
+                    f"{type(frame).__name__}")
+
+
+class StreamingForecaster:
+    """A trained DF³ forecaster and its frozen segmenter, fed one frame at a time.
+
+    Args:
+        backbone, forecaster, segmenter: the frozen ViT, a ``DF3Forecaster`` and an ``EoMTSegmenter`` on it.
+        image_size: (H, W) every frame is resized to (the training ``data.image_size``).
+        window, stride: the windows the models run on (``window.size``/``window.stride``; default: the image).
+        horizons: forecast horizons in frames (1 = t+1); the largest one sets the rollout length.
+        device: ``cpu``, ``cuda[:i]`` or ``auto``. dtype: ``float32`` (default) or ``bfloat16``/``float16``, run
+            under autocast (meant for a GPU).
+        hooks: planner hooks (``PlannerHook``) called with every result.
+        on_size_change: a frame whose size differs from the stream's first one is ``resize``d to it or
+            ``reject``ed (``FrameSizeError``).
+    """
+
+    def __init__(self, backbone, forecaster, segmenter, image_size: Sequence[int],
+                 window: Sequence[int] | None = None, stride: Sequence[int] | None = None,
+                 horizons: Sequence[int] = (1, 3), device: str | torch.device | None = "cpu",
+                 dtype: str | torch.dtype | None = None, hooks: Iterable[PlannerHook] = (),
+                 on_size_change: str = "resize"):
+        if segmenter is None:
+            raise ValueError("StreamingForecaster needs a segmenter (task queries): this forecaster was trained "
+                             "without a stage-1 segmenter (stage.segmenter_ckpt)")
+        horizons = sorted({int(h) for h in horizons})
+        if not horizons or horizons[0] < 1:
+            raise ValueError(f"horizons={list(horizons)}: expected one or more positive frame counts, e.g. [1, 3]")
+        if on_size_change not in SIZE_CHANGE_POLICIES:
+            raise ValueError(f"on_size_change={on_size_change!r}; expected one of {SIZE_CHANGE_POLICIES}")
+        self.device = resolve_device(device)
+        self.autocast_dtype = resolve_dtype(dtype)
+        self.backbone = backbone.to(self.device).eval()
+        self.forecaster = forecaster.to(self.device).eval()
+        self.segmenter = segmenter.to(self.device).eval()
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.window = self.image_size if window is None else (int(window[0]), int(window[1]))
+        self.stride = self.window if stride is None else (int(stride[0]), int(stride[1]))
+        if tuple(self.forecaster.image_size) != self.window:
+            raise ValueError(f"the forecaster works at {self.forecaster.image_size}, but window={self.window}")
+        self.layout = split_windows(torch.empty(1, 1, *self.image_size, device="meta"), self.window, self.stride)[1]
+        self.horizons = tuple(horizons)
+        self.num_context = self.forecaster.num_context
+        self.mean, self.std = tuple(self.backbone.mean), tuple(self.backbone.std)
+        self.on_size_change = on_size_change
+        self.hooks: list[PlannerHook] = []
+        for hook in hooks:
+            self.add_hook(hook)
+        self.reset()
+
+    # --- construction ------------------------------------------------------------------------------------
+    @classmethod
+    def from_module(cls, module, **kwargs) -> StreamingForecaster:
+        """From a ``df3.lit.forecasting.ForecastingModule`` (its backbone, forecaster, segmenter and config)."""
+        return cls(module.backbone, module.forecaster, module.segmenter, module.cfg["data"]["image_size"],
+                   module.window, module.stride, **kwargs)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, **kwargs) -> StreamingForecaster:
+        """From a forecasting checkpoint (df3-train's ``<run>/checkpoints/last.ckpt``) or a directory holding
+        ``forecaster.ckpt`` (the demo's ``outputs/demo/checkpoints``); the frozen backbone comes from its config."""
+        from df3.cli.runner import load_forecasting
+
+        module, _ = load_forecasting(checkpoint_file(path), horizon="short")
+        return cls.from_module(module, **kwargs)
+
+    @classmethod
+    def from_config(cls, cfg, **kwargs) -> StreamingForecaster:
+        """Fresh modules from a composed ``train`` config (random-init heads; the backbone from ``cfg.backbone``).
+
+        The segmenter is ``cfg.segmenter`` unless ``stage.segmenter_ckpt``/``stage.segmenter_cfg`` name one.
+        """
+        from df3.lit.common import plain
+        from df3.lit.forecasting import ForecastingModule
+
+        cfg = plain(cfg)
+        cfg["stage"] = dict(cfg.get("stage") or {})
+        if not cfg["stage"].get("segmenter_ckpt"):
+            cfg["stage"].setdefault("segmenter_cfg", cfg["segmenter"])
+        return cls.from_module(ForecastingModule(cfg), **kwargs)
+
+    def add_hook(self, hook: PlannerHook) -> PlannerHook:
+        if not callable(hook):
+            raise TypeError(f"a planner hook must be callable with a StreamResult, got {type(hook).__name__}")
+        self.hooks.append(hook)
+        return hook
+
+    def reset(self) -> None:
+        """Start a new stream: no context frames, frame index 0, no reference frame size."""
+        self.state = self.forecaster.init_stream()
+        self.frame_index = 0
+        self.frame_size: tuple[int, int] | None = None
+
+    # --- one frame -----------------------------------------------------------------------------------------
+    def preprocess(self, image: np.ndarray) -> torch.Tensor:
+        """RGB uint8 [H, W, 3] -> normalised windows [nw, 3, h, w] on the device (the training loader's resize
+        and normalisation, ``df3.data.transforms``, then ``split_windows``)."""
+        resized = apply_to_image(image, full_frame(image.shape[:2]), self.image_size)
+        x = normalize([resized], self.mean, self.std).to(self.device)  # [1, 3, H, W]
+        return split_windows(x, self.window, self.stride)[0]
+
+    def _check_size(self, image: np.ndarray) -> np.ndarray:
+        size = (int(image.shape[0]), int(image.shape[1]))
+        if self.frame_size is None:
+            self.frame_size = size
+        elif size != self.frame_size:
+            what = (f"frame {self.frame_index} is {size[0]}x{size[1]} (HxW), but the stream's frames are "
+                    f"{self.frame_size[0]}x{self.frame_size[1]}")
+            if self.on_size_change == "reject":
+                raise FrameSizeError(f"{what} (on_size_change=reject)")
+            image = cv2.resize(image, (self.frame_size[1], self.frame_size[0]), interpolation=cv2.INTER_AREA)
+        return image
+
+    def _sync(self) -> float:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        return time.perf_counter()
+
+    def _autocast(self):
+        if self.autocast_dtype is None:
+            return nullcontext()
+        return torch.autocast(self.device.type, dtype=self.autocast_dtype)
+
+    def forecast(self) -> dict[int, torch.Tensor]:
+        """Forecast L1 tokens [nw, N, C] per horizon from the stream's last T frames; {} while warming up.
+
+        Later horizons roll out on a copy of the stream (forecasts appended, oldest frames dropped), so the
+        stream keeps only true frames.
+        """
+        if not self.state.ready:
+            return {}
+        state = dataclasses.replace(self.state, frames=list(self.state.frames), kv=list(self.state.kv))
+        out = {}
+        for step in range(1, self.horizons[-1] + 1):
+            tokens = self.forecaster.forecast_stream(state)
+            if step in self.horizons:
+                out[step] = tokens
+            if step < self.horizons[-1]:
+                self.forecaster.stream_push(state, tokens)
+        return out
+
+    def segment(self, token_sets: Sequence[torch.Tensor], size: tuple[int, int]) -> list[torch.Tensor]:
+        """Class maps [H, W] (int64, CPU) at ``size`` of each L1 token set [nw, N, C], in one segmenter batch.
+
+        Scored per window at the window size, stitched at image_size, then resized (nearest) to ``size``.
+        """
+        tokens = torch.cat(list(token_sets))  # [S * nw, N, C]
+        scores = self.segmenter.semantic_logits(tokens, self.window)  # [S * nw, K, h, w]
+        layout = WindowLayout(len(token_sets), self.layout.size, self.layout.window, self.layout.origins)
+        maps = stitch_windows(scores.float(), layout).argmax(1).to(torch.uint8).cpu().numpy()  # [S, H', W']
+        if maps.shape[1:] != tuple(size):
+            maps = np.stack([cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_NEAREST) for m in maps])
+        return [torch.from_numpy(m).long() for m in maps]
+
+    def push(self, frame: np.ndarray | torch.Tensor) -> StreamResult:
+        """Add one RGB frame; return its segmentation and, once T frames are in, the forecasts (``StreamResult``)."""
+        t0 = self._sync()
+        image = self._check_size(as_rgb_uint8(frame))
+        size = (int(image.shape[0]), int(image.shape[1]))
+        windows = self.preprocess(image)  # [nw, 3, h, w]
+        t1 = self._sync()
+        with torch.no_grad(), self._autocast():
+            tokens = self.backbone.encode(windows)  # [nw, N, C]: the frame's true L1 features, encoded once
+            t2 = self._sync()
+            self.forecaster.stream_push(self.state, tokens)
+            forecasts = self.forecast()
+            t3 = self._sync()
+            maps = self.segment([tokens, *forecasts.values()], size)
+        t4 = self._sync()
+        have, T = len(self.state.frames), self.num_context
+        ready = bool(forecasts)
+        message = (f"forecasting {', '.join(f't+{h}' for h in self.horizons)}" if ready
+                   else f"warming up: {have}/{T} frames")
+        result = StreamResult(
+            frame_index=self.frame_index, ready=ready, message=message, input_size=size, segmentation=maps[0],
+            features=tokens, forecasts=forecasts, forecast_segmentations=dict(zip(forecasts, maps[1:])),
+        )  # fmt: skip
+        for hook in self.hooks:
+            result.hooks[hook_name(hook)] = hook(result)
+        t5 = self._sync()
+        result.timings = {k: 1e3 * v for k, v in zip(TIMING_KEYS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4,
+                                                                   t5 - t0))}
+        self.frame_index += 1
+        return result
+
+    def run(self, frames: Iterable[np.ndarray | torch.Tensor]) -> Iterator[StreamResult]:
+        """``push`` every frame of an iterable, yielding each result."""
+        for frame in frames:
+            yield self.push(frame)
+
+    def describe(self) -> dict:
+        return {"image_size": list(self.image_size), "window": list(self.window), "stride": list(self.stride),
+                "num_windows": self.layout.num_windows, "num_context": self.num_context,
+                "horizons": list(self.horizons), "context_attention": self.forecaster.context_attention,
+                "device": str(self.device), "dtype": str(self.autocast_dtype or "float32").removeprefix("torch.")}
+
+
+def checkpoint_file(path: str | Path) -> Path:
+    """A forecasting checkpoint file, or ``forecaster.ckpt`` inside a checkpoint directory."""
+    path = Path(path).expanduser()
+    if path.is_dir():
+        if (path / "forecaster.ckpt").is_file():
+            return path / "forecaster.ckpt"
+        raise FileNotFoundError(f"checkpoint_dir={str(path)!r} holds no forecaster.ckpt (the demo writes "
+                                "outputs/demo/checkpoints/forecaster.ckpt; for a df3-train run pass "
+                                "checkpoint=<run>/checkpoints/last.ckpt)")
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint={str(path)!r} does not exist")
+    return path
+
+
+def latency_summary(results: Sequence[Mapping]) -> dict:
+    """Median / p90 of per-frame timings (ms), over the frames that forecast (all frames if none did)."""
+    ready = [r for r in results if r["ready"]]
+    pool = ready or list(results)
+    summary: dict[str, Any] = {"frames": len(results), "warmup_frames": len(results) - len(ready),
+                               "ready_frames": len(ready), "over": "ready frames" if ready else "all frames"}
+    for key in TIMING_KEYS:
+        values = sorted(r["timings"][key] for r in pool)
+        if values:
+            summary[f"{key}_ms_median"] = round(statistics.median(values), 3)
+            summary[f"{key}_ms_p90"] = round(values[min(len(values) - 1, int(np.ceil(0.9 * len(values))) - 1)], 3)
+    return summary
+
+
+# --------------------------------------------------------------------------------------------------------
+# frame sources
+# --------------------------------------------------------------------------------------------------------
+
+
+class FrameSource:
+    """RGB uint8 frames [H, W, 3] of a video file (``cv2.VideoCapture``) or of a folder of PNG/JPG frames
+    (sorted by name). ``fps`` is the video's (None for a folder); ``count`` the number of frames if known."""
+
+    def __init__(self, path: str | Path, max_frames: int | None = None):
+        self.path = Path(path).expanduser()
+        self.max_frames = None if max_frames is None else int(max_frames)
+        if not self.path.exists():
+            raise FileNotFoundError(f"input={str(self.path)!r} does not exist (expected a video file or a folder "
+                                    f"of {'/'.join(s[1:].upper() for s in FRAME_SUFFIXES)} frames)")
+        self.is_folder = self.path.is_dir()
+        self.fps: float | None = None
+        if self.is_folder:
+            self.files = sorted(p for p in self.path.iterdir() if p.suffix.lower() in FRAME_SUFFIXES)
+            if not self.files:
+                raise FrameReadError(f"input={str(self.path)!r} is a folder with no {FRAME_SUFFIXES} frames")
+            count = len(self.files)
+        else:
+            cap = self._open()
+            fps, count = cap.get(cv2.CAP_PROP_FPS), int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+            cap.release()
+            self.fps = float(fps) if fps and fps > 0 else None
+            count = count if count > 0 else None
+        self.count = count if self.max_frames is None or count is None else min(count, self.max_frames)
+
+    def _open(self) -> cv2.VideoCapture:
+        cap = cv2.VideoCapture(str(self.path))
+        if not cap.isOpened():
+            raise FrameReadError(f"cv2.VideoCapture could not open input={str(self.path)!r} (isOpened() is False): "
+                                 "not a video OpenCV can decode here (no such container/codec), or not a video")
+        return cap
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        limit = self.max_frames
+        if self.is_folder:
+            for i, file in enumerate(self.files[:limit]):
+                bgr = cv2.imread(str(file), cv2.IMREAD_COLOR)
+                if bgr is None:
+                    raise FrameReadError(f"frame {i} of input={str(self.path)!r}: cv2.imread could not decode "
+                                         f"{file.name}")
+                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+            return
+        cap = self._open()
+        try:
+            i = 0
+            while limit is None or i < limit:
+                ok, bgr = cap.read()
+                if not ok or bgr is None:
+                    if i == 0:
+                        raise FrameReadError(f"input={str(self.path)!r}: cv2.VideoCapture opened it but could not "
+                                             "decode its first frame (read() returned False)")
+                    break  # end of the stream
+                yield cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                i += 1
+        finally:
+            cap.release()
+
+
+# --------------------------------------------------------------------------------------------------------
+# python -m df3.stream: per-frame latency of a config's architecture
+# --------------------------------------------------------------------------------------------------------
+
+
+def benchmark(overrides: Sequence[str] = (), frames: int = 40, device: str = "cpu", dtype: str | None = None,
+              seed: int = 0) -> dict:
+    """Stream ``frames`` random frames through a ``train`` config's modules (random init: latency does not depend
+    on the weights, so ``backbone.checkpoint=null``) and summarise the per-frame timings."""
+    from hydra import compose, initialize_config_dir
+
+    from df3.config import CONF_DIR
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["backbone.checkpoint=null", "paths.output_dir=.", *overrides])
+    torch.manual_seed(seed)
+    stream = StreamingForecaster.from_config(cfg, device=device, dtype=dtype)
+    rng = np.random.default_rng(seed)
+    records = []
+    for _ in range(frames):
+        r = stream.push(rng.integers(0, 256, (*stream.image_size, 3), dtype=np.uint8))
+        records.append({"ready": r.ready, "timings": r.timings})
+    return {"stream": stream.describe(), "torch_threads": torch.get_num_threads(), "summary": latency_summary(records)}
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    import argparse
+    import json
+
+    parser = argparse.ArgumentParser(prog="python -m df3.stream", description="per-frame latency of "
+                                     "StreamingForecaster on a train config's architecture (random weights)")
+    parser.add_argument("overrides", nargs="*", help="train config overrides, e.g. model.context_attention=frame")
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--dtype", default=None)
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(json.dumps(benchmark(args.overrides, args.frames, args.device, args.dtype), indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,441 @@
+"""Figures: the paper's Fig. 4 (segmentations of oracle / copy-last / DF³), feature PCA, training curves, the
+planner figure of docs/deployment.md, and the tiles of df3-predict's video.
+
+Matplotlib through its object API on the Agg canvas (no pyplot state, no display). Figures have fixed pixel sizes
+(``dpi`` x inches, no tight bounding box), so a caller knows what it gets: a panel is ``PANEL_PX`` wide.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from df3.data.cityscapes import PALETTE
+
+DPI = 100
+PANEL_PX = 256  # width of one image panel
+TITLE_PX = 32  # band above the first row for column titles
+FIG4_COLUMNS = {  # sample key -> column title, in the paper's order
+    "context": "context frame (last)",
+    "ground_truth": "ground truth",
+    "oracle": "oracle",
+    "copy_last": "copy-last",
+    "df3": "DF³",
+    "baseline": "DINO-Foresight",
+}
+CURVE_PANEL_PX = (400, 280)
+_LUT = np.zeros((256, 3), np.uint8)
+_LUT[: len(PALETTE)] = np.asarray(PALETTE, np.uint8)  # trainIds 0..18; anything else (255 = ignore) black
+
+
+def _numpy(x) -> np.ndarray:
+    return x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
+def colorize(class_map) -> np.ndarray:
+    """[H, W] trainIds -> [H, W, 3] uint8 RGB in the Cityscapes palette; ignore (255) and unknown ids black."""
+    ids = _numpy(class_map)
+    return _LUT[np.clip(ids, 0, 255).astype(np.uint8)]
+
+
+def overlay(image: np.ndarray, class_map, alpha: float = 0.5) -> np.ndarray:
+    """Blend a segmentation's colours over an RGB uint8 image of the same size."""
+    colours = colorize(class_map)
+    if colours.shape != image.shape:
+        raise ValueError(f"overlay: class map {colours.shape[:2]} and image {image.shape[:2]} differ in size")
+    return cv2.addWeighted(image, 1.0 - alpha, colours, alpha, 0.0)
+
+
+def to_image(frame: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
+    """A normalised frame [3, H, W] back to RGB uint8 [H, W, 3]."""
+    from df3.data.transforms import denormalize
+
+    x = denormalize(frame.detach().float().cpu(), mean, std).clamp(0, 1)
+    return (x.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
+
+
+def _new_figure(width_px: int, height_px: int, dpi: int = DPI) -> Figure:
+    fig = Figure(figsize=(width_px / dpi, height_px / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=fig.dpi, facecolor="white")
+    return path
+
+
+def _panel_grid(fig: Figure, rows: int, cols: int, panel: tuple[int, int], top: int, gap: int = 2) -> list[list]:
+    """Axes of a rows x cols grid of image panels (w, h pixels each) below a ``top`` band, axis-free."""
+    W, H = fig.get_size_inches() * fig.dpi
+    axes = []
+    for r in range(rows):
+        row = []
+        for c in range(cols):
+            x0, y0 = c * panel[0] + gap / 2, H - top - (r + 1) * panel[1] + gap / 2
+            ax = fig.add_axes((x0 / W, y0 / H, (panel[0] - gap) / W, (panel[1] - gap) / H))
+            ax.set_axis_off()
+            row.append(ax)
+        axes.append(row)
+    return axes
+
+
+def _panel_height(image_hw: Sequence[int], width: int = PANEL_PX) -> int:
+    return max(1, round(width * image_hw[0] / image_hw[1]))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Fig. 4
+# --------------------------------------------------------------------------------------------------------
+
+
+def fig4(samples: Sequence[Mapping], path: str | Path, titles: Mapping[str, str] | None = None) -> Path:
+    """The paper's Fig. 4: one row per sample; columns context frame (last), ground truth, oracle, copy-last,
+    DF³, and the baseline where a sample has one (``FIG4_COLUMNS``).
+
+    A sample maps ``context`` to an RGB uint8 image [H, W, 3] and the other keys to [H, W] trainId maps
+    (``ground_truth`` may hold 255 = ignore, drawn black). The figure is ``PANEL_PX`` per column wide and
+    ``rows * PANEL_PX * H / W + TITLE_PX`` high.
+    """
+    if not samples:
+        raise ValueError("fig4: no samples")
+    titles = {**FIG4_COLUMNS, **(titles or {})}
+    columns = [k for k in FIG4_COLUMNS if any(k in s for s in samples)]
+    missing = [k for k in ("context", "df3") if k not in columns]
+    if missing:
+        raise ValueError(f"fig4: samples need {missing}; got keys {sorted(samples[0])}")
+    hw = np.asarray(samples[0]["context"]).shape[:2]
+    ph = _panel_height(hw)
+    fig = _new_figure(PANEL_PX * len(columns), ph * len(samples) + TITLE_PX)
+    axes = _panel_grid(fig, len(samples), len(columns), (PANEL_PX, ph), TITLE_PX)
+    for r, sample in enumerate(samples):
+        for c, key in enumerate(columns):
+            ax = axes[r][c]
+            if r == 0:
+                ax.set_title(titles[key], fontsize=9, pad=3)
+            if key not in sample:
+                continue
+            image = np.asarray(sample[key]) if key == "context" else colorize(sample[key])
+            ax.imshow(image, interpolation="nearest")
+    return _save(fig, path)
+
+
+# --------------------------------------------------------------------------------------------------------
+# feature PCA
+# --------------------------------------------------------------------------------------------------------
+
+
+def pca_rgb(token_sets: Sequence[torch.Tensor], grid: Sequence[int], seed: int = 0) -> list[np.ndarray]:
+    """First three principal components of patch features, fitted jointly on every set, as RGB.
+
+    token_sets: each [B, N, C] (or [N, C]) L1 tokens, patches last (``[prefix | h*w]``) -> each [B, h, w, 3]
+    in [0, 1], with one colour scale shared by all sets (so equal features get equal colours).
+    """
+    h, w = int(grid[0]), int(grid[1])
+    patches = []
+    for t in token_sets:
+        t = t.detach().float().cpu()
+        t = t[None] if t.dim() == 2 else t
+        if t.dim() != 3 or t.shape[1] < h * w:
+            raise ValueError(f"feature_pca: tokens must be [B, N, C] with N >= {h}*{w} patches, got {tuple(t.shape)}")
+        patches.append(t[:, -h * w :])
+    X = torch.cat([p.flatten(0, 1) for p in patches])  # [M, C]
+    q = min(3, *X.shape)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)  # pca_lowrank is randomised
+        _, _, V = torch.pca_lowrank(X, q=q, center=True, niter=6)
+    proj = (X - X.mean(0)) @ V[:, :q]  # [M, q]
+    proj = proj * torch.sign(proj[proj.abs().argmax(0), torch.arange(q)])  # fix each component's sign
+    lo, hi = torch.quantile(proj, 0.01, dim=0), torch.quantile(proj, 0.99, dim=0)
+    rgb = ((proj - lo) / (hi - lo).clamp(min=1e-8)).clamp(0, 1)
+    if q < 3:
+        rgb = torch.cat([rgb, rgb.new_zeros(rgb.shape[0], 3 - q)], 1)
+    out, start = [], 0
+    for p in patches:
+        n = p.shape[0] * h * w
+        out.append(rgb[start : start + n].reshape(p.shape[0], h, w, 3).numpy())
+        start += n
+    return out
+
+
+def feature_pca(true_tokens: torch.Tensor, forecast_tokens: torch.Tensor, grid: Sequence[int],
+                path: str | Path, titles: Sequence[str] = ("true L1 features", "DF³ forecast")) -> Path:
+    """True and forecast L1 patch features side by side as the RGB of their first three joint principal
+    components (``torch.pca_lowrank``). tokens: [B, N, C] or [N, C]; one row per sample."""
+    true_rgb, fc_rgb = pca_rgb([true_tokens, forecast_tokens], grid)
+    if true_rgb.shape != fc_rgb.shape:
+        raise ValueError(f"feature_pca: true {true_rgb.shape[:1]} and forecast {fc_rgb.shape[:1]} samples differ")
+    ph = _panel_height(grid)
+    rows = true_rgb.shape[0]
+    fig = _new_figure(2 * PANEL_PX, rows * ph + TITLE_PX)
+    axes = _panel_grid(fig, rows, 2, (PANEL_PX, ph), TITLE_PX)
+    for r in range(rows):
+        for c, (rgb, title) in enumerate(zip((true_rgb, fc_rgb), titles)):
+            axes[r][c].imshow(rgb[r], interpolation="nearest")
+            if r == 0:
+                axes[r][c].set_title(title, fontsize=9, pad=3)
+    return _save(fig, path)
+
+
+# --------------------------------------------------------------------------------------------------------
+# training curves
+# --------------------------------------------------------------------------------------------------------
+
+
+def metric_family(name: str) -> str | None:
+    """The panel a logged metric goes to (None: not plotted).
+
+    ``train/loss`` alone; the other ``train/*`` terms together; ``val/**/<m>`` by its last part (every
+    horizon and method of ``miou`` in one panel); learning rates together; per-class IoU and deep-supervision
+    terms (``_block_``) are left out.
+    """
+    if name in ("epoch", "step") or "_block_" in name or name.startswith("val_class/"):
+        return None
+    if name.startswith("lr-"):
+        return "learning rate"
+    parts = name.split("/")
+    if parts[0] == "train":
+        return "train/loss" if name == "train/loss" else "train/terms"
+    if parts[0] == "val":
+        return f"val/{parts[-1]}"
+    return parts[0]
+
+
+def read_metrics_csv(path: str | Path) -> dict[str, list[tuple[int, float]]]:
+    """A Lightning CSVLogger ``metrics.csv`` -> metric -> [(step, value)] (empty cells skipped)."""
+    series: dict[str, list[tuple[int, float]]] = {}
+    with open(path, newline="") as f:
+        for row in csv.DictReader(f):
+            if not row.get("step"):
+                continue
+            step = int(float(row["step"]))
+            for key, value in row.items():
+                if key in ("step", "epoch") or value in ("", None):
+                    continue
+                series.setdefault(key, []).append((step, float(value)))
+    return series
+
+
+def find_metrics_csvs(run_or_sweep_dir: str | Path | Sequence[str | Path]) -> list[tuple[str, Path]]:
+    """(run label, metrics.csv) of a run dir (``<run>/csv/metrics.csv``), of every run below a sweep dir, or of
+    each of a list of dirs."""
+    if isinstance(run_or_sweep_dir, (str, Path)):
+        roots = [Path(run_or_sweep_dir)]
+    else:
+        roots = [Path(p) for p in run_or_sweep_dir]
+    found = []
+    for root in roots:
+        if (root / "csv" / "metrics.csv").is_file():
+            found.append((root.name, root / "csv" / "metrics.csv"))
+            continue
+        for csv_path in sorted(root.glob("**/csv/metrics.csv")):
+            found.append((str(csv_path.parent.parent.relative_to(root)) or root.name, csv_path))
+    if not found:
+        raise FileNotFoundError(f"training_curves: no csv/metrics.csv under {[str(r) for r in roots]} (runs log "
+                                "there with logger=csv)")
+    return found
+
+
+def training_curves(run_or_sweep_dir: str | Path | Sequence[str | Path], path: str | Path) -> Path:
+    """Curves of the CSV logs of a run or of every job of a sweep: one panel per metric family
+    (``metric_family``), one line per run and metric, against the global step. Panels are
+    ``CURVE_PANEL_PX`` each, three to a row."""
+    families: dict[str, list[tuple[str, list[tuple[int, float]]]]] = {}
+    runs = find_metrics_csvs(run_or_sweep_dir)
+    for label, csv_path in runs:
+        for metric, points in read_metrics_csv(csv_path).items():
+            family = metric_family(metric)
+            if family is not None and points:
+                name = metric if len(runs) == 1 else f"{label}: {metric}"
+                families.setdefault(family, []).append((name, points))
+    if not families:
+        raise ValueError(f"training_curves: the logs {[str(p) for _, p in runs]} hold no plottable metrics")
+    names = sorted(families, key=lambda f: (not f.startswith("train"), f))
+    cols = min(3, len(names))
+    rows = math.ceil(len(names) / cols)
+    pw, ph = CURVE_PANEL_PX
+    fig = _new_figure(cols * pw, rows * ph)
+    for i, family in enumerate(names):
+        r, c = divmod(i, cols)
+        ax = fig.add_axes(((c * pw + 0.16 * pw) / (cols * pw), 1 - (r + 1) / rows + 0.16 / rows,
+                           0.78 / cols, 0.70 / rows))
+        for name, points in families[family]:
+            steps, values = zip(*sorted(points))
+            ax.plot(steps, values, marker="o" if len(points) < 30 else None, markersize=3, linewidth=1, label=name)
+        ax.set_title(family, fontsize=9)
+        ax.set_xlabel("step", fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=5, loc="best")
+    return _save(fig, path)
+
+
+# --------------------------------------------------------------------------------------------------------
+# what the demo calls
+# --------------------------------------------------------------------------------------------------------
+
+
+def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: int = 3) -> list[Path]:
+    """fig4.png, feature_pca.png and training_curves.png for the demo's checkpoints.
+
+    From ``checkpoint_dir/forecaster.ckpt``: the first ``num_samples`` short-term validation samples (t+1) of its
+    own data; curves from the demo's run dirs ``checkpoint_dir.parent / {segmentation, forecasting}``.
+    """
+    from df3.cli.runner import build_datamodule, load_forecasting
+    from df3.lit.common import stitch
+    from df3.stream import checkpoint_file
+
+    checkpoint_dir, out_dir = Path(checkpoint_dir), Path(out_dir)
+    overrides = {"num_workers": 0, "max_val_samples": num_samples, "val_batch_size": num_samples}
+    module, run_cfg = load_forecasting(checkpoint_file(checkpoint_dir), data_overrides=overrides, horizon="short")
+    if module.segmenter is None:
+        raise ValueError(f"{checkpoint_dir}: the forecaster was trained without a stage-1 segmenter; fig4 needs one")
+    module.eval()
+    dm = build_datamodule(run_cfg, module.backbone)
+    dm.prepare_data()
+    dm.setup("validate")
+    batch = next(iter(dm.val_dataloader()[0]))
+    with torch.no_grad():
+        context, layout = module.encode_clip(batch, "frames")  # [B*nw, T, N, C]
+        target = module.encode_clip(batch, "target_frames")[0][:, -1]  # [B*nw, N, C]
+        forecast = module.forecaster.rollout(context, batch["target_frames"].shape[1])[:, -1]
+
+        def segment(tokens):
+            return stitch(module.segmenter.semantic_logits(tokens, module.window), layout).argmax(1)
+
+        maps = {"oracle": segment(target), "copy_last": segment(context[:, -1]), "df3": segment(forecast)}
+    mean, std = module.backbone.mean, module.backbone.std
+    samples = [{"context": to_image(batch["frames"][b, -1], mean, std), "ground_truth": batch["label"][b],
+                **{k: v[b] for k, v in maps.items()}} for b in range(batch["frames"].shape[0])]
+    paths = [fig4(samples, out_dir / "fig4.png")]
+    rows = min(3, target.shape[0])
+    paths.append(feature_pca(target[:rows], forecast[:rows], module.forecaster.grid, out_dir / "feature_pca.png"))
+    runs = [checkpoint_dir.parent / name for name in ("segmentation", "forecasting")]
+    runs = [r for r in runs if (r / "csv" / "metrics.csv").is_file()]
+    if runs:
+        paths.append(training_curves(runs, out_dir / "training_curves.png"))
+    return paths
+
+
+# --------------------------------------------------------------------------------------------------------
+# streaming: df3-predict's tiles and the planner figure
+# --------------------------------------------------------------------------------------------------------
+
+
+def _label(tile: np.ndarray, text: str) -> np.ndarray:
+    """Write ``text`` on a dark band at the top of an RGB tile (in place)."""
+    h, w = tile.shape[:2]
+    scale = max(0.35, min(1.2, w / 640))
+    thickness = max(1, round(scale * 1.5))
+    (tw, th), base = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, thickness)
+    band = min(h, th + base + 6)
+    tile[:band, : min(w, tw + 8)] = (tile[:band, : min(w, tw + 8)] * 0.35).astype(np.uint8)
+    cv2.putText(tile, text, (4, th + 3), cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), thickness, cv2.LINE_AA)
+    return tile
+
+
+def stream_frame(image: np.ndarray, result, alpha: float = 0.5, tile_width: int | None = 640,
+                 horizons: Sequence[int] | None = None) -> np.ndarray:
+    """df3-predict's output frame: the current frame with its segmentation, then the forecast segmentation at
+    each horizon over the current frame ("t+1", "t+3"), or a warm-up tile while the stream is not ready.
+
+    image: RGB uint8 [H, W, 3] (the frame as pushed); result: its ``StreamResult`` -> RGB uint8 [h, n * w, 3],
+    tiles scaled to ``tile_width`` (never enlarged; None = the frame's width).
+    """
+    horizons = list(result.forecast_segmentations) if horizons is None else list(horizons)
+    if image.shape[:2] != tuple(result.input_size):
+        image = cv2.resize(image, (result.input_size[1], result.input_size[0]), interpolation=cv2.INTER_AREA)
+    tiles = [_label(overlay(image, result.segmentation, alpha), f"t={result.frame_index}")]
+    for h in horizons:
+        if h in result.forecast_segmentations:
+            tiles.append(_label(overlay(image, result.forecast_segmentations[h], alpha), f"t+{h}"))
+        else:
+            tile = (image * 0.25).astype(np.uint8)
+            _label(tile, f"t+{h}")
+            text = result.message
+            scale = max(0.3, min(1.0, image.shape[1] / 520))
+            (tw, th), _ = cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)
+            org = (max(2, (image.shape[1] - tw) // 2), (image.shape[0] + th) // 2)
+            cv2.putText(tile, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(tile)
+    canvas = np.concatenate(tiles, 1)
+    if tile_width and image.shape[1] > tile_width:
+        h = round(image.shape[0] * tile_width / image.shape[1])
+        canvas = cv2.resize(canvas, (tile_width * len(tiles), h), interpolation=cv2.INTER_AREA)
+    return canvas
+
+
+def cost_panel(ax, cost, title: str | None = None):
+    """A cost map [rows, cols] in [0, 1] (green free, red blocked)."""
+    ax.imshow(_numpy(cost), cmap="RdYlGn_r", vmin=0.0, vmax=1.0, interpolation="nearest", aspect="auto")
+    if title:
+        ax.set_title(title, fontsize=8, pad=2)
+
+
+def planner_figure(checkpoint: str | Path, path: str | Path, input: str | Path | None = None, num_frames: int = 12,
+                   rows: int = 3, grid: Sequence[int] = (8, 16), panel_px: int = 200) -> Path:
+    """docs/deployment.md's figure: a snippet streamed through a checkpoint with ``CostMapPlanner`` attached.
+
+    One row per shown frame t: the frame with its segmentation, DF³'s forecast segmentations at t+1 and t+3,
+    the true frame t+3's own segmentation (oracle), then the cost maps of t, t+1, t+3 and the oracle t+3.
+    ``input`` defaults to the first validation snippet of the checkpoint's own synthetic world.
+    """
+    from df3.cli.runner import build_datamodule, load_forecasting
+    from df3.planner import CostMapPlanner
+    from df3.stream import FrameSource, StreamingForecaster, checkpoint_file
+
+    module, run_cfg = load_forecasting(checkpoint_file(checkpoint), data_overrides={"num_workers": 0},
+                                       horizon="short")
+    planner = CostMapPlanner(grid)
+    stream = StreamingForecaster.from_module(module, horizons=(1, 3), hooks=[planner])
+    if input is None:
+        dm = build_datamodule(run_cfg, module.backbone)
+        dm.prepare_data()
+        folder = Path(run_cfg["data"]["root"]) / "leftImg8bit_sequence" / run_cfg["data"]["val_split"]
+        city = sorted(p for p in folder.iterdir() if p.is_dir())[0]
+        files = sorted(city.glob("*_leftImg8bit.png"))
+        first_seq = files[0].name.split("_")[-3]
+        files = [f for f in files if f.name.split("_")[-3] == first_seq][-num_frames:]
+        frames = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
+    else:
+        frames = list(FrameSource(input, max_frames=num_frames))
+    results = [stream.push(f) for f in frames]
+    H = stream.horizons[-1]
+    shown = [i for i, r in enumerate(results) if r.ready and i + H < len(results)]
+    if not shown:
+        raise ValueError(f"planner_figure: {len(frames)} frames leave no ready frame t with a true t+{H}; "
+                         f"stream at least num_context + {H} = {stream.num_context + H} frames")
+    shown = [shown[round(k)] for k in np.linspace(0, len(shown) - 1, min(rows, len(shown)))]
+    hw = frames[0].shape[:2]
+    ph = _panel_height(hw, panel_px)
+    cols = 8
+    fig = _new_figure(cols * panel_px, len(shown) * ph + TITLE_PX)
+    axes = _panel_grid(fig, len(shown), cols, (panel_px, ph), TITLE_PX)
+    titles = ["t: frame + segmentation", "DF³ forecast t+1", "DF³ forecast t+3", "true t+3 (oracle)",
+              "cost t", "cost t+1 (DF³)", "cost t+3 (DF³)", "cost t+3 (oracle)"]
+    for r, i in enumerate(shown):
+        res, future = results[i], results[i + H]
+        img = frames[i]
+        segs = [res.segmentation, res.forecast_segmentations[1], res.forecast_segmentations[H], future.segmentation]
+        costs = [res.hooks["cost_map"][0], res.hooks["cost_map"][1], res.hooks["cost_map"][H],
+                 future.hooks["cost_map"][0]]
+        for c, seg in enumerate(segs):
+            axes[r][c].imshow(overlay(img if c < 3 else frames[i + H], seg), interpolation="nearest")
+        for c, cost in enumerate(costs):
+            cost_panel(axes[r][4 + c], cost)
+        for c in range(cols):
+            if r == 0:
+                axes[r][c].set_title(titles[c], fontsize=8, pad=2)
+        axes[r][0].text(2, 2, f"t={i}", color="white", fontsize=7, va="top",
+                        bbox=dict(facecolor="black", alpha=0.5, pad=1, linewidth=0))
+    return _save(fig, path)
