@@ -105,7 +105,9 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
         raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
     run_cfg["data"].update({k: v for k, v in dict(data_overrides or {}).items() if v is not None})
     run_cfg["data"]["val_sets"] = HORIZON_SETS[horizon]
-    module = ForecastingModule(run_cfg, from_checkpoint=True)
+    with torch.random.fork_rng(devices=[]):  # seeded as train() builds it: a random-init backbone (checkpoint
+        torch.manual_seed(int(run_cfg.get("seed", 0)))  # null) is not in the file and must come back the same
+        module = ForecastingModule(run_cfg, from_checkpoint=True)
     module.load_state_dict(ckpt["state_dict"])
     return module, run_cfg
 
