@@ -31,7 +31,8 @@ bench:
   repeats: 10                # timed rounds (round-robin over methods) after `warmup` untimed ones
   warmup: 2
   device: auto               # auto = cuda if available, else cpu
-  memory_jobs: 1             # CPU peak-RSS subprocesses run at a time (RSS is per process; timing is not affected)
+  memory_jobs: 1             # CPU peak-RSS processes run at a time (RSS is per process; timing is not affected)
+  memory_warmup: 1           # forwards before the measured one in each peak-memory process
   output: null               # PATH (a .json file or a directory); null = the Hydra run directory
   seed: 0
   ratios_vs: foresight

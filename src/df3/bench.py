@@ -36,8 +36,8 @@ MEASURES = ("flops", "params", "latency", "memory")
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
           "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
 MEMORY_MEASURE = {
-    "cpu": "peak_rss_mb: peak resident set size during a steady-state forward (VmHWM, reset through "
-           "/proc/self/clear_refs after one warm-up forward) minus the RSS before building the method, less the "
+    "cpu": "peak_rss_mb: peak resident set size during a forward (VmHWM, reset through /proc/self/clear_refs "
+           "after {warmup} warm-up forward(s)) minus the RSS before building the method, less the "
            "growth of file-backed pages (library code), in a fresh process per method: weights + inputs + state + "
            "working memory",
     "cpu_fallback": "peak_rss_mb: ru_maxrss of a fresh process per method (peak over its whole life, "
@@ -468,8 +468,10 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
         rss0, file0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, 0
     pipe = build(cfg, [name], "cpu")[name]
     inputs = pipe.inputs(int(cfg.get("batch_size", 1)), torch.device("cpu"))
+    warmup = int(cfg.get("memory_warmup", 1))
     with torch.inference_mode():
-        pipe.run(inputs, Meter())
+        for _ in range(warmup):
+            pipe.run(inputs, Meter())
         reset = _reset_peak_rss() and _proc_status_kb("VmHWM") is not None
         pipe.run(inputs, Meter())
     if reset:
@@ -477,7 +479,7 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
     else:
         peak, files = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, 0
     return {"peak_mem_mb": (peak - rss0 - files) / 1024,
-            "memory_measure": MEMORY_MEASURE["cpu" if reset else "cpu_fallback"]}
+            "memory_measure": MEMORY_MEASURE["cpu" if reset else "cpu_fallback"].format(warmup=warmup)}
 
 
 # What a peak-RSS child has imported before its baseline RSS is read (a name that fails to import is skipped).
@@ -614,6 +616,10 @@ def _cell(value, ratio, fmt: str, spread=None) -> str:
     return text if ratio is None else f"{text} (×{ratio:.2f})"
 
 
+def _gflops(v: float) -> str:
+    return f"{v:.1f}" if v >= 10 else f"{v:.3g}"
+
+
 def markdown(report: Mapping) -> str:
     """The paper's efficiency columns, each method with its ratio to the baseline; then stages and targets."""
     base = report["ratios_vs"]
@@ -641,7 +647,7 @@ def markdown(report: Mapping) -> str:
                   "|---|" + "---|" * len(stages)]
         for n, r in report["methods"].items():
             b = r.get("flops_breakdown") or {}
-            lines.append(f"| {n} | " + " | ".join(f"{b[s]:.1f}" if s in b else "–" for s in stages) + " |")
+            lines.append(f"| {n} | " + " | ".join(_gflops(b[s]) if s in b else "–" for s in stages) + " |")
         lines.append("")
     if report["targets"]:
         where = report.get("targets_preset")

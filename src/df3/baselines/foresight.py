@@ -48,8 +48,8 @@ class FeaturePCA(nn.Module):
         self.register_buffer("components", torch.empty(dim, in_dim))  # rows orthonormal
         self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
         if not self.components.is_meta:
-            gen = torch.Generator().manual_seed(seed)
-            q, _ = torch.linalg.qr(torch.randn(in_dim, dim, generator=gen))
+            gen = torch.Generator().manual_seed(seed)  # on the CPU whatever the default device: same on every device
+            q, _ = torch.linalg.qr(torch.randn(in_dim, dim, generator=gen, device="cpu"))
             self.components.copy_(q.T)
 
     @torch.no_grad()
