@@ -14,7 +14,7 @@ demo:
   overrides: []
   pretrain_overrides: [experiment=pretrain_tiny]
   segmentation: [experiment=demo, stage=segmentation]
-  forecasting: [experiment=demo, stage=forecasting]
+  forecasting: [experiment=demo, stage=forecasting, stage.feature_cache=true, data.augment=false]
   floors:
     minutes: 15
     short_gap_closed_pct: 60   # DF³ closes this share of the copy-last -> oracle gap (mIoU and MO-mIoU)

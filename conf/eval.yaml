@@ -12,6 +12,7 @@ horizon: both
 stage:
   name: eval
   epochs: 1
+  val_every: 1
 data:            # overrides merged into the checkpoint's data config (null = keep the checkpoint's)
   root: null
   val_batch_size: null

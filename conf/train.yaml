@@ -21,9 +21,9 @@ defaults:
 seed: 0
 # per-stage length and learning rate; experiments set these (the paper: forecasting 400 epochs at 5e-5)
 schedule:
-  pretrain: {epochs: 30, lr: 1.0e-3}
-  segmentation: {epochs: 20, lr: 1.0e-4}
-  forecasting: {epochs: 20, lr: 5.0e-5}
+  pretrain: {epochs: 30, lr: 1.0e-3, val_every: 1}
+  segmentation: {epochs: 20, lr: 1.0e-4, val_every: 1}
+  forecasting: {epochs: 20, lr: 5.0e-5, val_every: 1}
 # the models run on windows of the data image (the paper: 768x1536 as two 768x768 windows); null = whole image
 window:
   size: null

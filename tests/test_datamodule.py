@@ -12,7 +12,7 @@ from df3.data.datamodule import DF3DataModule
 from df3.data.synthetic import MARKER
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "data"
-TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 128]}
+TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 128], "label_all_frames": True}
 
 
 @pytest.fixture(scope="module")
@@ -83,3 +83,14 @@ def test_yaml_configs_instantiate(world, tmp_path):
     real.prepare_data()  # real Cityscapes is never written
     with pytest.raises(ValueError, match="leftImg8bit_sequence/train"):
         real.setup("fit")
+
+
+def test_segmentation_draws_any_labelled_frame_when_asked(world):
+    """label_frames="any": stage-1 items come from every labelled frame of a snippet, not only the 20th."""
+    from df3.data.cityscapes import CityscapesSequences
+
+    ds = CityscapesSequences(world, "train", "segmentation", image_size=(64, 128), label_frames="any", augment=False)
+    drawn = {int(ds[0]["context_frame_ids"][0]) for _ in range(40)}
+    assert len(drawn) > 5 and all(ds[0]["has_label"] for _ in range(3))
+    annotated = CityscapesSequences(world, "train", "segmentation", image_size=(64, 128), augment=False)
+    assert {int(annotated[0]["context_frame_ids"][0]) for _ in range(5)} == {annotated[0]["annotated_frame_id"]}

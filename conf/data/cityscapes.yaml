@@ -20,3 +20,4 @@ max_train_samples: null
 max_val_samples: null
 missing: strict                   # strict: a snippet with a missing frame raises; skip: skip and count it
 pin_memory: true
+label_frames: annotated           # real Cityscapes labels only the 20th frame of each snippet

@@ -19,6 +19,7 @@ max_train_samples: null
 max_val_samples: null
 missing: strict
 pin_memory: false
+label_frames: any                 # stage 1 / pretraining draw any labelled frame of a training snippet
 synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
   seed: 0
   num_sequences: {train: 48, val: 16}
@@ -29,7 +30,7 @@ synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a di
   pedestrian_speed: [0.5, 2.5]
   num_objects: [5, 10]            # per snippet
   class_weights: {car: 0.44, truck: 0.08, bus: 0.08, person: 0.22, rider: 0.18}
-  label_all_frames: false         # also write labels of every frame under gtFine_sequence/
+  label_all_frames: true          # also write labels of every frame under gtFine_sequence/
   cities: {train: [synthtown, simburg], val: [mockholm, pixelton]}
   continuous_cities: [simburg, pixelton]  # recorded as one long run (seq 000000, frame numbers keep counting)
   png_compression: 1

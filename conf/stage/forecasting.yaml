@@ -3,6 +3,7 @@
 stage:
   name: forecasting
   epochs: ${schedule.forecasting.epochs}
+  val_every: ${schedule.forecasting.val_every}  # epochs between validations
   module: df3.lit.forecasting.ForecastingModule
   monitor: val/short/df3/feature_cos
   segmenter_ckpt: null      # a stage-1 checkpoint; without it only feature cosine is reported

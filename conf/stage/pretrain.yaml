@@ -3,6 +3,7 @@
 stage:
   name: pretrain
   epochs: ${schedule.pretrain.epochs}
+  val_every: ${schedule.pretrain.val_every}  # epochs between validations
   module: df3.lit.pretrain.PretrainModule
   monitor: val/miou
   objective: masked_segmentation

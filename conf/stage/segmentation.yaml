@@ -3,6 +3,7 @@
 stage:
   name: segmentation
   epochs: ${schedule.segmentation.epochs}
+  val_every: ${schedule.segmentation.val_every}  # epochs between validations
   module: df3.lit.segmentation.SegmentationModule
   monitor: val/miou
   feature_cache: false      # true needs data.augment=false: L1 features computed once, reused every epoch

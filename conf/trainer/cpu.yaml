@@ -6,7 +6,7 @@ max_steps: -1
 precision: 32-true
 gradient_clip_val: 1.0
 log_every_n_steps: 10
-check_val_every_n_epoch: 1
+check_val_every_n_epoch: ${stage.val_every}
 num_sanity_val_steps: 0
 deterministic: false
 enable_model_summary: false

@@ -252,17 +252,23 @@ class CityscapesSequences(Dataset):
         crop_scale: Sequence[float] = (0.5, 1.0),
         flip_prob: float = 0.5,
         missing: str = "strict",
+        label_frames: str = "annotated",
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
         if mode == "eval" and horizon not in HORIZONS:
             raise ValueError(f"mode 'eval' needs horizon in {sorted(HORIZONS)}, got {horizon!r}")
+        if label_frames not in ("annotated", "any"):
+            raise ValueError(f"unknown label_frames={label_frames!r}; expected 'annotated' or 'any'")
         if missing not in ("strict", "skip"):
             raise ValueError(f"unknown missing={missing!r}; expected 'strict' or 'skip'")
         if len(image_size) != 2:
             raise ValueError(f"image_size must be (H, W), got {image_size!r}")
         self.root = Path(root)
         self.split, self.mode, self.horizon = split, mode, horizon
+        # segmentation mode, label_frames="any": each draw takes a random frame of the snippet that has a label
+        # (gtFine_sequence/, written by the synthetic world's label_all_frames), not only the annotated one
+        self.label_frames = label_frames
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.num_context = int(num_context)
         self.train_strides = tuple(int(s) for s in train_strides)
@@ -334,6 +340,10 @@ class CityscapesSequences(Dataset):
     def _sample_ids(self, snippet: Snippet, rng: np.random.Generator) -> tuple[list[int], list[int], int]:
         a = snippet.annotated
         if self.mode == "segmentation":
+            if self.label_frames == "any":
+                labelled = [f for f in snippet.frame_ids if self._label_path(snippet, f) is not None
+                            and frame_name(snippet.city, snippet.sequence, f) in self._available[snippet.city]]
+                a = int(rng.choice(labelled))
             return [a], [a], 0
         if self.mode == "eval":
             context, targets = protocol_frame_ids(a, self.horizon, self.eval_stride, self.num_context)

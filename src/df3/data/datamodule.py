@@ -90,6 +90,7 @@ class DF3DataModule(L.LightningDataModule):
         eval_stride: int = 3,
         val_batch_size: int | None = None,
         pin_memory: bool = False,
+        label_frames: str = "annotated",
     ) -> None:
         super().__init__()
         if source not in SOURCES:
@@ -120,6 +121,7 @@ class DF3DataModule(L.LightningDataModule):
             "missing": missing,
         }
         self.augment = augment
+        self.label_frames = label_frames  # train split, segmentation mode: "any" labelled frame per draw
         self.num_classes, self.ignore_index = NUM_CLASSES, IGNORE_INDEX
         self.train_set: Dataset | None = None
         self.val_datasets: list[Dataset] | None = None
@@ -138,7 +140,8 @@ class DF3DataModule(L.LightningDataModule):
             ensure_synthetic(self.root, self.synthetic)
         if self.train_set is None and stage in (None, "fit"):
             train = CityscapesSequences(
-                self.root, self.train_split, self.train_mode, augment=self.augment, **self.reader_kwargs
+                self.root, self.train_split, self.train_mode, augment=self.augment,
+                label_frames=self.label_frames, **self.reader_kwargs
             )
             self.train_set = evenly_spaced_subset(train, self.max_train_samples)
         if self.val_datasets is None:
