@@ -10,7 +10,7 @@ defaults:
 
 seed: 0
 schedule:
-  pretrain: {epochs: 12, lr: 2.0e-3}
+  pretrain: {epochs: 30, lr: 2.0e-3}
 backbone:
   checkpoint: null
 data:
@@ -19,6 +19,8 @@ data:
   num_workers: 2
   train_mode: segmentation
   val_sets: [segmentation]
+  label_frames: annotated     # one frame per snippet: 400 distinct scenes
   synthetic:
     seed: 1
     num_sequences: {train: 400, val: 16}
+    label_all_frames: false
