@@ -6,10 +6,10 @@ import json
 import hydra
 import pytest
 import torch
-from conftest import tiny_backbone
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from conftest import tiny_backbone
 from df3.backbone import FrozenViT
 from df3.config import ASSETS_DIR, CONF_DIR
 from df3.probe import layer_scale, patch_attention_entropy, query_reach

@@ -61,7 +61,7 @@ def query_reach(backbone: FrozenViT, frames: torch.Tensor, min_distance: int = 2
     B, T = frames.shape[:2]
     grid = backbone.grid_size(frames.shape[-2:])
     h, w = grid
-    npt, N = backbone.num_prefix_tokens, backbone.num_tokens(grid)
+    npt = backbone.num_prefix_tokens
     ctx = backbone.encode_context(frames)  # [B, T, N, C]
     q_pos, c_pos = backbone.positions(grid, device=ctx.device), backbone.positions(grid, T, device=ctx.device)
     q_rope, c_rope = backbone.rope(q_pos, grid), backbone.rope(c_pos, grid)
