@@ -1,9 +1,10 @@
 """The DPT head DINO-Foresight reads segmentation out of (multi-layer) ViT features with.
 
-Ranftl et al., "Vision Transformers for Dense Prediction" (2021), in the form DINO-Foresight takes from Depth
-Anything: per layer a 1x1 projection and a reassemble to 4x, 2x, 1x, 1/2x of the patch grid; 3x3 convs to
-``features`` channels; four fusion blocks (residual conv units, x2 bilinear upsampling) from coarse to fine; a
-3x3 conv + BN + ReLU + 1x1 classifier at 8x the patch grid, upsampled bilinearly to the label size.
+Ranftl et al., "Vision Transformers for Dense Prediction" (2021), in the Depth Anything form DINO-Foresight's
+code imports: per layer a 1x1 projection and a reassemble to 4x, 2x, 1x, 1/2x of the patch grid; 3x3 convs to
+``features`` channels; four fusion blocks (residual conv units, x2 bilinear upsampling) from coarse to fine. The
+segmentation output here is a 3x3 conv + BN + ReLU + 1x1 classifier at 8x the patch grid, upsampled bilinearly
+to the label size (DINO-Foresight upsamples its logits bicubically).
 """
 
 from __future__ import annotations
