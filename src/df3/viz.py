@@ -68,10 +68,19 @@ def _new_figure(width_px: int, height_px: int, dpi: int = DPI) -> Figure:
     return fig
 
 
-def _save(fig: Figure, path: str | Path) -> Path:
+def _save(fig: Figure, path: str | Path, colors: int | None = None) -> Path:
+    """Write a PNG; ``colors``: quantise to that many palette colours (3-4x smaller files, for docs/)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=fig.dpi, facecolor="white")
+    if colors is None:
+        fig.savefig(path, dpi=fig.dpi, facecolor="white")
+        return path
+    from PIL import Image
+
+    fig.set_facecolor("white")
+    fig.canvas.draw()
+    rgb = Image.fromarray(np.asarray(fig.canvas.buffer_rgba())[..., :3])
+    rgb.quantize(colors, method=Image.Quantize.MEDIANCUT).save(path, optimize=True)
     return path
 
 
@@ -383,12 +392,14 @@ def cost_panel(ax, cost, title: str | None = None):
 
 
 def planner_figure(checkpoint: str | Path, path: str | Path, input: str | Path | None = None, num_frames: int = 12,
-                   rows: int = 3, grid: Sequence[int] = (8, 16), panel_px: int = 200) -> Path:
+                   rows: int = 3, grid: Sequence[int] = (8, 16), panel_px: int = 176,
+                   colors: int | None = 128) -> Path:
     """docs/deployment.md's figure: a snippet streamed through a checkpoint with ``CostMapPlanner`` attached.
 
     One row per shown frame t: the frame with its segmentation, DF³'s forecast segmentations at t+1 and t+3,
     the true frame t+3's own segmentation (oracle), then the cost maps of t, t+1, t+3 and the oracle t+3.
-    ``input`` defaults to the first validation snippet of the checkpoint's own synthetic world.
+    ``input`` defaults to the first validation snippet of the checkpoint's own synthetic world; ``colors``
+    quantises the PNG (None: full colour).
     """
     from df3.cli.runner import build_datamodule, load_forecasting
     from df3.planner import CostMapPlanner
@@ -438,4 +449,4 @@ def planner_figure(checkpoint: str | Path, path: str | Path, input: str | Path |
                 axes[r][c].set_title(titles[c], fontsize=8, pad=2)
         axes[r][0].text(2, 2, f"t={i}", color="white", fontsize=7, va="top",
                         bbox=dict(facecolor="black", alpha=0.5, pad=1, linewidth=0))
-    return _save(fig, path)
+    return _save(fig, path, colors=colors)
