@@ -75,7 +75,9 @@ def test_soft_match_recovers_a_shift_within_the_radius_only(shift, recovered):
     last, prev = _shifted_pair(shift)
     branch = XcorrBranch(64, (12, 12), 32, radii, tau=0.01)
     tokens = lambda m: m.flatten(2).transpose(1, 2)  # noqa: E731
-    v_hist = branch.history(tokens(last), tokens(prev)).unflatten(2, (12, 12))  # [B, R, h, w, C]
+    v_hist, offsets = branch.history(tokens(last), tokens(prev))
+    v_hist = v_hist.unflatten(2, (12, 12))  # [B, R, h, w, C]
+    offsets = offsets.unflatten(1, (12, 12)).unflatten(-1, (len(radii), 2))  # [B, h, w, R, (dx, dy)]
     sy, sx = shift
     # cells whose previous position (y - sy, x - sx) is on the grid (the match can only be found there)
     interior = v_hist[:, :, max(sy, 0):12 + min(sy, 0), max(sx, 0):12 + min(sx, 0)]
@@ -84,6 +86,9 @@ def test_soft_match_recovers_a_shift_within_the_radius_only(shift, recovered):
         err = interior[:, j].norm(dim=-1).mean() / scale
         if r in recovered:
             assert err < 1e-3, (r, err)
+            # where the match was found: (-sx, -sy), so the constant-velocity flow prior is +shift
+            found = offsets[:, max(sy, 0):12 + min(sy, 0), max(sx, 0):12 + min(sx, 0), j]
+            assert torch.allclose(found, torch.tensor([-sx, -sy], dtype=found.dtype).expand_as(found), atol=1e-3)
         else:
             assert err > 0.5, (r, err)
 
@@ -91,7 +96,7 @@ def test_soft_match_recovers_a_shift_within_the_radius_only(shift, recovered):
 def test_soft_match_excludes_out_of_grid_neighbours():
     """A constant map matches itself everywhere, corners included, only if outside cells are not in the softmax."""
     const = torch.randn(1, 1, 1, 16).expand(1, 5, 6, 16).contiguous()
-    matched = local_soft_match(const, const, (1, 3), torch.tensor([2.0, 2.0]))  # tau = e^2: near-uniform weights
+    matched, _ = local_soft_match(const, const, (1, 3), torch.tensor([2.0, 2.0]))  # tau = e^2: near-uniform weights
     for m in matched:
         assert torch.allclose(m, const, atol=1e-5)
 
@@ -101,7 +106,7 @@ def test_soft_match_equals_a_dense_reference():
     h, w, c = 5, 7, 8
     last, prev = torch.randn(2, h, w, c), torch.randn(2, h, w, c)
     radii, log_tau = (1, 3, 8), torch.tensor([0.3, 0.1, 0.5]).log()
-    ours = local_soft_match(last, prev, radii, log_tau)
+    ours, _ = local_soft_match(last, prev, radii, log_tau)
     ys, xs = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
     ys, xs = ys.flatten(), xs.flatten()
     normed = lambda t: torch.nn.functional.normalize(t.flatten(1, 2), dim=-1)  # noqa: E731
@@ -134,7 +139,7 @@ def test_cross_correlation_is_memory_sane_at_paper_scale():
         log_tau = torch.zeros(4, requires_grad=True)
         last, prev = torch.empty(1, h, w, C), torch.empty(1, h, w, C)
         with _LargestTensor() as probe:
-            sum(m.sum() for m in local_soft_match(last, prev, (1, 2, 4, 8), log_tau)).backward()
+            sum(m.sum() for m in local_soft_match(last, prev, (1, 2, 4, 8), log_tau)[0]).backward()
     assert (h + 2 * R) * (w + 2 * R) * C == probe.largest  # the padded map of frame T-1 is the largest tensor
     assert probe.largest < (h * w) ** 2 and probe.largest < (2 * R + 1) ** 2 * h * w * C / 100
 
@@ -201,3 +206,16 @@ def test_prefix_extrapolator_can_forecast_constant_velocity():
         ext.alpha.fill_(1.0)
     last, prev = torch.randn(2, 3, 16), torch.randn(2, 3, 16)
     assert torch.allclose(ext(torch.randn(2, 3, 16), last, prev), last + (last - prev), atol=1e-6)
+
+
+def test_flow_from_xcorr_starts_at_the_constant_velocity_prior():
+    """With flow_from_xcorr, an untrained MACF warps f_T by the motion seen from T-1 to T (df3's extension)."""
+    from df3.fusion import build_fusion
+
+    last, prev = _shifted_pair((0, 1), c=32)  # the content moved one cell right from T-1 to T
+    tokens = lambda m: m.flatten(2).transpose(1, 2)  # noqa: E731
+    fusion = build_fusion({"name": "warp_xcorr", "radii": [1, 2], "tau": 0.01, "flow_from_xcorr": True}, 32,
+                          (12, 12), 0, 4)
+    _, offsets = fusion.xcorr(tokens(last), tokens(prev))
+    flow = fusion.warp.flow(torch.randn(1, 144, 32), offsets).unflatten(1, (12, 12))
+    assert torch.allclose(flow[:, :, 1:], torch.tensor([1.0, 0.0]).expand_as(flow[:, :, 1:]), atol=1e-3)

@@ -34,21 +34,32 @@ class WarpBranch(nn.Module):
     """Delta p = MLP_flow(q_patch); M_warp = MLP_warp(warp(f_T, Delta p) - q_patch), MLP_warp(x) = x + mlp(x).
 
     Starts with zero flow and MLP_warp = identity, so M_warp = f_T - q_patch at init.
+
+    ``motion_dim`` > 0 (df3's extension, off in the paper's formulation): the flow also reads the cross-correlation's
+    historical match offsets, Delta p = P(d_hist) + MLP_flow([q_patch, d_hist]), with P starting at the
+    constant-velocity prior -mean over radii of d_hist (content keeps moving as it moved from T-1 to T).
     """
 
-    def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int):
+    def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0):
         super().__init__()
         self.grid = tuple(grid)
-        self.mlp_flow = MLP([dim], hidden_dim, 2, zero_init=True)
+        self.mlp_flow = MLP([dim] + ([motion_dim] if motion_dim else []), hidden_dim, 2, zero_init=True)
         self.mlp_warp = MLP([dim], hidden_dim, dim, zero_init=True)
+        self.prior = None
+        if motion_dim:  # (dx, dy) per radius -> (dx, dy): minus their mean
+            self.prior = nn.Linear(motion_dim, 2, bias=False)
+            with torch.no_grad():
+                self.prior.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
 
-    def flow(self, q_patch: torch.Tensor) -> torch.Tensor:
-        # q_patch: [B, hw, C] -> flow [B, hw, 2] = (dx, dy) in patches
-        return self.mlp_flow(q_patch)
+    def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
+        # q_patch: [B, hw, C], motion: [B, hw, 2R] or None -> flow [B, hw, 2] = (dx, dy) in patches
+        if self.prior is None:
+            return self.mlp_flow(q_patch)
+        return self.prior(motion) + self.mlp_flow(q_patch, motion)
 
-    def forward(self, q_patch: torch.Tensor, last: torch.Tensor) -> torch.Tensor:
+    def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]
-        warped = to_tokens(warp(to_map(last, self.grid), to_map(self.flow(q_patch), self.grid)))
+        warped = to_tokens(warp(to_map(last, self.grid), to_map(self.flow(q_patch, motion), self.grid)))
         offset = warped - q_patch
         return offset + self.mlp_warp(offset)
 

@@ -2,6 +2,10 @@
 
 patch = q + sigmoid(G(q)) * MLP_fuse([M_warp, M_xcorr]), MLP_fuse([a, m]) = a + mlp([a, m]) (starts at M_warp,
 i.e. at f_T warped by a zero flow minus q: an untrained forecaster is copy-last up to the gate, sigmoid(4) = 0.98).
+
+``flow_from_xcorr`` (df3's extension; false = the paper's Delta p = MLP_flow(q)): the flow also reads the
+correlation branch's match offsets and starts at the constant-velocity prior, so an untrained forecaster is
+"keep moving as from T-1 to T" instead of copy-last.
 """
 
 from __future__ import annotations
@@ -19,9 +23,11 @@ class WarpXcorrFusion(ContextFusion):
     """Motion-aware context fusion (MACF): coarse flow warping + fine-grained latent cross-correlation."""
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
-                 radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0):
+                 radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0,
+                 flow_from_xcorr: bool = False):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim)
-        self.warp = WarpBranch(dim, self.grid, self.hidden_dim)
+        self.flow_from_xcorr = bool(flow_from_xcorr)
+        self.warp = WarpBranch(dim, self.grid, self.hidden_dim, 2 * len(radii) if flow_from_xcorr else 0)
         self.xcorr = XcorrBranch(dim, self.grid, self.hidden_dim, radii, tau)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)
@@ -29,6 +35,6 @@ class WarpXcorrFusion(ContextFusion):
     def fuse_patch(self, q_patch, context):
         # q_patch: [B, hw, C]; context: [B, T, N, C] -> [B, hw, C]
         frames = self.patches(context)
-        m_warp = self.warp(q_patch, frames[:, -1])
-        m_xcorr = self.xcorr(frames[:, -1], frames[:, -2])
+        m_xcorr, offsets = self.xcorr(frames[:, -1], frames[:, -2])
+        m_warp = self.warp(q_patch, frames[:, -1], offsets if self.flow_from_xcorr else None)
         return q_patch + self.gate(q_patch) * (m_warp + self.mlp_fuse(m_warp, m_xcorr))

@@ -36,12 +36,13 @@ def _spread_band(band: torch.Tensor, length: int) -> torch.Tensor:
 
 
 def local_soft_match(last: torch.Tensor, prev: torch.Tensor, radii: Sequence[int],
-                     log_tau: torch.Tensor) -> list[torch.Tensor]:
+                     log_tau: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """Soft-match ``prev`` to ``last`` in local windows, one result per radius.
 
     last (f_T), prev (f_{T-1}): [B, h, w, C] (tokens on their grid); log_tau: [len(radii)] -> matched previous
-    features, [B, h, w, C] each. Offsets beyond the grid are never inside it, so the window is clipped to
-    (h - 1, w - 1): the same result with less work.
+    features, [B, h, w, C] each, and the expected offset (dx, dy) of the match under the same softmax,
+    [B, h, w, 2] each (where in T-1 the content of each cell of T came from, in patches). Offsets beyond the grid
+    are never inside it, so the window is clipped to (h - 1, w - 1): the same result with less work.
     """
     B, h, w, C = last.shape
     py, px = min(max(radii), h - 1), min(max(radii), w - 1)
@@ -57,7 +58,7 @@ def local_soft_match(last: torch.Tensor, prev: torch.Tensor, radii: Sequence[int
     in_y = ((ys[None] + dys[:, None]) >= 0) & ((ys[None] + dys[:, None]) < h)  # [2py+1, h]
     in_x = ((xs[:, None] + dxs[None]) >= 0) & ((xs[:, None] + dxs[None]) < w)  # [w, 2px+1]
     inside = in_y[:, :, None, None] & in_x[None, None]  # [dy, h, w, dx]
-    weights, spans = [], []
+    weights, spans, offsets = [], [], []
     for j, r in enumerate(radii):
         ry, rx = min(r, py), min(r, px)
         dy_sl, dx_sl = slice(py - ry, py + ry + 1), slice(px - rx, px + rx + 1)
@@ -66,6 +67,8 @@ def local_soft_match(last: torch.Tensor, prev: torch.Tensor, radii: Sequence[int
         logits = logits.movedim(1, -2)  # [B, h, w, dy, dx]: one softmax over the whole window
         weights.append(logits.flatten(-2).softmax(-1).unflatten(-1, (2 * ry + 1, 2 * rx + 1)))
         spans.append((ry, rx))
+        wy, wx = dys[py - ry: py + ry + 1].to(last.dtype), dxs[px - rx: px + rx + 1].to(last.dtype)
+        offsets.append(torch.stack([(weights[-1].sum(-2) * wx).sum(-1), (weights[-1].sum(-1) * wy).sum(-1)], -1))
     matched = [torch.zeros_like(last) for _ in radii]
     for dy in range(-py, py + 1):
         row = prev_p[:, py + dy: py + dy + h]  # [B, h, L, C]: the padded rows y + dy
@@ -73,7 +76,7 @@ def local_soft_match(last: torch.Tensor, prev: torch.Tensor, radii: Sequence[int
             if abs(dy) <= ry:
                 band = F.pad(weights[j][:, :, :, dy + ry], (px - rx, px - rx))  # [B, h, w, 2px+1]
                 matched[j] = matched[j] + _spread_band(band, L) @ row
-    return matched
+    return matched, offsets
 
 
 class XcorrBranch(nn.Module):
@@ -90,15 +93,18 @@ class XcorrBranch(nn.Module):
         self.log_tau = nn.Parameter(torch.full((len(radii),), math.log(tau)))
         self.mlp_xcorr = MLP([dim] * len(radii), hidden_dim, dim)
 
-    def history(self, last: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
-        # last (f_T), prev (f_{T-1}) patch tokens: [B, hw, C] -> V_hist [B, R, hw, C], one per radius
-        matched = local_soft_match(last.unflatten(1, self.grid), prev.unflatten(1, self.grid), self.radii,
-                                   self.log_tau)
-        return torch.stack([last - m.flatten(1, 2) for m in matched], 1)
+    def history(self, last: torch.Tensor, prev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # last (f_T), prev (f_{T-1}) patch tokens: [B, hw, C] -> V_hist [B, R, hw, C] and the matches' expected
+        # offsets [B, hw, 2R] ((dx, dy) per radius, in patches), one per radius
+        matched, offsets = local_soft_match(last.unflatten(1, self.grid), prev.unflatten(1, self.grid),
+                                            self.radii, self.log_tau)
+        return (torch.stack([last - m.flatten(1, 2) for m in matched], 1),
+                torch.cat([o.flatten(1, 2) for o in offsets], -1))
 
-    def forward(self, last: torch.Tensor, prev: torch.Tensor) -> torch.Tensor:
-        # -> M_xcorr [B, hw, C]
-        return self.mlp_xcorr(*self.history(last, prev).unbind(1))
+    def forward(self, last: torch.Tensor, prev: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # -> M_xcorr [B, hw, C], match offsets [B, hw, 2R]
+        v_hist, offsets = self.history(last, prev)
+        return self.mlp_xcorr(*v_hist.unbind(1)), offsets
 
 
 @register_fusion("xcorr")
@@ -121,5 +127,5 @@ class XcorrFusion(ContextFusion):
         frames = self.patches(context)
         last = frames[:, -1]
         offset = last - q_patch
-        m_xcorr = self.xcorr(last, frames[:, -2])
+        m_xcorr, _ = self.xcorr(last, frames[:, -2])
         return q_patch + self.gate(q_patch) * (offset + self.mlp_fuse(offset, m_xcorr))
