@@ -10,8 +10,8 @@ defaults:
 
 seed: 0
 schedule:
-  segmentation: {epochs: 50, lr: 1.0e-3, val_every: 25}
-  forecasting: {epochs: 60, lr: 1.0e-3, val_every: 30}
+  segmentation: {epochs: 50, lr: 1.0e-3, val_every: 50}
+  forecasting: {epochs: 60, lr: 1.0e-3, val_every: 60}
 data:
   batch_size: 8
   num_workers: 0          # decoding 128x256 PNGs is cheap; no worker processes competing for 2 cores

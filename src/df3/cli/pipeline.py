@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import logging
 import shutil
 import sys
@@ -13,8 +12,9 @@ from pathlib import Path
 from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
-from df3.cli.runner import evaluate, train
+from df3.cli.runner import train
 from df3.results import gap_closed, rows_table, write_results
+from df3.viz import demo_figures
 
 log = logging.getLogger("df3.demo")
 
@@ -67,52 +67,43 @@ def run_demo(cfg: DictConfig) -> dict:
     shutil.copyfile(res["checkpoint"], ckpt_dir / "forecaster.ckpt")
     configs["forecasting"] = res["module"].cfg
 
-    log.info("evaluating oracle / copy-last / DF³ at t+1 and t+3")
-    ev_cfg = compose(config_name="eval", overrides=[f"checkpoint={ckpt_dir / 'forecaster.ckpt'}", "horizon=both",
-                                                   f"output_dir={out / 'eval'}"])
-    rows = evaluate(ev_cfg)["rows"]
+    # stage 2 validates once, after its last epoch, on the val split at t+1 and t+3 with oracle, copy-last and
+    # DF³ through the frozen stage-1 segmenter: those are the demo's rows (df3-eval on forecaster.ckpt gives
+    # the same numbers, tests/test_pipeline.py checks it)
+    rows = res["rows"]
 
-    figures = _figures(out, ckpt_dir)
+    efficiency = _efficiency(configs["forecasting"])
+    figures = [str(p) for p in demo_figures(ckpt_dir, out / "figures")]
     minutes = (time.time() - t0) / 60
     checks = check_floors(rows, minutes, d.floors)
-    write_results(out, rows, configs, efficiency=_efficiency(configs["forecasting"]),
+    write_results(out, rows, configs, efficiency=efficiency,
                   extra={"floors": checks, "minutes": round(minutes, 2), "figures": figures},
                   title="df3 demo (embedded default: synthetic world, shipped small ViT)")
-    lines = [rows_table(rows), "", f"finished in {minutes:.1f} min; results in {out}", "floors:"]
-    lines += [f"  [{'ok' if c['met'] else 'MISSED'}] {c['floor']}: {c['value']}" for c in checks]
-    text = "\n".join(lines)
-    (out / "results.md").write_text((out / "results.md").read_text() + "\n## floors\n\n" + "\n".join(lines[-len(checks):])
-                                    + "\n")
-    print(text, flush=True)
+    floors = [f"  [{'ok' if c['met'] else 'MISSED'}] {c['floor']}: {c['value']}" for c in checks]
+    with open(out / "results.md", "a") as f:
+        f.write("\n## floors\n\n" + "\n".join(floors) + "\n")
+    print("\n".join([rows_table(rows), "", f"finished in {minutes:.1f} min; results in {out}", "floors:", *floors]),
+          flush=True)
     if d.strict and not all(c["met"] for c in checks):
         sys.exit(1)
     return {"rows": rows, "floors": checks}
 
 
 def _efficiency(run_cfg: Mapping) -> dict:
-    """GFLOPs and parameters of each row's method at the demo's size (counted on the meta device)."""
-    try:
-        from df3.bench import efficiency_for_config
-    except ImportError:
-        return {}
-    try:
-        return efficiency_for_config(run_cfg)
-    except Exception as err:  # efficiency is a report, never a reason to lose the demo's results
-        log.warning("efficiency count skipped: %s", err)
-        return {"error": str(err)}
+    """GFLOPs and parameters per forecast of each row's method at the demo's size (df3-bench, meta device)."""
+    from df3.bench import run_bench
 
-
-def _figures(out: Path, ckpt_dir: Path) -> list[str]:
-    try:
-        from df3.viz import demo_figures
-    except ImportError:
-        return []
-    try:
-        return [str(p) for p in demo_figures(ckpt_dir, out / "figures")]
-    except Exception as err:
-        log.warning("figures skipped: %s", err)
-        return []
-
-
-if __name__ == "__main__":
-    print(json.dumps({"usage": "df3-demo [demo.pretrain=true] [demo.overrides=[...]]"}))
+    cfg = compose(config_name="bench", overrides=["bench=small", "bench.measure=[flops,params]",
+                                                  "bench.only=[df3_warp_xcorr,df3_streaming,copy_last,foresight]"])
+    bench = OmegaConf.to_container(cfg.bench, resolve=True)
+    bench.update(backbone={k: run_cfg["backbone"][k] for k in ("source", "name", "context_layer", "model_kwargs")}
+                 | {"checkpoint": None}, image_size=list(run_cfg["data"]["image_size"]),
+                 window=list(run_cfg.get("window", {}).get("size") or run_cfg["data"]["image_size"]),
+                 segmenter={"num_queries": run_cfg["segmenter"]["num_queries"]})
+    bench["fusions"]["warp_xcorr"] = dict(run_cfg["fusion"])
+    report = run_bench(bench, None, echo=False)
+    keep = ("gflops", "params_total", "params_trainable")
+    rows = {"df3_warp_xcorr": "df3", "df3_streaming": "df3_streaming", "copy_last": "copy_last",
+            "foresight": "foresight"}
+    return {row: {k: report["methods"][m][k] for k in keep} for m, row in rows.items()} | {
+        "note": "df3-bench bench=small measure=[flops,params] at the demo's backbone, image and query count"}
