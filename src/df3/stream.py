@@ -103,7 +103,8 @@ def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype | None:
 
 
 def as_rgb_uint8(frame: np.ndarray | torch.Tensor) -> np.ndarray:
-    """One RGB frame as [H, W, 3] uint8: numpy HxWx3 uint8, or a tensor [3, H, W] (uint8, or float in [0, 1])."""
+    """One RGB frame as [H, W, 3] uint8: numpy HxWx3 uint8, or a tensor [3, H, W] (uint8, or float in [0, 1],
+    rounded to 8 bits: the training frames are 8-bit PNGs, and the loader's resize works on uint8)."""
     if isinstance(frame, torch.Tensor):
         if frame.dim() != 3 or frame.shape[0] != 3:
             raise ValueError(f"push(frame): a tensor frame must be [3, H, W] RGB, got shape {tuple(frame.shape)}")
