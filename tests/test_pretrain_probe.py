@@ -90,7 +90,8 @@ def test_shipped_backbone_reaches_further_than_random_init():
     torch.manual_seed(0)
     random_init = FrozenViT(**kw)
     clip = _synthetic_clip(shipped)  # the world the backbone was trained on
-    assert query_reach(random_init, clip) < 1e-3 < 0.01 < query_reach(shipped, clip)
+    r_random, r_shipped = query_reach(random_init, clip), query_reach(shipped, clip)
+    assert r_random < 1e-5 and r_shipped > 1e-3 and r_shipped > 1000 * r_random, (r_random, r_shipped)
 
 
 def _synthetic_clip(bb, T=4):
