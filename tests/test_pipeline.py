@@ -185,3 +185,18 @@ def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg
     two = json.loads((tmp_path / "double" / "results.json").read_text())["rows"]
     for a, b in zip(one, two, strict=True):
         assert a["method"] == b["method"] and a["miou"] == pytest.approx(b["miou"], abs=1e-4)
+
+
+def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir):
+    """stage=foresight: PCA fit, predictor + DPT head steps, and its rows in results.json."""
+    from df3.cli.runner import train
+
+    cfg = compose_train(["stage=foresight", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
+                         "backbone.model_kwargs.depth=4", "model.layers=[1,2,3,4]", "model.pca_dim=32", "model.depth=1", "model.hidden_dim=48", "model.num_heads=2",
+                         "stage.pca_batches=1", "stage.dpt.features=16", "stage.dpt.out_channels=[8,16,32,32]",
+                         "trainer.max_steps=2", "data.val_sets=[eval_short]"])
+    out = train(cfg)
+    assert out["global_step"] == 2 and bool(out["module"].forecaster.pca.fitted)
+    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    assert {r["method"] for r in rows} == {"oracle", "copy_last", "foresight"}
+    assert all(0 <= r["miou"] <= 100 for r in rows)
