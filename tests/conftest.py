@@ -4,14 +4,20 @@ timm's random init sets every layer scale to 1e-5 (each block is the identity to
 let a faithfulness or masking test pass without testing anything. ``mixing`` sets them to 0.5.
 """
 
-import os
-
 import pytest
 import torch
 
 from df3.backbone import FrozenViT
 
-torch.set_num_threads(max(1, min(2, os.cpu_count() or 1)))
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Tests run tiny ops: on a shared 2-core machine two OpenMP threads spin-wait on each other (measured 4-30x
+    slower than one). Subprocesses the tests start (the CLIs) keep torch's default."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 TINY = {
     "dinov3": ("timm", "vit_small_patch16_dinov3", dict(embed_dim=64, depth=4, num_heads=2)),

@@ -16,13 +16,6 @@ from df3.losses import FeatureLoss
 IMAGE = (64, 96)  # tiny backbone, patch 16 -> grid 4 x 6
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny ops on a shared 2-core machine: two OpenMP threads spin-wait on each other (10x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def randomise(module: torch.nn.Module, std: float = 0.2, seed: int = 0) -> torch.nn.Module:

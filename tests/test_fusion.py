@@ -17,13 +17,6 @@ from df3.losses import FeatureLoss
 FUSION_CONFIGS = sorted((CONF_DIR / "fusion").glob("*.yaml"))
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny ops on a shared 2-core machine: two OpenMP threads spin-wait on each other (10x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 # --- warp ----------------------------------------------------------------------------------------------

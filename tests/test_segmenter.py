@@ -19,13 +19,6 @@ from df3.segmenter import EoMTSegmenter, MaskClassificationLoss, semantic_target
 CLASSES = (0, 2, 10, 13)  # road, building, sky, car
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Tiny tensors: on a shared 2-core machine a second intra-op thread mostly spins (10x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def _seg(bb, image_size=(64, 128), num_queries=16, **kwargs):

@@ -27,13 +27,6 @@ NUM_FRAMES, H, W = 12, 64, 128
 WINDOWED = ["window.size=[64,64]", "window.stride=[64,32]"]
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny ops on a shared 2-core machine: two OpenMP threads spin-wait on each other."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def tiny_cfg(tmp: Path, *extra: str) -> dict:

@@ -6,15 +6,6 @@ import torch
 from test_forecaster import context_of, forecaster
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """Tiny ops on a shared 2-core machine: two OpenMP threads spin-wait on each other (10x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.mark.parametrize("context_attention", ["joint", "frame"])
 def test_streaming_equals_forward_on_the_same_window(context_attention):
     fc = forecaster(context_attention)  # random fusion weights: the queries shape the forecast

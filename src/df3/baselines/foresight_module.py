@@ -13,14 +13,13 @@ import hydra
 import lightning as L
 import torch
 import torch.nn.functional as F
-from torch import nn
-from torchmetrics import MeanMetric
 
 from df3.baselines.dpt import DPTHead
 from df3.baselines.foresight import ForesightForecaster
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
 from df3.lit.common import (
     FrozenBackboneCheckpoint,
+    PaperRows,
     build_backbone,
     check_finite,
     clip_windows,
@@ -31,7 +30,6 @@ from df3.lit.common import (
     window_of,
 )
 from df3.lit.forecasting import HORIZON_OF_VAL_SET
-from df3.metrics import SegmentationMetrics
 
 ROWS = ("oracle", "copy_last", "foresight")  # all read out by the same DPT head
 
@@ -60,8 +58,7 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
                             patch_size=self.backbone.patch_size, **dict(cfg["stage"].get("dpt") or {}))
         self.pca_batches = int(cfg["stage"].get("pca_batches", 8))
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in cfg["data"]["val_sets"] if v in HORIZON_OF_VAL_SET]
-        self.seg_metrics = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in ROWS})
-        self.cosines = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in ROWS[1:]})
+        self.paper_rows = PaperRows(self.horizons, ROWS)
         self.rows: list[dict] = []
 
     # --- features ----------------------------------------------------------------------------------------
@@ -115,25 +112,11 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
         for method, f in feats.items():
             if method != "oracle":
                 cos = F.cosine_similarity(f, target, dim=-1).mean()
-                self.cosines[f"{horizon}_{method}"].update(cos, bsz)
-            self.seg_metrics[f"{horizon}_{method}"].update(self.segment(f, layout).argmax(1), batch["label"])
+                self.paper_rows.update_cosine(horizon, method, cos, bsz)
+            self.paper_rows.update_segmentation(horizon, method, self.segment(f, layout).argmax(1), batch["label"])
 
     def on_validation_epoch_end(self):
-        rows = []
-        for h in self.horizons:
-            for method in ROWS:
-                row = {"method": method, "horizon": h}
-                if method != "oracle":
-                    row["feature_cos"] = float(self.cosines[f"{h}_{method}"].compute())
-                    self.cosines[f"{h}_{method}"].reset()
-                m = self.seg_metrics[f"{h}_{method}"].compute()
-                row.update(miou=float(m["miou"]), mo_miou=float(m["mo_miou"]))
-                self.seg_metrics[f"{h}_{method}"].reset()
-                rows.append(row)
-                for k in ("miou", "mo_miou", "feature_cos"):
-                    if k in row:
-                        self.log(f"val/{h}/{method}/{k}", row[k], prog_bar=(method == "foresight" and k == "miou"))
-        self.rows = rows
+        self.rows = self.paper_rows.compute(self, prog_bar_method="foresight")
 
     def configure_optimizers(self):
         o = self.cfg["stage"]["optim"]

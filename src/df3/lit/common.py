@@ -10,6 +10,7 @@ import hydra
 import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torch import nn
 
 from df3.backbone import FrozenViT
 from df3.data.windows import WindowLayout, split_windows, stitch_windows
@@ -139,3 +140,46 @@ def frame_keys(batch: Mapping, field: str, num_windows: int) -> list[str]:
             for t in range(ids.shape[1]):
                 keys.append(f"{batch['city'][b]}/{batch['sequence'][b]}/{int(ids[b, t])}/w{w}")
     return keys
+
+
+class PaperRows(nn.Module):
+    """The rows of the paper's tables for every horizon, scored on the same samples in one pass: feature cosine
+    to the true target (every method but the oracle) and mIoU / MO-mIoU (when a read-out exists). torchmetrics
+    keeps the states, so DDP processes are synced. ``methods[0]`` is the oracle."""
+
+    def __init__(self, horizons, methods, scored: bool = True):
+        super().__init__()
+        from torchmetrics import MeanMetric
+
+        from df3.metrics import SegmentationMetrics
+
+        self.horizons, self.methods, self.scored = list(horizons), list(methods), scored
+        self.seg = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in self.methods})
+        self.cos = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in self.methods[1:]})
+
+    def update_cosine(self, horizon: str, method: str, cosine: torch.Tensor, weight: int) -> None:
+        self.cos[f"{horizon}_{method}"].update(cosine, weight)
+
+    def update_segmentation(self, horizon: str, method: str, pred: torch.Tensor, label: torch.Tensor) -> None:
+        # pred, label: [B, H, W]
+        self.seg[f"{horizon}_{method}"].update(pred, label)
+
+    def compute(self, module: L.LightningModule, prog_bar_method: str) -> list[dict]:
+        """Rows ``{method, horizon, feature_cos, miou, mo_miou}``; logs ``val/<horizon>/<method>/<key>``, resets."""
+        rows = []
+        for h in self.horizons:
+            for method in self.methods:
+                row = {"method": method, "horizon": h}
+                if method != self.methods[0]:
+                    row["feature_cos"] = float(self.cos[f"{h}_{method}"].compute())
+                    self.cos[f"{h}_{method}"].reset()
+                if self.scored:
+                    m = self.seg[f"{h}_{method}"].compute()
+                    row.update(miou=float(m["miou"]), mo_miou=float(m["mo_miou"]))
+                    self.seg[f"{h}_{method}"].reset()
+                rows.append(row)
+                for k in ("miou", "mo_miou", "feature_cos"):
+                    if k in row:
+                        module.log(f"val/{h}/{method}/{k}", row[k],
+                                   prog_bar=(method == prog_bar_method and k != "mo_miou"))
+        return rows

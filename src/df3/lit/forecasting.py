@@ -14,12 +14,11 @@ import hydra
 import lightning as L
 import torch
 import torch.nn.functional as F
-from torch import nn
-from torchmetrics import MeanMetric
 
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
+    PaperRows,
     build_backbone,
     check_finite,
     clip_windows,
@@ -29,7 +28,6 @@ from df3.lit.common import (
     stitch,
     window_of,
 )
-from df3.metrics import SegmentationMetrics
 
 HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
 METHODS = ("oracle", "copy_last", "df3")
@@ -88,8 +86,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
                     raise RuntimeError(f"segmenter checkpoint {seg_ckpt} does not fit its own config: {bad[:5]}")
             self.segmenter.requires_grad_(False).eval()
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in cfg["data"]["val_sets"] if v in HORIZON_OF_VAL_SET]
-        self.seg_metrics = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in METHODS})
-        self.cosines = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in METHODS[1:]})
+        self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None)
         self.cache = FeatureCache() if cfg["stage"].get("feature_cache") else None
         self.rows: list[dict] = []
 
@@ -136,31 +133,16 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
         npt = self.backbone.num_prefix_tokens
         bsz = batch["frames"].shape[0]
         for method in METHODS[1:]:
-            self.cosines[f"{horizon}_{method}"].update(patch_cosine(tokens[method], target, npt).mean(), bsz)
+            self.paper_rows.update_cosine(horizon, method, patch_cosine(tokens[method], target, npt).mean(), bsz)
         if self.segmenter is None:
             return
         label = batch["label"]
         for method, t in tokens.items():
             logits = stitch(self.segmenter.semantic_logits(t, self.window), layout)
-            self.seg_metrics[f"{horizon}_{method}"].update(logits.argmax(1), label)
+            self.paper_rows.update_segmentation(horizon, method, logits.argmax(1), label)
 
     def on_validation_epoch_end(self):
-        rows = []
-        for h in self.horizons:
-            for method in METHODS:
-                row = {"method": method, "horizon": h}
-                if method != "oracle":
-                    row["feature_cos"] = float(self.cosines[f"{h}_{method}"].compute())
-                    self.cosines[f"{h}_{method}"].reset()
-                if self.segmenter is not None:
-                    m = self.seg_metrics[f"{h}_{method}"].compute()
-                    row.update(miou=float(m["miou"]), mo_miou=float(m["mo_miou"]))
-                    self.seg_metrics[f"{h}_{method}"].reset()
-                rows.append(row)
-                for k in ("miou", "mo_miou", "feature_cos"):
-                    if k in row:
-                        self.log(f"val/{h}/{method}/{k}", row[k], prog_bar=(method == "df3" and k != "mo_miou"))
-        self.rows = rows
+        self.rows = self.paper_rows.compute(self, prog_bar_method="df3")
 
     def configure_optimizers(self):
         o = self.cfg["stage"]["optim"]
