@@ -200,3 +200,22 @@ def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir):
     rows = json.loads((tmp_path / "results.json").read_text())["rows"]
     assert {r["method"] for r in rows} == {"oracle", "copy_last", "foresight"}
     assert all(0 <= r["miou"] <= 100 for r in rows)
+
+
+def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
+    """df3-demo end to end on a much smaller preset: both stages, the rows, floors, efficiency and figures."""
+    small = [*TINY, "backbone.model_kwargs.depth=4", f"paths.data_dir={data_dir}", "schedule.segmentation.epochs=1", "schedule.forecasting.epochs=1",
+             "schedule.segmentation.val_every=1", "schedule.forecasting.val_every=1"]
+    overrides = "demo.overrides=[" + ",".join(f'"{o}"' for o in small) + "]"
+    out = run_cli("df3-demo", overrides, "demo.output_dir=demo", cwd=tmp_path).stdout
+    assert "floors:" in out and "Oracle" in out
+    demo = tmp_path / "demo"
+    results = json.loads((demo / "results.json").read_text())
+    assert {(r["method"], r["horizon"]) for r in results["rows"]} == {
+        (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
+    assert {c["floor"].split(" ")[0] for c in results["floors"]} >= {"finishes", "short-term", "mid-term"}
+    assert results["efficiency"]["df3"]["gflops"] > results["efficiency"]["copy_last"]["gflops"] > 0
+    for name in ("segmenter.ckpt", "forecaster.ckpt"):
+        assert (demo / "checkpoints" / name).is_file()
+    assert sorted(p.name for p in (demo / "figures").glob("*.png")) == ["feature_pca.png", "fig4.png",
+                                                                        "training_curves.png"]

@@ -56,7 +56,7 @@ def run_demo(cfg: DictConfig) -> dict:
     if d.pretrain:
         backbone_file = ckpt_dir / "backbone.safetensors"
         res = _stage("pretrain", [*d.pretrain_overrides, *common, f"stage.export={backbone_file}"], out)
-        configs["pretrain"] = OmegaConf.to_container(res["module"].hparams["cfg"])
+        configs["pretrain"] = res["module"].cfg
         common.append(f"backbone.checkpoint={backbone_file}")
 
     res = _stage("segmentation", [*d.segmentation, *common], out)
