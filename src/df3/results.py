@@ -14,10 +14,10 @@ from pathlib import Path
 METHOD_NAMES = {"oracle": "Oracle (upper bound)", "copy_last": "Copy-last", "df3": "DF³", "foresight": "DINO-Foresight-style"}
 
 
-def _fmt(v, digits: int = 1) -> str:
+def _fmt(v) -> str:
     if v is None or (isinstance(v, float) and math.isnan(v)):
         return "–"
-    return f"{v:.{digits}f}" if isinstance(v, float) else str(v)
+    return f"{v:.1f}" if isinstance(v, float) else str(v)
 
 
 def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:

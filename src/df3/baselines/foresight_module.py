@@ -20,14 +20,12 @@ from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
 from df3.lit.common import (
     FrozenBackboneCheckpoint,
     PaperRows,
-    build_backbone,
     check_finite,
     clip_windows,
     label_windows,
     paper_optimizer,
     plain,
     stitch,
-    window_of,
 )
 from df3.lit.forecasting import HORIZON_OF_VAL_SET
 
@@ -46,10 +44,7 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
     def __init__(self, cfg: Mapping):
         super().__init__()
         cfg = plain(cfg)
-        self.save_hyperparameters({"cfg": cfg})
-        self.cfg = cfg
-        self.window, self.stride = window_of(cfg)
-        self.backbone = build_backbone(cfg)
+        self.init_stage(cfg)
         self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
                                                   _convert_="all")
         if not isinstance(self.forecaster, ForesightForecaster):

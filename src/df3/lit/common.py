@@ -11,9 +11,11 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 from torch import nn
+from torchmetrics import MeanMetric
 
 from df3.backbone import FrozenViT
 from df3.data.windows import WindowLayout, split_windows, stitch_windows
+from df3.metrics import SegmentationMetrics
 
 
 def plain(cfg) -> dict:
@@ -45,6 +47,14 @@ class FrozenBackboneCheckpoint:
 
     Saving drops every backbone tensor; loading accepts exactly those as missing and names anything else.
     """
+
+    def init_stage(self, cfg: dict) -> None:
+        """What every stage on the frozen backbone starts with: the resolved run config kept in its checkpoints
+        (what df3-eval and the stream rebuild from), the window the models run at, and the backbone itself."""
+        self.save_hyperparameters({"cfg": cfg})
+        self.cfg = cfg
+        self.window, self.stride = window_of(cfg)
+        self.backbone = build_backbone(cfg)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if not is_backbone_key(k)}
@@ -149,10 +159,6 @@ class PaperRows(nn.Module):
 
     def __init__(self, horizons, methods, scored: bool = True):
         super().__init__()
-        from torchmetrics import MeanMetric
-
-        from df3.metrics import SegmentationMetrics
-
         self.horizons, self.methods, self.scored = list(horizons), list(methods), scored
         self.seg = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in self.methods})
         self.cos = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in self.methods[1:]})

@@ -19,14 +19,12 @@ from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
     PaperRows,
-    build_backbone,
     check_finite,
     clip_windows,
     frame_keys,
     paper_optimizer,
     plain,
     stitch,
-    window_of,
 )
 
 HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
@@ -68,10 +66,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
         seg_ckpt, seg_state = cfg["stage"].get("segmenter_ckpt"), None
         if seg_ckpt and not from_checkpoint:  # stage 2 training: take the stage-1 segmenter, config and weights
             cfg["stage"]["segmenter_cfg"], seg_state = segmenter_from_checkpoint(seg_ckpt, cfg["backbone"])
-        self.save_hyperparameters({"cfg": cfg})
-        self.cfg = cfg
-        self.window, self.stride = window_of(cfg)
-        self.backbone = build_backbone(cfg)
+        self.init_stage(cfg)
         self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
                                                   fusion=cfg["fusion"], _convert_="all")
         self.loss = hydra.utils.instantiate(cfg["loss"], num_prefix_tokens=self.backbone.num_prefix_tokens)

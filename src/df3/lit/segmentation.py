@@ -11,7 +11,6 @@ import torch
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
-    build_backbone,
     check_finite,
     clip_windows,
     frame_keys,
@@ -19,7 +18,6 @@ from df3.lit.common import (
     paper_optimizer,
     plain,
     stitch,
-    window_of,
 )
 from df3.metrics import SegmentationMetrics
 
@@ -30,10 +28,7 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
     def __init__(self, cfg: Mapping):
         super().__init__()
         cfg = plain(cfg)
-        self.save_hyperparameters({"cfg": cfg})
-        self.cfg = cfg
-        self.window, self.stride = window_of(cfg)
-        self.backbone = build_backbone(cfg)
+        self.init_stage(cfg)
         self.segmenter = hydra.utils.instantiate(cfg["segmenter"], backbone=self.backbone, image_size=self.window,
                                                  _convert_="all")
         self.val_metrics = SegmentationMetrics()
@@ -70,7 +65,6 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
         for name, iou in m["per_class"].items():
             if iou == iou:  # not NaN: the class occurs
                 self.log(f"val_class/{name}", iou)
-        self.last_metrics = {k: (v if not torch.is_tensor(v) else float(v)) for k, v in m.items()}
         self.val_metrics.reset()
 
     def configure_optimizers(self):
