@@ -20,6 +20,7 @@ demo:
     short_gap_closed_pct: 60   # DF³ closes this share of the copy-last -> oracle gap (mIoU and MO-mIoU)
     mid_beats_copy_last: true
   strict: false             # true: exit non-zero when a floor is missed
+  ceilings: true            # synthetic world: also score f_T warped by the true motion (df3.ceiling), the headroom
 hydra:
   run:
     dir: ${demo.output_dir}/.hydra_run

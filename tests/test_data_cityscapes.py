@@ -150,6 +150,19 @@ def test_forecasting_samples_stay_in_the_snippet(tree):
     assert strides == {2, 3, 4}
 
 
+def test_forecasting_rollout_targets_follow_the_context_one_stride_apart(tree):
+    torch.manual_seed(0)
+    ds = CityscapesSequences(tree, "val", "forecasting", image_size=(H, W), augment=False, num_targets=3)
+    for _ in range(10):
+        for snippet, item in zip(ds.snippets, ds):
+            context, targets = item["context_frame_ids"].tolist(), item["target_frame_ids"].tolist()
+            assert len(context) == 4 and len(targets) == 3 and item["target_frames"].shape[0] == 3
+            assert np.all(np.diff(context + targets) == item["stride"])
+            assert snippet.annotated - 19 <= context[0] and targets[-1] <= snippet.annotated + 10
+    with pytest.raises(ValueError, match="num_targets=6 do not fit"):  # 9 frames at stride 4 span 32 > 29
+        CityscapesSequences(tree, "val", "forecasting", image_size=(H, W), num_targets=6)
+
+
 def stripes_label() -> np.ndarray:
     """Asymmetric stripes of labelIds (trainIds 0..7) and a different top half, so a flip or crop shows."""
     ids = list(OFFICIAL)

@@ -141,3 +141,18 @@ def test_cli_writes_and_reports_motion(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "wrote 3 snippets" in out and "displaced > 64 px" in out
     assert os.path.isfile(tmp_path / "cli" / S.MARKER)
+
+
+def test_each_world_gets_its_own_default_folder_so_another_seed_never_clashes():
+    from hydra import compose, initialize_config_dir
+
+    from df3.config import CONF_DIR
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        default = compose("train", overrides=["experiment=demo", "paths.data_dir=/d"])
+        other = compose("train", overrides=["experiment=demo", "paths.data_dir=/d", "data.synthetic.seed=3"])
+    world = S.SyntheticCityConfig.from_dict(default.data.synthetic)
+    assert default.data.root == f"/d/{S.world_dir_name(world)}" != other.data.root
+    # equal configs however written share a folder; df3-synth's default root is the one df3-train reads
+    assert S.world_id(world.to_dict()) == S.world_id({**world.to_dict(), "ego_speed": tuple(world.ego_speed)})
+    assert synth_cli.parse([])[1]["root"] == f"data/{S.world_dir_name(world)}"

@@ -7,9 +7,10 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
+import df3.config  # noqa: F401  (registers the ${df3_world:...} resolver the yaml uses)
 from df3.data.cityscapes import NUM_CLASSES
 from df3.data.datamodule import DF3DataModule
-from df3.data.synthetic import MARKER
+from df3.data.synthetic import MARKER, world_dir_name
 
 CONF = Path(__file__).resolve().parents[1] / "conf" / "data"
 TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 128], "label_all_frames": True}
@@ -69,6 +70,9 @@ def test_yaml_configs_instantiate(world, tmp_path):
     cfg = OmegaConf.create({"paths": {"data_dir": str(world.parent), "cityscapes_root": str(tmp_path / "cs")},
                             "data": OmegaConf.load(CONF / "synthetic.yaml")})  # fmt: skip
     cfg.data.synthetic = OmegaConf.merge(cfg.data.synthetic, TINY)
+    # the yaml's root names the world by its config (df3.config registers ${df3_world:...}); use the fixture's
+    assert cfg.data.root == str(world.parent / world_dir_name(cfg.data.synthetic))
+    cfg.data.root = str(world)
     dm = instantiate(cfg.data, mean=[0.5, 0.5, 0.5], std=[0.5, 0.5, 0.5], num_workers=0, image_size=[32, 64])
     assert (
         isinstance(dm, DF3DataModule) and dm.root == world and dm.val_set_names == ["eval_short", "eval_mid"]

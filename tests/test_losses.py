@@ -70,3 +70,17 @@ def test_loss_config_instantiates():
     assert (loss.lambda_huber, loss.lambda_nce) == (0.5, 0.5)
     with pytest.raises(ValueError, match="supervise='every'"):
         FeatureLoss(5, supervise="every")
+
+
+def test_task_distillation_is_zero_on_the_teacher_and_pulls_the_student_towards_it():
+    torch.manual_seed(0)
+    teacher = torch.rand(2, 5, 4, 6)
+    assert FeatureLoss.task_distillation(teacher, teacher).abs() < 1e-6
+    student = torch.rand(2, 5, 4, 6, requires_grad=True)
+    kl = FeatureLoss.task_distillation(student, teacher)
+    kl.backward()
+    assert kl > 0.01
+    with torch.no_grad():  # a step against the gradient lowers the divergence
+        assert FeatureLoss.task_distillation((student - 0.05 * student.grad).clamp(min=0), teacher) < kl
+    with pytest.raises(ValueError, match="lambda_task=-1"):
+        FeatureLoss(5, lambda_task=-1)

@@ -15,6 +15,7 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
+from df3.cli.runner import build_datamodule, train
 from df3.config import CONF_DIR
 
 BIN = Path(sys.executable).parent
@@ -119,7 +120,6 @@ def test_multirun_sweep_and_report(tmp_path, data_dir, seg_ckpt):
 
 
 def _train_inproc(tmp: Path, data_dir: Path, extra: list[str]):
-    from df3.cli.runner import train
 
     cfg = compose_train(["stage=segmentation", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp}",
                          "logger=csv", *extra])
@@ -142,10 +142,34 @@ def test_same_seed_same_metrics(tmp_path, data_dir):
     assert a["val/miou"] == b["val/miou"] and a["train/loss"] == b["train/loss"]
 
 
+def test_rollout_and_task_distillation_training_and_their_key_checks(tmp_path, data_dir, seg_ckpt, monkeypatch):
+    from df3.forecaster import DF3Forecaster
+
+    calls, original = [], DF3Forecaster.rollout
+    monkeypatch.setattr(DF3Forecaster, "rollout",
+                        lambda self, context, steps: calls.append((self.training, steps)) or original(self, context, steps))
+    cfg = compose_train(["stage=forecasting", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
+                         f"stage.segmenter_ckpt={seg_ckpt}", "loss.supervise=rollout", "data.num_targets=3",
+                         "loss.lambda_task=0.5",
+                         "data.train_strides=[2,3]", "trainer.max_steps=2", "data.val_sets=[eval_mid]",
+                         "stage.monitor=val/mid/df3/feature_cos"])
+    out = train(cfg)
+    assert out["global_step"] == 2 and [c for c in calls if c[0]] == [(True, 3), (True, 3)]  # two training steps
+    dm = build_datamodule(OmegaConf.to_container(cfg, resolve=True), out["module"].backbone)
+    dm.setup("fit")
+    assert next(iter(dm.train_dataloader()))["target_frames"].shape[1] == 3
+    logged = (tmp_path / "csv" / "metrics.csv").read_text().splitlines()[0].split(",")
+    assert "train/task" in logged
+    bad = ["stage=forecasting", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path / 'bad'}"]
+    with pytest.raises(ValueError, match="loss.supervise='rollout' with data.num_targets=1"):
+        train(compose_train([*bad, "loss.supervise=rollout"]))
+    with pytest.raises(ValueError, match="loss.lambda_task=0.5 reads .* set stage.segmenter_ckpt"):
+        train(compose_train([*bad, "loss.lambda_task=0.5"]))
+
+
 def test_nan_loss_stops_with_step_and_keeps_last_good_checkpoint(tmp_path, data_dir):
     import lightning as L
 
-    from df3.cli.runner import build_datamodule
     from df3.lit.segmentation import SegmentationModule
 
     cfg = compose_train(["stage=segmentation", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}"])
@@ -189,7 +213,6 @@ def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg
 
 def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir):
     """stage=foresight: PCA fit, predictor + DPT head steps, and its rows in results.json."""
-    from df3.cli.runner import train
 
     cfg = compose_train(["stage=foresight", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
                          "backbone.model_kwargs.depth=4", "model.layers=[1,2,3,4]", "model.pca_dim=32", "model.depth=1", "model.hidden_dim=48", "model.num_heads=2",
@@ -215,6 +238,13 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
         (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
     assert {c["floor"].split(" ")[0] for c in results["floors"]} >= {"finishes", "short-term", "mid-term"}
     assert results["efficiency"]["df3"]["gflops"] > results["efficiency"]["copy_last"]["gflops"] > 0
+    # the headroom rows: f_T warped by the world's true motion, read out by the same segmenter
+    assert [c["horizon"] for c in results["warp_ceilings"]] == ["short", "mid"]
+    for c in results["warp_ceilings"]:
+        assert set(c["rows"]) == {"oracle", "copy_last", "warp_ego", "warp_true", "df3"}
+        df3 = {r["method"]: r for r in results["rows"] if r["horizon"] == c["horizon"]}["df3"]
+        assert abs(c["rows"]["df3"]["miou"] - df3["miou"]) < 1e-3  # the same samples as the demo's rows
+    assert "headroom" in (demo / "results.md").read_text() and "warp_true" in out
     for name in ("segmenter.ckpt", "forecaster.ckpt"):
         assert (demo / "checkpoints" / name).is_file()
     assert sorted(p.name for p in (demo / "figures").glob("*.png")) == ["feature_pca.png", "fig4.png",

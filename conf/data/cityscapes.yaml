@@ -21,3 +21,4 @@ max_val_samples: null
 missing: strict                   # strict: a snippet with a missing frame raises; skip: skip and count it
 pin_memory: true
 label_frames: annotated           # real Cityscapes labels only the 20th frame of each snippet
+num_targets: 1                    # forecasting training: target frames after the context (> 1 with loss.supervise=rollout)

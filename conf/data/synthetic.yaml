@@ -2,7 +2,7 @@
 # (DF3DataModule.prepare_data) at root; read by the same code as real Cityscapes.
 _target_: df3.data.datamodule.DF3DataModule
 source: synthetic
-root: ${paths.data_dir}/synthetic_city
+root: ${paths.data_dir}/${df3_world:${data.synthetic}}   # synthetic_city-<id of the config below>: one folder per world
 train_mode: forecasting
 val_sets: [eval_short, eval_mid]
 image_size: [128, 256]
@@ -20,9 +20,10 @@ max_val_samples: null
 missing: strict
 pin_memory: false
 label_frames: any                 # stage 1 / pretraining draw any labelled frame of a training snippet
+num_targets: 1                    # forecasting training: target frames after the context (> 1 with loss.supervise=rollout)
 synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
   seed: 0
-  num_sequences: {train: 48, val: 16}
+  num_sequences: {train: 48, val: 48}
   image_size: [128, 256]          # (H, W) of the written frames
   ego_speed: [0.0, 8.0]           # camera speed along the street, px/frame (smooth within a snippet)
   object_speed: [8.0, 40.0]       # vehicles, px/frame relative to the ground, both directions

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 ASSETS_DIR = PACKAGE_DIR / "assets"
@@ -17,9 +17,18 @@ def asset_path(name: str) -> str:
     return str(ASSETS_DIR / name)
 
 
+def world_dir(node) -> str:
+    """Folder name of the synthetic world a ``data.synthetic`` node describes (``${df3_world:${data.synthetic}}``)."""
+    from df3.data.synthetic import world_dir_name  # lazy: this module is imported before anything heavy
+
+    return world_dir_name(OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node)
+
+
 def register_resolvers() -> None:
     if not OmegaConf.has_resolver("df3_asset"):
         OmegaConf.register_new_resolver("df3_asset", asset_path)
+    if not OmegaConf.has_resolver("df3_world"):
+        OmegaConf.register_new_resolver("df3_world", world_dir)
 
 
 def conf_dir() -> str:

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-SUPERVISE = ("last", "all")
+SUPERVISE = ("last", "all", "rollout")
 
 
 class FeatureLoss(nn.Module):
@@ -23,14 +23,20 @@ class FeatureLoss(nn.Module):
         lambda_huber, lambda_nce: weights of the Huber and InfoNCE terms (the paper: 0.5, 0.5).
         nce_temperature: softmax temperature of the InfoNCE logits (cosine / temperature).
         huber_delta: where the Huber loss turns from quadratic to linear.
-        supervise: ``last`` (the forecast of frame T+1: ``forecaster(context)``) or ``all`` (every step of the
-            window: ``forecaster.forward_all(frames)``); read by the training loop, the loss accepts both shapes.
+        lambda_task: weight of ``task_distillation`` (df3's extension, 0 = the paper's feature-only objective),
+            added by the training loop, which holds the frozen segmenter (``stage.segmenter_ckpt``).
+        supervise: ``last`` (the forecast of frame T+1: ``forecaster(context)``), ``all`` (every step of the
+            window: ``forecaster.forward_all(frames)``) or ``rollout`` (df3's extension: the K target frames of
+            ``data.num_targets`` forecast autoregressively, ``forecaster.rollout(context, K)``, gradients through
+            the fed-back forecasts, as the mid-term protocol runs it); read by the training loop, the loss
+            accepts both shapes.
     forward(pred, target): [B, N, C] or [B, K, N, C] -> dict(loss, cos, huber, nce) of scalars, where ``cos`` is
     the 1 - cos term and ``huber`` the unweighted Huber term (both averaged over patch and prefix parts).
     """
 
     def __init__(self, num_prefix_tokens: int, lambda_huber: float = 0.5, lambda_nce: float = 0.5,
-                 nce_temperature: float = 0.1, huber_delta: float = 1.0, supervise: str = "last"):
+                 nce_temperature: float = 0.1, huber_delta: float = 1.0, supervise: str = "last",
+                 lambda_task: float = 0.0):
         super().__init__()
         if supervise not in SUPERVISE:
             raise ValueError(f"loss.supervise={supervise!r}; expected one of {SUPERVISE}")
@@ -40,6 +46,9 @@ class FeatureLoss(nn.Module):
         self.lambda_huber, self.lambda_nce = float(lambda_huber), float(lambda_nce)
         self.nce_temperature, self.huber_delta = float(nce_temperature), float(huber_delta)
         self.supervise = supervise
+        if lambda_task < 0:
+            raise ValueError(f"loss.lambda_task={lambda_task}: expected >= 0")
+        self.lambda_task = float(lambda_task)
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
         # pred, target: [B, N, C] or [B, K, N, C] (K supervised steps, flattened into the batch)
@@ -55,6 +64,18 @@ class FeatureLoss(nn.Module):
         nce = self.info_nce(pred[:, P:], target[:, P:])
         loss = cos + self.lambda_huber * huber + self.lambda_nce * nce
         return {"loss": loss, "cos": cos, "huber": huber, "nce": nce}
+
+    @staticmethod
+    def task_distillation(student: torch.Tensor, teacher: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+        """KL(teacher || student) of per-pixel class distributions, averaged over pixels (df3's extension).
+
+        student, teacher: EoMT semantic scores [B, K, h, w] (non-negative, ``semantic_from_predictions``) of the
+        forecast and of the true target, read by the frozen stage-1 segmenter; normalised over the K classes.
+        Label-free: the teacher is the segmenter on the true future features, the oracle row's read-out.
+        """
+        log_s = F.log_softmax(torch.log(student + eps), dim=1)
+        log_t = F.log_softmax(torch.log(teacher + eps), dim=1)
+        return (log_t.exp() * (log_t - log_s)).sum(1).mean()
 
     def info_nce(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """InfoNCE over locations: positive = same cell of the true target, negatives = its other cells."""

@@ -155,10 +155,12 @@ def main(argv=None) -> None:
     import df3.config  # noqa: F401  (registers ${df3_asset:...})
     from df3.config import CONF_DIR
     from df3.data.datamodule import DF3DataModule
+    from df3.data.synthetic import world_dir_name
 
     p = argparse.ArgumentParser(prog="df3-probe", description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     p.add_argument("--backbone", default=str(CONF_DIR / "backbone" / "tiny.yaml"), help="backbone YAML")
-    p.add_argument("--data-root", default="data/synthetic_city", help="synthetic world root (generated if absent)")
+    p.add_argument("--data-root", default=None,
+                   help="synthetic world root (generated if absent); default data/<the default world's folder>")
     p.add_argument("--samples", type=int, default=None, help="at most this many frames per split")
     p.add_argument("--out", default=None, help="also write the report as JSON here")
     args = p.parse_args(argv)
@@ -170,6 +172,8 @@ def main(argv=None) -> None:
     torch.manual_seed(0)
     random_init = hydra.utils.instantiate(cfg)
     synth = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "data" / "synthetic.yaml").synthetic)
+    if args.data_root is None:
+        args.data_root = f"data/{world_dir_name(synth)}"
 
     def loader(train_mode, val_sets):
         dm = DF3DataModule(args.data_root, "synthetic", synth, train_mode=train_mode, val_sets=val_sets,

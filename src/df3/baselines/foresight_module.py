@@ -44,6 +44,9 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
     def __init__(self, cfg: Mapping):
         super().__init__()
         cfg = plain(cfg)
+        if int(cfg["data"].get("num_targets", 1)) != 1:
+            raise ValueError(f"stage=foresight trains one-step forecasts (DINO-Foresight): set data.num_targets=1, "
+                             f"got {cfg['data']['num_targets']}")
         self.init_stage(cfg)
         self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
                                                   _convert_="all")

@@ -12,6 +12,7 @@ from pathlib import Path
 from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
+from df3.ceiling import format_ceilings, warp_ceilings
 from df3.cli.runner import train
 from df3.results import gap_closed, rows_table, write_results
 from df3.viz import demo_figures
@@ -71,19 +72,26 @@ def run_demo(cfg: DictConfig) -> dict:
     # DF³ through the frozen stage-1 segmenter: those are the demo's rows (df3-eval on forecaster.ckpt gives
     # the same numbers, tests/test_pipeline.py checks it)
     rows = res["rows"]
+    ceilings = []
+    if d.get("ceilings") and configs["forecasting"]["data"].get("source") == "synthetic":
+        ceilings = [warp_ceilings(res["module"], h) for h in res["module"].horizons]
 
     efficiency = _efficiency(configs["forecasting"])
     figures = [str(p) for p in demo_figures(ckpt_dir, out / "figures")]
     minutes = (time.time() - t0) / 60
     checks = check_floors(rows, minutes, d.floors)
     write_results(out, rows, configs, efficiency=efficiency,
-                  extra={"floors": checks, "minutes": round(minutes, 2), "figures": figures},
+                  extra={"floors": checks, "minutes": round(minutes, 2), "figures": figures,
+                         "warp_ceilings": ceilings},
                   title="df3 demo (embedded default: synthetic world, shipped small ViT)")
     floors = [f"  [{'ok' if c['met'] else 'MISSED'}] {c['floor']}: {c['value']}" for c in checks]
     with open(out / "results.md", "a") as f:
         f.write("\n## floors\n\n" + "\n".join(floors) + "\n")
-    print("\n".join([rows_table(rows), "", f"finished in {minutes:.1f} min; results in {out}", "floors:", *floors]),
-          flush=True)
+        if ceilings:
+            f.write("\n## headroom: warping f_T by the world's true motion (python -m df3.ceiling)\n\n"
+                    + "\n\n".join(format_ceilings(c) for c in ceilings) + "\n")
+    print("\n".join([rows_table(rows), "", f"finished in {minutes:.1f} min; results in {out}", "floors:", *floors,
+                      *(["", *(format_ceilings(c) for c in ceilings)] if ceilings else [])]), flush=True)
     if d.strict and not all(c["met"] for c in checks):
         sys.exit(1)
     return {"rows": rows, "floors": checks}

@@ -1,6 +1,6 @@
 """df3-synth: write the synthetic moving-city world in the Cityscapes layout.
 
-    df3-synth [root=data/synthetic_city] [seed=0] [num_sequences.train=48] [label_all_frames=true] ...
+    df3-synth [root=data/synthetic_city-<id>] [seed=0] [num_sequences.train=48] [label_all_frames=true] ...
     df3-synth bench=true            # also print dataloader samples/s for forecasting batches
 
 Overrides are `key=value` on top of the `synthetic` node of conf/data/synthetic.yaml (or the dataclass
@@ -21,9 +21,10 @@ from df3.data.synthetic import (
     format_statistics,
     generate,
     motion_statistics,
+    world_dir_name,
 )
 
-DEFAULT_ROOT = "data/synthetic_city"
+DATA_DIR = "data"  # the default root is data/<world_dir_name(config)>, where df3-train's data=synthetic looks
 CLI_KEYS = {"root", "bench", "stats_only"}
 
 
@@ -43,11 +44,14 @@ def parse(argv: Sequence[str]) -> tuple[SyntheticCityConfig, dict]:
     if bad:
         raise SystemExit(f"df3-synth: arguments must be key=value, got {bad}; see `df3-synth --help`")
     overrides = OmegaConf.from_dotlist(list(argv))
-    options = {"root": DEFAULT_ROOT, "bench": False, "stats_only": False}
+    options = {"root": None, "bench": False, "stats_only": False}
     for key in CLI_KEYS & set(overrides):
         options[key] = overrides.pop(key)
     merged = OmegaConf.merge(OmegaConf.create(_yaml_defaults()), overrides)
-    return SyntheticCityConfig.from_dict(OmegaConf.to_container(merged)), options
+    cfg = SyntheticCityConfig.from_dict(OmegaConf.to_container(merged))
+    if options["root"] is None:
+        options["root"] = f"{DATA_DIR}/{world_dir_name(cfg)}"
+    return cfg, options
 
 
 def main(argv: Sequence[str] | None = None) -> None:

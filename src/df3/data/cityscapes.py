@@ -253,6 +253,7 @@ class CityscapesSequences(Dataset):
         flip_prob: float = 0.5,
         missing: str = "strict",
         label_frames: str = "annotated",
+        num_targets: int = 1,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -273,11 +274,16 @@ class CityscapesSequences(Dataset):
         self.num_context = int(num_context)
         self.train_strides = tuple(int(s) for s in train_strides)
         self.eval_stride = int(eval_stride)
-        span = SNIPPET_BEFORE + SNIPPET_AFTER
-        if mode == "forecasting" and any(s <= 0 or self.num_context * s > span for s in self.train_strides):
+        # forecasting mode: the frames after the context, one stride apart (> 1 trains autoregressive rollouts)
+        self.num_targets = int(num_targets)
+        if self.num_targets < 1:
+            raise ValueError(f"num_targets={num_targets}: expected >= 1")
+        span, steps = SNIPPET_BEFORE + SNIPPET_AFTER, self.num_context + self.num_targets - 1
+        if mode == "forecasting" and any(s <= 0 or steps * s > span for s in self.train_strides):
             raise ValueError(
-                f"train_strides {self.train_strides} with num_context={self.num_context} do not fit a "
-                f"{span + 1}-frame snippet: need 0 < num_context * stride <= {span}"
+                f"train_strides {self.train_strides} with num_context={self.num_context} and "
+                f"num_targets={self.num_targets} do not fit a {span + 1}-frame snippet: need "
+                f"0 < (num_context + num_targets - 1) * stride <= {span}"
             )
         if augment is None:
             augment = split == "train" and mode in ("forecasting", "segmentation")
@@ -349,10 +355,11 @@ class CityscapesSequences(Dataset):
             context, targets = protocol_frame_ids(a, self.horizon, self.eval_stride, self.num_context)
             return context, targets, self.eval_stride
         stride = int(rng.choice(self.train_strides))
-        span = self.num_context * stride  # first context frame .. target
+        frames = self.num_context + self.num_targets
+        span = (frames - 1) * stride  # first context frame .. last target
         first = a - SNIPPET_BEFORE + int(rng.integers(0, SNIPPET_BEFORE + SNIPPET_AFTER - span + 1))
-        ids = [first + stride * k for k in range(self.num_context + 1)]
-        return ids[:-1], ids[-1:], stride
+        ids = [first + stride * k for k in range(frames)]
+        return ids[: self.num_context], ids[self.num_context:], stride
 
     def __getitem__(self, index: int) -> dict:
         snippet = self.snippets[index]

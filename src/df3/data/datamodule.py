@@ -18,7 +18,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset, default_collate, get_worker_info
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
-from df3.data.synthetic import SyntheticCityConfig, ensure_synthetic
+from df3.data.synthetic import SyntheticCityConfig, ensure_synthetic, world_dir_name
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 SOURCES = ("cityscapes", "synthetic")
@@ -91,6 +91,7 @@ class DF3DataModule(L.LightningDataModule):
         val_batch_size: int | None = None,
         pin_memory: bool = False,
         label_frames: str = "annotated",
+        num_targets: int = 1,
     ) -> None:
         super().__init__()
         if source not in SOURCES:
@@ -122,6 +123,7 @@ class DF3DataModule(L.LightningDataModule):
         }
         self.augment = augment
         self.label_frames = label_frames  # train split, segmentation mode: "any" labelled frame per draw
+        self.num_targets = int(num_targets)  # train split, forecasting mode: target frames after the context
         self.num_classes, self.ignore_index = NUM_CLASSES, IGNORE_INDEX
         self.train_set: Dataset | None = None
         self.val_datasets: list[Dataset] | None = None
@@ -141,7 +143,7 @@ class DF3DataModule(L.LightningDataModule):
         if self.train_set is None and stage in (None, "fit"):
             train = CityscapesSequences(
                 self.root, self.train_split, self.train_mode, augment=self.augment,
-                label_frames=self.label_frames, **self.reader_kwargs
+                label_frames=self.label_frames, num_targets=self.num_targets, **self.reader_kwargs
             )
             self.train_set = evenly_spaced_subset(train, self.max_train_samples)
         if self.val_datasets is None:
@@ -215,7 +217,8 @@ def benchmark(root: str | Path, batches: int = 30, batch_size: int = 8, num_work
 def main(argv: Sequence[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--benchmark", action="store_true", help="print dataloader samples/s")
-    parser.add_argument("--root", default="data/synthetic_city", help="where the synthetic world lives")
+    parser.add_argument("--root", default=f"data/{world_dir_name(None)}",
+                        help="where the synthetic world (the generator's defaults) lives")
     parser.add_argument("--batches", type=int, default=30)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--num-workers", type=int, default=0)

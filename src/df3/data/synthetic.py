@@ -15,6 +15,7 @@ tree is built in `<root>.tmp-<pid>` with its completion marker `df3_synthetic.js
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import math
@@ -120,6 +121,19 @@ class SyntheticCityConfig:
         return json.loads(json.dumps(asdict(self)))
 
 
+def world_id(cfg: SyntheticCityConfig | Mapping | None) -> str:
+    """Eight hex digits that name a world: the generator's format version and every config value."""
+    payload = json.dumps({"format": FORMAT_VERSION, "config": SyntheticCityConfig.from_dict(cfg).to_dict()},
+                         sort_keys=True)
+    return hashlib.sha1(payload.encode()).hexdigest()[:8]
+
+
+def world_dir_name(cfg: SyntheticCityConfig | Mapping | None, base: str = "synthetic_city") -> str:
+    """The default folder of a world, ``synthetic_city-<world_id>``: two configs never share (and clash in) one
+    folder, so another seed or faster objects just generate next to the default world."""
+    return f"{base}-{world_id(cfg)}"
+
+
 def default_config() -> SyntheticCityConfig:
     """The embedded default world (dataclass defaults; needs no yaml)."""
     return SyntheticCityConfig()
@@ -209,6 +223,11 @@ def _plan_snippet(cfg: SyntheticCityConfig, rng: np.random.Generator) -> Snippet
     return SnippetPlan(camera, ego, objects)
 
 
+def plan_of(cfg: SyntheticCityConfig, split: str, index: int) -> SnippetPlan:
+    """The camera and object trajectories of one snippet (what render_snippet draws)."""
+    return _plan_snippet(cfg, np.random.default_rng(_sequence_seed(cfg.seed, split, index).spawn(2)[0]))
+
+
 def motion_statistics(cfg: SyntheticCityConfig | Mapping | None = None, patch_size: int = 16,
                       context_stride: int = 3, min_patches: int = 4) -> dict:  # fmt: skip
     """How far objects move between consecutive context frames, from the trajectories alone (no rendering).
@@ -223,8 +242,7 @@ def motion_statistics(cfg: SyntheticCityConfig | Mapping | None = None, patch_si
     steps = fast_steps = objects = fast_objects = 0
     per_class: dict[str, list[int]] = {k: [0, 0] for k in OBJECT_CLASSES}
     for split, index in _all_sequences(cfg):
-        plan_rng = np.random.default_rng(_sequence_seed(cfg.seed, split, index).spawn(2)[0])
-        plan = _plan_snippet(cfg, plan_rng)
+        plan = plan_of(cfg, split, index)
         for obj in plan.objects:
             lefts = np.array([obj.left(t, plan.camera) for t in range(SNIPPET_LENGTH)])
             seen = np.minimum(lefts + obj.width, W) - np.maximum(lefts, 0) >= 0.25 * obj.width

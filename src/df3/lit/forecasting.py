@@ -82,6 +82,13 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
             self.segmenter.requires_grad_(False).eval()
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in cfg["data"]["val_sets"] if v in HORIZON_OF_VAL_SET]
         self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None)
+        if self.loss.lambda_task and self.segmenter is None:
+            raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
+                             "segmenter: set stage.segmenter_ckpt")
+        targets = int(cfg["data"].get("num_targets", 1))
+        if (self.loss.supervise == "rollout") != (targets > 1):
+            raise ValueError(f"loss.supervise={self.loss.supervise!r} with data.num_targets={targets}: a rollout "
+                             "trains on K > 1 target frames, the other modes on exactly one")
         self.cache = FeatureCache() if cfg["stage"].get("feature_cache") else None
         self.rows: list[dict] = []
 
@@ -104,17 +111,31 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
     # --- training ----------------------------------------------------------------------------------------
     def training_step(self, batch, batch_idx):
         context, _ = self.encode_clip(batch, "frames")  # [B', T, N, C]
-        target, _ = self.encode_clip(batch, "target_frames")  # [B', 1, N, C]
+        target, _ = self.encode_clip(batch, "target_frames")  # [B', K, N, C]
         if self.loss.supervise == "all":
             pred, true = self.forecaster.forward_all(torch.cat([context, target], 1))
+        elif self.loss.supervise == "rollout":
+            pred, true = self.forecaster.rollout(context, target.shape[1]), target
         else:
             pred, true = self.forecaster(context), target[:, 0]
         losses = self.loss(pred, true)
+        if self.loss.lambda_task:
+            losses["task"] = self.task_distillation(pred, true)
+            losses["loss"] = losses["loss"] + self.loss.lambda_task * losses["task"]
         check_finite(losses["loss"], self)
         n = context.shape[0]
         self.log_dict({f"train/{k}": v for k, v in losses.items() if k != "loss"}, batch_size=n)
         self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n)
         return losses["loss"]
+
+    def task_distillation(self, pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+        """The frozen segmenter's class distribution on the forecast vs on the true target (loss.lambda_task)."""
+        # pred, true: [B, N, C] or [B, K, N, C]; scores at the mask resolution (a quarter of the window)
+        pred, true = pred.reshape(-1, *pred.shape[-2:]), true.reshape(-1, *true.shape[-2:])
+        size = (self.window[0] // 4, self.window[1] // 4)
+        with torch.no_grad():
+            teacher = self.segmenter.semantic_logits(true, size)
+        return self.loss.task_distillation(self.segmenter.semantic_logits(pred, size), teacher)
 
     # --- validation: the paper's rows --------------------------------------------------------------------
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
