@@ -1,6 +1,6 @@
 # df3-demo (make demo): the whole pipeline on the embedded default, on a CPU.
 # Every stage is df3-train composed with experiment=demo plus the stage overrides below; add your own to all
-# stages with demo.overrides='[data.synthetic.seed=3]' (e.g. another world, faster objects).
+# stages with 'demo.overrides=["data.synthetic.seed=3"]' (e.g. another world, faster objects).
 defaults:
   - _self_
   - paths: default
