@@ -594,9 +594,8 @@ def render_snippet(
 ) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """The 30 frames of one snippet as (RGB uint8 [H, W, 3], labelIds uint8 [H, W])."""
     H, W = cfg.image_size
-    plan_seed, tex_seed = _sequence_seed(cfg.seed, split, index).spawn(2)
-    plan = _plan_snippet(cfg, np.random.default_rng(plan_seed))
-    rng = np.random.default_rng(tex_seed)
+    plan = plan_of(cfg, split, index)
+    rng = np.random.default_rng(_sequence_seed(cfg.seed, split, index).spawn(2)[1])  # textures
     pano_rgb, pano_lab = _render_background(rng, H, W + int(math.ceil(plan.camera[-1])) + 2)
     sky = _render_sky(rng, H, W)
     sprites = []
