@@ -241,9 +241,10 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
     # the headroom rows: f_T warped by the world's true motion, read out by the same segmenter
     assert [c["horizon"] for c in results["warp_ceilings"]] == ["short", "mid"]
     for c in results["warp_ceilings"]:
-        assert set(c["rows"]) == {"oracle", "copy_last", "warp_ego", "warp_true", "df3"}
+        ceiling = {r["method"]: r for r in c["rows"]}
+        assert set(ceiling) == {"oracle", "copy_last", "warp_ego", "warp_true", "df3"}
         df3 = {r["method"]: r for r in results["rows"] if r["horizon"] == c["horizon"]}["df3"]
-        assert abs(c["rows"]["df3"]["miou"] - df3["miou"]) < 1e-3  # the same samples as the demo's rows
+        assert abs(ceiling["df3"]["miou"] - df3["miou"]) < 1e-3  # the same samples as the demo's rows
     assert "headroom" in (demo / "results.md").read_text() and "warp_true" in out
     for name in ("segmenter.ckpt", "forecaster.ckpt"):
         assert (demo / "checkpoints" / name).is_file()

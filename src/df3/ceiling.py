@@ -35,6 +35,7 @@ from df3.fusion.warp import warp
 from df3.lit.common import stitch
 from df3.lit.forecasting import patch_cosine
 from df3.metrics import SegmentationMetrics
+from df3.results import gap_closed
 
 ROWS = ("oracle", "copy_last", "warp_ego", "warp_true", "df3")
 SKY_TRAIN_ID = CLASS_NAMES.index("sky")
@@ -75,7 +76,7 @@ def true_flow(plan: S.SnippetPlan, label: np.ndarray, to_t: int, from_t: int, eg
 
 @torch.no_grad()
 def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size: int = 8) -> dict:
-    """Rows {method: {miou, mo_miou, feature_cos, per_class}} for ``ROWS`` on ``split`` of the module's world.
+    """Rows ``{method, horizon, miou, mo_miou, feature_cos, per_class}`` for ``ROWS`` on ``split`` of the module's world.
 
     module: a ForecastingModule with a segmenter, trained on ``data.source=synthetic``.
     """
@@ -128,32 +129,26 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             metrics[name].update(logits.argmax(1), batch["label"])
             if name != "oracle":
                 cosines[name].append(patch_cosine(t, target, P))
-    rows = {}
+    rows = []  # the project's row format (df3.results), one per ROWS entry
     for name in ROWS:
         m = metrics[name].compute()
-        rows[name] = {"miou": float(m["miou"]), "mo_miou": float(m["mo_miou"]),
-                      "per_class": {k: float(v) for k, v in m["per_class"].items() if v == v}}
+        row = {"method": name, "horizon": horizon, "miou": float(m["miou"]), "mo_miou": float(m["mo_miou"]),
+               "per_class": {k: float(v) for k, v in m["per_class"].items() if v == v}}
         if name in cosines:
-            rows[name]["feature_cos"] = float(torch.cat(cosines[name]).mean())
+            row["feature_cos"] = float(torch.cat(cosines[name]).mean())
+        rows.append(row)
     return {"horizon": horizon, "split": split, "samples": len(ds), "rows": rows}
 
 
-def gap_closed(rows: Mapping, method: str, key: str) -> float:
-    """Percent of the copy-last -> oracle gap that ``method`` closes in ``key`` (miou or mo_miou)."""
-    lo, hi = rows["copy_last"][key], rows["oracle"][key]
-    return 100.0 * (rows[method][key] - lo) / (hi - lo) if hi != lo else float("nan")
-
-
 def format_ceilings(result: Mapping) -> str:
-    rows = result["rows"]
-    lines = [f"warp ceilings, {result['horizon']} horizon, {result['split']} ({result['samples']} samples)",
+    rows, h = result["rows"], result["horizon"]
+    lines = [f"warp ceilings, {h} horizon, {result['split']} ({result['samples']} samples)",
              "| row | mIoU | MO-mIoU | gap closed mIoU % | gap closed MO % | feature cos |", "|---|---|---|---|---|---|"]
-    for name in ROWS:
-        r = rows[name]
+    for r in rows:
         cos = f"{r['feature_cos']:.3f}" if "feature_cos" in r else "–"
-        closed = ("–", "–") if name in ("oracle", "copy_last") else (
-            f"{gap_closed(rows, name, 'miou'):.0f}", f"{gap_closed(rows, name, 'mo_miou'):.0f}")
-        lines.append(f"| {name} | {r['miou']:.1f} | {r['mo_miou']:.1f} | {closed[0]} | {closed[1]} | {cos} |")
+        closed = [gap_closed(rows, h, key, method=r["method"]) for key in ("miou", "mo_miou")]
+        closed = ["–" if r["method"] in ("oracle", "copy_last") or g is None else f"{g:.0f}" for g in closed]
+        lines.append(f"| {r['method']} | {r['miou']:.1f} | {r['mo_miou']:.1f} | {closed[0]} | {closed[1]} | {cos} |")
     return "\n".join(lines)
 
 

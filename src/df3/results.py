@@ -47,11 +47,11 @@ def write_results(out_dir: str | Path, rows: Sequence[Mapping], config: Mapping,
     return out / "results.json"
 
 
-def gap_closed(rows: Sequence[Mapping], horizon: str, metric: str) -> float | None:
-    """Share of the copy-last → oracle gap that DF³ closes, in percent."""
+def gap_closed(rows: Sequence[Mapping], horizon: str, metric: str, method: str = "df3") -> float | None:
+    """Share of the copy-last → oracle gap that ``method`` closes, in percent."""
     by = {r["method"]: r for r in rows if r["horizon"] == horizon}
     try:
-        o, c, d = by["oracle"][metric], by["copy_last"][metric], by["df3"][metric]
+        o, c, d = by["oracle"][metric], by["copy_last"][metric], by[method][metric]
     except KeyError:
         return None
     return 100.0 * (d - c) / (o - c) if o - c > 1e-9 else None
