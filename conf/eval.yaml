@@ -14,7 +14,7 @@ stage:
   epochs: 1
   val_every: 1
 data:            # overrides merged into the checkpoint's data config (null = keep the checkpoint's)
-  root: null
+  root: null     # a synthetic world is generated only at a root given here; the checkpoint's must already exist
   val_batch_size: null
   max_val_samples: null
   num_workers: null

@@ -12,6 +12,7 @@ import torch
 from lightning.pytorch.loggers import CSVLogger
 
 from df3.data.cityscapes import CLASS_NAMES, PALETTE
+from df3.data.datamodule import DF3DataModule
 from df3.viz import (
     PANEL_PX,
     TITLE_PX,
@@ -109,7 +110,10 @@ def test_demo_figures_from_a_checkpoint_dir(tmp_path):
     from df3.viz import demo_figures
 
     demo = tmp_path / "demo"
-    save_forecasting_checkpoint(tiny_cfg(tmp_path), demo / "checkpoints" / "forecaster.ckpt")
+    cfg = tiny_cfg(tmp_path)
+    save_forecasting_checkpoint(cfg, demo / "checkpoints" / "forecaster.ckpt")
+    # the run's world, as its training wrote it: a root read from a checkpoint is never written to
+    DF3DataModule(cfg["data"]["root"], synthetic=cfg["data"]["synthetic"]).prepare_data()
     log_run(demo / "segmentation", {0: {"train/loss": 3.0}, 1: {"train/loss": 2.0, "val/miou": 4.0}})
     log_run(demo / "forecasting", {0: {"train/loss": 1.0, "train/cos": 0.2}})
     t0 = time.perf_counter()

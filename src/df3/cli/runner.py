@@ -41,14 +41,17 @@ def output_dir(cfg: Mapping) -> Path:
 
 def train(cfg: DictConfig | Mapping) -> dict:
     """Fit one stage; write metrics.json (and results.json/md for forecasting) into the run directory."""
+    from df3.lit.checkpoint import check_resume
+
     cfg = plain(cfg)
+    check_resume(cfg.get("ckpt_path"))  # a file: checked before anything is built or written
     L.seed_everything(cfg["seed"], workers=True)
     out = output_dir(cfg)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
     module = hydra.utils.get_class(cfg["stage"]["module"])(cfg)
     dm = build_datamodule(cfg, getattr(module, "backbone", module))  # pretraining has no frozen backbone
     trainer = build_trainer(cfg)
-    trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"))
+    trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if torch.is_tensor(v) and v.numel() == 1}
     summary = {"stage": cfg["stage"]["name"], "global_step": trainer.global_step, "metrics": metrics,
                "checkpoint": _checkpoint_path(trainer)}
@@ -94,17 +97,21 @@ HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_sho
 
 
 def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both"):
-    """A ``ForecastingModule`` rebuilt from its checkpoint (config from the file, weights_only=True)."""
-    from df3.lit.forecasting import ForecastingModule, read_checkpoint
+    """A ``ForecastingModule`` rebuilt from its checkpoint (weights_only=True; the stored config passes
+    ``df3.lit.checkpoint``'s allowlist first). ``data_overrides`` are the user's own (command line).
+
+    The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
+    the user gave; at the stored one it must already exist (``data.generate=false``)."""
+    from df3.lit.checkpoint import load_run
+    from df3.lit.forecasting import ForecastingModule
 
     if horizon not in HORIZON_SETS:
         raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
-    ckpt = read_checkpoint(checkpoint, "checkpoint")
-    run_cfg = ckpt.get("hyper_parameters", {}).get("cfg")
-    if not run_cfg or run_cfg.get("stage", {}).get("name") != "forecasting":
+    run_cfg, ckpt = load_run(checkpoint, "checkpoint")
+    if (run_cfg.get("stage") or {}).get("name") != "forecasting" or not isinstance(run_cfg.get("data"), Mapping):
         raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
-    run_cfg["data"].update({k: v for k, v in dict(data_overrides or {}).items() if v is not None})
-    run_cfg["data"]["val_sets"] = HORIZON_SETS[horizon]
+    user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
+    run_cfg["data"] = {**run_cfg["data"], **user, "val_sets": HORIZON_SETS[horizon], "generate": "root" in user}
     with torch.random.fork_rng(devices=[]):  # seeded as train() builds it: a random-init backbone (checkpoint
         torch.manual_seed(int(run_cfg.get("seed", 0)))  # null) is not in the file and must come back the same
         module = ForecastingModule(run_cfg, from_checkpoint=True)

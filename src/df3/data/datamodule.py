@@ -18,7 +18,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset, default_collate, get_worker_info
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
-from df3.data.synthetic import SyntheticCityConfig, ensure_synthetic, world_dir_name
+from df3.data.synthetic import MARKER, SyntheticCityConfig, ensure_synthetic, world_dir_name
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 SOURCES = ("cityscapes", "synthetic")
@@ -64,7 +64,8 @@ class DF3DataModule(L.LightningDataModule):
     """Train and validation loaders for a DF³ stage.
 
     `train_mode` picks what the training loader yields (`segmentation` for task queries, `forecasting` for
-    prediction queries); `val_sets` from {segmentation, eval_short, eval_mid}.
+    prediction queries); `val_sets` from {segmentation, eval_short, eval_mid}. `generate=False`: the synthetic
+    world must already be at `root` (a root read from a checkpoint is never written to).
     """
 
     def __init__(
@@ -92,6 +93,7 @@ class DF3DataModule(L.LightningDataModule):
         pin_memory: bool = False,
         label_frames: str = "annotated",
         num_targets: int = 1,
+        generate: bool = True,
     ) -> None:
         super().__init__()
         if source not in SOURCES:
@@ -124,6 +126,7 @@ class DF3DataModule(L.LightningDataModule):
         self.augment = augment
         self.label_frames = label_frames  # train split, segmentation mode: "any" labelled frame per draw
         self.num_targets = int(num_targets)  # train split, forecasting mode: target frames after the context
+        self.generate = bool(generate)
         self.num_classes, self.ignore_index = NUM_CLASSES, IGNORE_INDEX
         self.train_set: Dataset | None = None
         self.val_datasets: list[Dataset] | None = None
@@ -135,11 +138,19 @@ class DF3DataModule(L.LightningDataModule):
     def prepare_data(self) -> None:
         """Write the synthetic world on first use (idempotent); real Cityscapes is the user's to bring."""
         if self.source == "synthetic":
-            ensure_synthetic(self.root, self.synthetic, verbose=True)
+            self._ensure_world(verbose=True)
+
+    def _ensure_world(self, verbose: bool = False) -> None:
+        if not self.generate and not (self.root / MARKER).is_file():
+            raise FileNotFoundError(
+                f"data.root={str(self.root)!r} holds no synthetic world ({MARKER} missing), and df3 does not write "
+                "data at a root read from a checkpoint (data.generate=false): pass data.root=<dir> on the command "
+                "line (the world is generated there if missing)")
+        ensure_synthetic(self.root, self.synthetic, verbose=verbose)  # with the marker: checks, writes nothing
 
     def setup(self, stage: str | None = None) -> None:
         if self.source == "synthetic":  # cheap when the marker matches; raises on a different world
-            ensure_synthetic(self.root, self.synthetic)
+            self._ensure_world()
         if self.train_set is None and stage in (None, "fit"):
             train = CityscapesSequences(
                 self.root, self.train_split, self.train_mode, augment=self.augment,

@@ -15,6 +15,7 @@ from torchmetrics import MeanMetric
 
 from df3.backbone import FrozenViT
 from df3.data.windows import WindowLayout, split_windows, stitch_windows
+from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
 from df3.metrics import SegmentationMetrics
 
 
@@ -50,8 +51,9 @@ class FrozenBackboneCheckpoint:
 
     def init_stage(self, cfg: dict) -> None:
         """What every stage on the frozen backbone starts with: the resolved run config kept in its checkpoints
-        (what df3-eval and the stream rebuild from), the window the models run at, and the backbone itself."""
-        self.save_hyperparameters({"cfg": cfg})
+        (what df3-eval and the stream rebuild from, with its schema version), the window the models run at, and
+        the backbone itself."""
+        self.save_hyperparameters({"cfg": cfg, VERSION_KEY: CONFIG_VERSION})
         self.cfg = cfg
         self.window, self.stride = window_of(cfg)
         self.backbone = build_backbone(cfg)

@@ -15,6 +15,7 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
+from df3.lit.checkpoint import load_run
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
@@ -31,18 +32,11 @@ HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
 METHODS = ("oracle", "copy_last", "df3")
 
 
-def read_checkpoint(path: str | Path, what: str) -> dict:
-    path = Path(path).expanduser()
-    if not path.is_file():
-        raise FileNotFoundError(f"{what}={str(path)!r} does not exist")
-    return torch.load(path, map_location="cpu", weights_only=True)
-
-
 def segmenter_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[dict, dict]:
-    """(segmenter config, segmenter state dict) of a stage-1 checkpoint trained on the same backbone."""
-    ckpt = read_checkpoint(path, "stage.segmenter_ckpt")
-    cfg = ckpt.get("hyper_parameters", {}).get("cfg")
-    if cfg is None or "segmenter" not in cfg:
+    """(segmenter config, segmenter state dict) of a stage-1 checkpoint trained on the same backbone; its whole
+    stored config passes ``df3.lit.checkpoint``'s allowlist before anything of it is built."""
+    cfg, ckpt = load_run(path, "stage.segmenter_ckpt")
+    if "segmenter" not in cfg:
         raise ValueError(f"{path} is not a df3 segmentation checkpoint (no hyper_parameters.cfg.segmenter)")
     if dict(cfg.get("backbone", {})) != dict(backbone_cfg):
         raise ValueError(f"segmenter checkpoint {path} was trained on backbone {cfg.get('backbone')}, but this run "

@@ -1,0 +1,152 @@
+"""A checkpoint is data, never code: reading df3 checkpoints and the run configs stored in them.
+
+df3-eval, df3-predict, stage 2's ``stage.segmenter_ckpt`` and resuming (``ckpt_path``) read files that are not
+the user's command line. ``torch.load(weights_only=True)`` keeps pickle out; this module keeps the stored config
+from choosing what runs: before anything of it is built, the whole tree is walked and every ``_target_`` and
+``stage.module`` must be one of the classes df3's own ``conf/`` names. Stored configs are saved resolved, so an
+``${...}`` left in one was not written by df3 and is refused rather than resolved against this environment.
+Where a stored config may write (a synthetic world at ``data.root``) is decided by the caller: see
+``df3.cli.runner.load_forecasting``.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import torch
+
+VERSION_KEY = "df3_config_version"  # next to ``cfg`` in a checkpoint's hyper_parameters
+CONFIG_VERSION = 2  # 1: before stored configs were checked (no key); 2: checked, carries the key
+
+# Everything df3's conf/ builds by ``_target_`` (tests/test_checkpoint_security.py keeps this in step with conf/).
+ALLOWED_TARGETS = frozenset({
+    "df3.backbone.FrozenViT",
+    "df3.baselines.foresight.ForesightForecaster",
+    "df3.data.datamodule.DF3DataModule",
+    "df3.forecaster.DF3Forecaster",
+    "df3.losses.FeatureLoss",
+    "df3.segmenter.EoMTSegmenter",
+    "df3.segmenter.MaskClassificationLoss",
+    "lightning.Trainer",
+    "lightning.pytorch.callbacks.LearningRateMonitor",
+    "lightning.pytorch.callbacks.ModelCheckpoint",
+    "lightning.pytorch.callbacks.RichProgressBar",
+    "lightning.pytorch.loggers.CSVLogger",
+    "lightning.pytorch.loggers.TensorBoardLogger",
+    "lightning.pytorch.loggers.WandbLogger",
+})
+ALLOWED_MODULES = frozenset({  # stage.module: the LightningModule of each stage
+    "df3.baselines.foresight_module.ForesightModule",
+    "df3.lit.forecasting.ForecastingModule",
+    "df3.lit.pretrain.PretrainModule",
+    "df3.lit.segmentation.SegmentationModule",
+})
+# Keys that would let a stored config fetch and run code, or choose where downloads are written.
+FORBIDDEN_KEYS = {
+    "trust_remote_code": "runs Python code shipped with a model repository",
+    "trust_repo": "runs Python code from a torch.hub repository",
+    "cache_dir": "chooses where downloads are written",
+}
+LIGHTNING_SPECIAL_CKPT = ("last", "best", "hpc", "registry")  # ckpt_path values Lightning resolves itself
+
+
+class UntrustedConfigError(ValueError):
+    """A config stored in a checkpoint names code or a location df3 does not take from a file."""
+
+
+def read_checkpoint(path: str | Path, what: str) -> dict:
+    """The checkpoint dict, tensors and plain values only (``weights_only=True``: no pickled objects)."""
+    path = Path(path).expanduser()
+    if not path.is_file():
+        raise FileNotFoundError(f"{what}={str(path)!r} does not exist")
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+def check_stored_config(cfg: Mapping, source: str) -> None:
+    """Refuse ``cfg`` (read from ``source``) unless every target in it is allowlisted; nothing is called here.
+
+    Walks the whole tree, not just the nodes built today: Hydra instantiates nested ``_target_``s and keyword
+    arguments too (``fusion=cfg["fusion"]`` would build a ``_target_`` inside it)."""
+    stage = cfg.get("stage")
+    module = stage.get("module") if isinstance(stage, Mapping) else None
+    if module is not None and module not in ALLOWED_MODULES:
+        raise UntrustedConfigError(
+            f"{source}: stage.module={module!r} is not one of df3's stage modules {sorted(ALLOWED_MODULES)}; "
+            "a checkpoint's config may only name df3's own classes. Nothing was built.")
+    _walk(cfg, "", source)
+
+
+def _walk(node, key: str, source: str) -> None:
+    if isinstance(node, Mapping):
+        for k, v in node.items():
+            here = f"{key}.{k}" if key else str(k)
+            if k == "_target_" and v not in ALLOWED_TARGETS:
+                raise UntrustedConfigError(
+                    f"{source}: {here}={v!r} is not one of the classes df3 builds from a stored config "
+                    f"({', '.join(sorted(ALLOWED_TARGETS))}). A checkpoint is data: its config may only name "
+                    "df3's own classes and the library classes df3's conf/ names. Nothing was built.")
+            if k in FORBIDDEN_KEYS and v not in (None, False):
+                raise UntrustedConfigError(
+                    f"{source}: {here}={v!r} {FORBIDDEN_KEYS[k]}; a stored config may not set it (expected it "
+                    "absent, null or false). Nothing was built.")
+            _walk(v, here, source)
+    elif isinstance(node, (list, tuple)):
+        for i, v in enumerate(node):
+            _walk(v, f"{key}[{i}]", source)
+    elif isinstance(node, str) and "${" in node:
+        raise UntrustedConfigError(
+            f"{source}: {key}={node!r} is an interpolation. df3 stores configs resolved and does not resolve a "
+            "file's interpolations against this environment (expected a plain value). Nothing was built.")
+
+
+def stored_config(ckpt: Mapping, path: str | Path, what: str) -> dict:
+    """The run config inside a df3 checkpoint, checked (``check_stored_config``) and of a version this df3 reads."""
+    source = f"{what}={str(path)!r}"
+    hparams = ckpt.get("hyper_parameters") or {}
+    cfg = hparams.get("cfg")
+    if not isinstance(cfg, Mapping):
+        raise ValueError(f"{source} is not a df3 checkpoint (no hyper_parameters.cfg)")
+    version = hparams.get(VERSION_KEY, 1)  # checkpoints written before the key existed are version 1
+    if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= CONFIG_VERSION:
+        raise ValueError(f"{source}: hyper_parameters.{VERSION_KEY}={version!r}, but this df3 reads stored configs "
+                         f"of versions 1 to {CONFIG_VERSION}: it was written by a newer df3; upgrade df3 to read it")
+    check_stored_config(cfg, source)
+    return dict(cfg)
+
+
+def load_run(path: str | Path, what: str) -> tuple[dict, dict]:
+    """(checked run config, checkpoint dict) of a df3 checkpoint; ``what`` names the option it came from."""
+    ckpt = read_checkpoint(path, what)
+    return stored_config(ckpt, path, what), ckpt
+
+
+def check_resume(path: str | Path | None) -> None:
+    """A checkpoint to resume from (``ckpt_path``) passes the same checks, and the ModelCheckpoint state it
+    restores names only files inside that callback's own ``dirpath``: Lightning deletes superseded checkpoints
+    by those names (it keeps local deletes inside ``dirpath`` itself, not remote ones)."""
+    if path is None or str(path) in LIGHTNING_SPECIAL_CKPT or "://" in str(path):
+        return  # Lightning's own names for this run's checkpoints; a remote file is read weights_only
+    _, ckpt = load_run(path, "ckpt_path")
+    source = f"ckpt_path={str(path)!r}"
+    for name, state in (ckpt.get("callbacks") or {}).items():
+        if not (isinstance(state, Mapping) and "dirpath" in state and str(name).startswith("ModelCheckpoint")):
+            continue
+        dirpath = str(state["dirpath"] or "")
+        named = {f"{k}": state.get(k) for k in ("best_model_path", "kth_best_model_path", "last_model_path")}
+        named.update({f"best_k_models[{p!r}]": p for p in (state.get("best_k_models") or {})})
+        for key, file in named.items():
+            if file and not _inside(str(file), dirpath):
+                raise UntrustedConfigError(
+                    f"{source}: callbacks[{name!r}].{key}={file!r} is not inside that callback's dirpath "
+                    f"{dirpath!r}; a resumed run only manages checkpoints in its own folder. Nothing was run.")
+
+
+def _inside(file: str, folder: str) -> bool:
+    if not folder:
+        return False
+    if "://" in file or "://" in folder:
+        return file.startswith(folder.rstrip("/") + "/") and ".." not in file.split("/")
+    # normalised: Lightning's own check compares un-normalised paths, so "<dirpath>/../x" would pass it
+    return Path(os.path.abspath(folder)) in Path(os.path.abspath(file)).parents
