@@ -18,4 +18,5 @@ data:            # overrides merged into the checkpoint's data config (null = ke
   val_batch_size: null
   max_val_samples: null
   num_workers: null
+  score_at: null   # native: score at the labels' resolution (Cityscapes' default); model: at data.image_size (fast)
 output_dir: ${paths.output_dir}

@@ -2,6 +2,7 @@
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from hydra.utils import instantiate
@@ -98,3 +99,48 @@ def test_segmentation_draws_any_labelled_frame_when_asked(world):
     assert len(drawn) > 5 and all(ds[0]["has_label"] for _ in range(3))
     annotated = CityscapesSequences(world, "train", "segmentation", image_size=(64, 128), augment=False)
     assert {int(annotated[0]["context_frame_ids"][0]) for _ in range(5)} == {annotated[0]["annotated_frame_id"]}
+
+
+@pytest.mark.parametrize("thin", [False, True], ids=["constant_classes", "thin_pole"])
+def test_native_scoring_equals_downsampled_on_constant_classes_and_differs_on_a_thin_structure(tmp_path, thin):
+    """data.score_at=native keeps the 32x64 label and upsamples the 8x16 logits; model resizes the label to 8x16.
+
+    Halves of road and car (block-aligned) score the same either way; a 1-pixel pole, invisible to a nearest-neighbour
+    downsampling, exists only at the native resolution, where the prediction misses it."""
+    from df3.data.cityscapes import LABEL_IDS
+    from df3.metrics import SegmentationMetrics
+    from test_data_cityscapes import H, W, write_tree
+
+    label = np.full((H, W), LABEL_IDS["road"], np.uint8)  # blocks of 4x4 native pixels per model pixel
+    label[:, W // 2:] = LABEL_IDS["car"]
+    label[: H // 4] = LABEL_IDS["sky"]
+    if thin:
+        label[H // 4:, W // 2 + 1] = LABEL_IDS["pole"]
+    root = write_tree(tmp_path / "cs", label=label)
+    pred = torch.zeros(8, 16, dtype=torch.long)  # road, then car from column 10 (stripes: bilinear keeps them exact)
+    pred[:, 10:] = 13
+    logits = torch.nn.functional.one_hot(pred, NUM_CLASSES).permute(2, 0, 1).float()[None]  # [1, K, 8, 16]
+    scores = {}
+    for score_at, size in (("native", (H, W)), ("model", (8, 16))):
+        dm = DF3DataModule(root, source="cityscapes", val_sets=["eval_short"], image_size=(8, 16), batch_size=2,
+                           score_at=score_at)
+        dm.setup("validate")
+        metric = SegmentationMetrics()
+        for batch in dm.val_dataloader()[0]:
+            assert tuple(batch["label"].shape[-2:]) == size and tuple(batch["frames"].shape[-2:]) == (8, 16)
+            metric.update(logits.expand(len(batch["label"]), -1, -1, -1), batch["label"])
+        scores[score_at] = metric.compute()
+    native, model = scores["native"], scores["model"]
+    if not thin:
+        assert native["miou"] == pytest.approx(float(model["miou"]), abs=1e-4)
+        assert native["mo_miou"] == pytest.approx(float(model["mo_miou"]), abs=1e-4)
+    else:
+        assert float(native["per_class"]["pole"]) == 0.0 and model["per_class"]["pole"].isnan()  # missed / unseen
+        assert native["miou"] < model["miou"] - 5  # an unseen class enters the mean at IoU 0
+
+
+def test_score_at_is_checked():
+    with pytest.raises(ValueError, match=r"data.score_at='labels'; expected one of \['native', 'model'\]"):
+        DF3DataModule("/nowhere", source="cityscapes", score_at="labels")
+    with pytest.raises(ValueError, match="data.score_at=native with data.augment=true"):
+        DF3DataModule("/nowhere", source="cityscapes", score_at="native", augment=True)

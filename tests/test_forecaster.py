@@ -71,6 +71,21 @@ def test_context_is_blind_to_the_queries(context_attention):
     assert (other > 1e-5) if context_attention == "joint" else (other == 0)
 
 
+def test_causal_context_sees_only_earlier_frames():
+    """context_attention=causal: frame j's context states depend on frames <= j only (train and eval alike)."""
+    fc = forecaster("causal")
+    ctx, n = context_of(fc), fc.num_tokens
+    _, base = fc.structured_pass(ctx, keep_context_states=True)
+    poked = ctx.clone()
+    poked[:, -1] += torch.randn_like(poked[:, -1])
+    _, later = fc.structured_pass(poked, keep_context_states=True)
+    assert torch.equal(later[-1][:, :-n], base[-1][:, :-n])  # the earlier frames never see the last one
+    poked = ctx.clone()
+    poked[:, 0] += torch.randn_like(poked[:, 0])
+    _, earlier = fc.structured_pass(poked, keep_context_states=True)
+    assert (earlier[-1][:, -n:] - base[-1][:, -n:]).abs().max() > 1e-5  # the last frame sees the first
+
+
 @pytest.mark.parametrize("kind", ["dinov3", "dinov2", "hf_dinov3"])
 def test_queries_see_every_context_frame(kind):
     fc = forecaster(kind=kind)
@@ -117,8 +132,8 @@ def test_rollout_is_autoregressive_and_leaves_its_input_alone():
     assert torch.allclose(out[:, 1], f2, atol=1e-5)
 
 
-@pytest.mark.parametrize("context_attention", ["joint", "frame"])
-def test_forward_all_is_causal_and_exact_in_frame_mode(context_attention):
+@pytest.mark.parametrize("context_attention", ["joint", "frame", "causal"])
+def test_forward_all_is_causal_and_exact_in_frame_and_causal_mode(context_attention):
     fc = forecaster(context_attention)
     T = fc.num_context
     frames = context_of(fc, frames=T + 1)
@@ -127,9 +142,9 @@ def test_forward_all_is_causal_and_exact_in_frame_mode(context_attention):
         assert pred.shape == true.shape == (2, T, fc.num_tokens, fc.backbone.embed_dim)
         assert torch.equal(true, frames[:, 1:])
         last = fc(frames[:, :T])
-        if context_attention == "frame":
+        if context_attention in ("frame", "causal"):  # trained as evaluated
             assert torch.allclose(pred[:, -1], last, atol=1e-5)
-        else:  # frame-causal context rows: frame 0 no longer sees frames 1..T-1
+        else:  # frame-causal context rows in training, joint in forward: frame 0 no longer sees frames 1..T-1
             assert (pred[:, -1] - last).abs().max() > 1e-5
         for t in range(T - 1):  # step t forecasts frame t+1 from frames <= t: later frames are invisible
             poked = frames.clone()
@@ -173,8 +188,8 @@ def test_bad_input_errors():
         fc(context_of(fc, frames=3))
     with pytest.raises(ValueError, match=r"N=30 tokens.*image_size=\(64, 96\)"):
         fc(torch.randn(1, 4, 30, 64))
-    with pytest.raises(ValueError, match=r"context_attention='causal'"):
-        DF3Forecaster(fc.backbone, IMAGE, context_attention="causal")
+    with pytest.raises(ValueError, match=r"model.context_attention='local'; expected one of"):
+        DF3Forecaster(fc.backbone, IMAGE, context_attention="local")
     with pytest.raises(ValueError, match="num_context=1"):
         DF3Forecaster(fc.backbone, IMAGE, num_context=1)
     with pytest.raises(ValueError, match="not divisible by the patch size"):

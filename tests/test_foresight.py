@@ -157,13 +157,15 @@ def test_baseline_runs_on_meta_and_refuses_wrong_inputs():
     assert out.is_meta and out.shape == (1, 19, *SIZE)
 
 
-class _Clips(torch.utils.data.Dataset):
-    """Forecasting items in the datamodule's layout: T context frames, one target frame, its label."""
+class _Items(torch.utils.data.Dataset):
+    """Items in the datamodule's layout: T context frames (and one target frame) or one annotated frame, a label."""
 
-    def __init__(self, n: int, T: int = 3):
+    def __init__(self, n: int, T: int = 3, forecasting: bool = True):
         g = torch.Generator().manual_seed(0)
-        self.items = [{"frames": torch.randn(T, 3, *SIZE, generator=g), "target_frames": torch.randn(1, 3, *SIZE, generator=g),
-                       "label": torch.randint(0, 19, SIZE, generator=g)} for _ in range(n)]
+        self.items = [{"frames": torch.randn(T if forecasting else 1, 3, *SIZE, generator=g),
+                       "label": torch.randint(0, 19, SIZE, generator=g), "has_label": True} for _ in range(n)]
+        for item in self.items if forecasting else []:
+            item["target_frames"] = torch.randn(1, 3, *SIZE, generator=g)
 
     def __len__(self):
         return len(self.items)
@@ -172,31 +174,77 @@ class _Clips(torch.utils.data.Dataset):
         return self.items[i]
 
 
-def test_lightning_module_fits_the_pca_trains_and_scores_its_rows():
-    import lightning as L
-
-    from df3.baselines.foresight_module import ForesightModule
-
+def _cfg(stage: dict, train_mode: str, val_sets: list[str]) -> dict:
     source, name, kwargs = TINY["dinov3"]
-    cfg = {
+    return {
         "backbone": {"_target_": "df3.backbone.FrozenViT", "source": source, "name": name, "context_layer": 2,
                      "model_kwargs": kwargs},
-        "data": {"image_size": list(SIZE), "val_sets": ["eval_short"]},
+        "data": {"image_size": list(SIZE), "val_sets": val_sets, "train_mode": train_mode},
         "window": {"size": None, "stride": None},
         "model": {"_target_": "df3.baselines.foresight.ForesightForecaster", "num_context": 3, "pca_dim": 32,
                   "depth": 1, "hidden_dim": 24, "num_heads": 2},
-        "stage": {"optim": {"lr": 1e-3, "weight_decay": 0.0, "warmup": 0}, "pca_batches": 2,
-                  "dpt": {"features": 8, "out_channels": [8, 8, 16, 16]}},
+        "stage": {"optim": {"lr": 1e-3, "weight_decay": 0.0, "warmup": 0}, "pca_batches": 2, **stage},
     }
-    module = ForesightModule(cfg)
-    frozen = {n: p.clone() for n, p in module.backbone.named_parameters()}
-    head_before = module.head.classifier[-1].weight.clone()
-    loader = lambda: torch.utils.data.DataLoader(_Clips(4), batch_size=2)  # noqa: E731
+
+
+def _fit(module, train, val):
+    import lightning as L
+
+    loader = lambda d: torch.utils.data.DataLoader(d, batch_size=2)  # noqa: E731
     trainer = L.Trainer(max_steps=2, limit_val_batches=1, num_sanity_val_steps=0, logger=False, accelerator="cpu",
                         enable_checkpointing=False, enable_progress_bar=False, enable_model_summary=False)
-    trainer.fit(module, train_dataloaders=loader(), val_dataloaders=[loader()])
-    assert bool(module.forecaster.pca.fitted)
-    assert not torch.equal(module.head.classifier[-1].weight, head_before)
-    assert all(torch.equal(p, frozen[n]) for n, p in module.backbone.named_parameters())
+    trainer.fit(module, train_dataloaders=loader(train), val_dataloaders=[loader(val)])
+    return trainer
+
+
+def test_head_step_then_forecasting_step_as_dino_foresight_trains(tmp_path):
+    """Step 1 fits the PCA and trains the DPT head on PCA-reconstructed true features of annotated frames, with its own
+    checkpoint; step 2 loads both, keeps them frozen, trains the predictor and scores its rows through that head."""
+    from df3.baselines.foresight_module import ForesightHeadModule, ForesightModule
+
+    head_cfg = _cfg({"name": "foresight_head", "dpt": {"features": 8, "out_channels": [8, 8, 16, 16]}},
+                    "segmentation", ["segmentation"])
+    step1 = ForesightHeadModule(head_cfg)
+    inputs = []
+    step1.head.register_forward_pre_hook(lambda m, args: inputs.append(args[0].detach().clone()))
+    before = step1.head.classifier[-1].weight.clone()
+    trainer = _fit(step1, _Items(4, forecasting=False), _Items(2, forecasting=False))
+    assert bool(step1.pca.fitted) and not torch.equal(step1.head.classifier[-1].weight, before)
+    feats = step1.window_features({"frames": _Items(4, forecasting=False)[0]["frames"][None]})[0]
+    reconstructed = step1.pca.inverse(step1.pca.transform(feats))
+    assert torch.allclose(inputs[0][:1], reconstructed, atol=1e-4)  # the head reads the PCA reconstruction
+    assert (reconstructed - feats).abs().max() > 1e-3  # which is not the raw features (pca_dim < 4C)
+    trainer.save_checkpoint(tmp_path / "head.ckpt")
+    with pytest.raises(ValueError, match="stage=foresight_head trains on annotated frames: expected "
+                                         "data.train_mode=segmentation"):
+        ForesightHeadModule({**head_cfg, "data": {**head_cfg["data"], "train_mode": "forecasting"}})
+
+    step2 = ForesightModule(_cfg({"name": "foresight", "head_ckpt": str(tmp_path / "head.ckpt")}, "forecasting",
+                                 ["eval_short"]))
+    assert torch.equal(step2.forecaster.pca.components, step1.pca.components)
+    head = {k: v.clone() for k, v in step2.head.state_dict().items()}
+    assert all(torch.equal(v, step1.head.state_dict()[k]) for k, v in head.items())
+    frozen = {n: p.clone() for n, p in step2.backbone.named_parameters()}
+    predictor = step2.forecaster.mask_token.clone()
+    _fit(step2, _Items(4), _Items(2))
+    assert all(torch.equal(v, step2.head.state_dict()[k]) for k, v in head.items())  # BN statistics included
+    assert torch.equal(step2.forecaster.pca.components, step1.pca.components)  # not refitted
+    assert not torch.equal(step2.forecaster.mask_token, predictor)
+    assert all(torch.equal(p, frozen[n]) for n, p in step2.backbone.named_parameters())
+    assert [r["method"] for r in step2.rows] == ["oracle", "copy_last", "foresight"]
+    assert all(0.0 <= r["miou"] <= 100.0 for r in step2.rows)
+
+    bad = _cfg({"name": "foresight", "head_ckpt": str(tmp_path / "head.ckpt")}, "forecasting", ["eval_short"])
+    bad["model"]["pca_dim"] = 16
+    with pytest.raises(ValueError, match=r"model.pca_dim=32, this run has model.pca_dim=16"):
+        ForesightModule(bad)
+
+
+def test_without_a_head_checkpoint_the_baseline_fits_its_pca_and_reports_feature_cosine_only():
+    from df3.baselines.foresight_module import ForesightModule
+
+    module = ForesightModule(_cfg({"name": "foresight"}, "forecasting", ["eval_short"]))
+    _fit(module, _Items(4), _Items(2))
+    assert bool(module.forecaster.pca.fitted) and module.head is None
     assert [r["method"] for r in module.rows] == ["oracle", "copy_last", "foresight"]
-    assert all(0.0 <= r["miou"] <= 100.0 for r in module.rows)
+    assert "miou" not in module.rows[1] and -1 <= module.rows[1]["feature_cos"] <= 1  # random frames

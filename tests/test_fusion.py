@@ -150,9 +150,10 @@ def test_registry_and_unknown_names():
         build_fusion({"name": "xcorr", "radii": [0, 2]}, 16, (4, 6), 1, 4)
 
 
+@pytest.mark.parametrize("shortcut", [True, False], ids=["shortcut", "no_shortcut"])
 @pytest.mark.parametrize("path", FUSION_CONFIGS, ids=[p.stem for p in FUSION_CONFIGS])
-def test_every_fusion_config_builds_and_trains_one_step(path):
-    cfg = OmegaConf.load(path)
+def test_every_fusion_config_builds_and_trains_one_step(path, shortcut):
+    cfg = OmegaConf.merge(OmegaConf.load(path), {"shortcut": shortcut})  # fusion.shortcut=false: Table II's reading
     assert cfg.name == path.stem
     torch.manual_seed(0)
     bb = tiny_backbone()
@@ -191,6 +192,20 @@ def test_an_untrained_fusion_forecasts_about_copy_last(name):
     gate = torch.sigmoid(torch.tensor(4.0)) if name in ("warp", "xcorr", "warp_xcorr") else torch.tensor(1.0)
     expected = q_patch + gate * (ctx[:, -1, 2:] - q_patch)  # the residual starts at (f_T - q), gated
     assert torch.allclose(patch, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", sorted(FUSIONS))
+def test_without_the_shortcut_an_untrained_fusion_is_the_queries_not_copy_last(name):
+    """fusion.shortcut=false: no f_T - q term and no identity path, so the untrained residual is 0 and the forecast is q."""
+    fusion = build_fusion({"name": name, "shortcut": False}, 16, (4, 6), 2, 4)
+    ctx = torch.randn(2, 4, 26, 16)
+    q_patch, q_prefix = torch.randn(2, 24, 16), torch.randn(2, 2, 16)
+    patch, prefix = fusion(q_patch, q_prefix, ctx)
+    assert torch.equal(prefix, ctx[:, -1, :2])  # the prefix extrapolator is the same in both readings
+    assert torch.allclose(patch, q_patch, atol=1e-6)
+    assert (patch - ctx[:, -1, 2:]).abs().mean() > 0.5  # far from copy-last
+    with_shortcut = build_fusion({"name": name}, 16, (4, 6), 2, 4)
+    assert (with_shortcut(q_patch, q_prefix, ctx)[0] - ctx[:, -1, 2:]).abs().mean() < 0.1 * (patch - ctx[:, -1, 2:]).abs().mean()
 
 
 def test_prefix_extrapolator_can_forecast_constant_velocity():

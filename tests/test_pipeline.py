@@ -81,6 +81,12 @@ def test_every_experiment_composes():
     assert paper.backbone.name == "vit_base_patch16_dinov3" and list(paper.data.image_size) == [768, 1536]
     assert list(paper.window.size) == [768, 768] and paper.trainer.max_epochs == 400
     assert paper.stage.optim.lr == 5e-5 and list(paper.fusion.radii) == [1, 2, 4, 8]
+    for name in ("paper_table1", "ablation_fusion", "ablation_radius"):  # Eq. 8: every context step, native labels
+        cfg = compose_train([f"experiment={name}", "stage=forecasting", "paths.output_dir=/tmp/x"])
+        assert cfg.loss.supervise == "all" and cfg.data.num_targets == 1 and cfg.data.score_at == "native", name
+    rows = compose_train(["experiment=ablation_fusion", "fusion=concat", "fusion.shortcut=false", "loss.lambda_nce=0",
+                          "paths.output_dir=/tmp/x"])  # Table II's other readings are plain overrides of the sweep
+    assert rows.fusion.shortcut is False and rows.loss.lambda_nce == 0
 
 
 def test_forecasting_train_then_eval_cli(tmp_path, data_dir, seg_ckpt):
@@ -211,18 +217,38 @@ def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg
         assert a["method"] == b["method"] and a["miou"] == pytest.approx(b["miou"], abs=1e-4)
 
 
-def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir):
-    """stage=foresight: PCA fit, predictor + DPT head steps, and its rows in results.json."""
+def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monkeypatch):
+    """stage=foresight_head (PCA + DPT head on annotated frames only, its own checkpoint), then stage=foresight
+    (predictor steps against that PCA, the head frozen) and its rows in results.json."""
+    from df3.baselines.foresight_module import ForesightHeadModule
 
-    cfg = compose_train(["stage=foresight", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
-                         "backbone.model_kwargs.depth=4", "model.layers=[1,2,3,4]", "model.pca_dim=32", "model.depth=1", "model.hidden_dim=48", "model.num_heads=2",
-                         "stage.pca_batches=1", "stage.dpt.features=16", "stage.dpt.out_channels=[8,16,32,32]",
-                         "trainer.max_steps=2", "data.val_sets=[eval_short]"])
-    out = train(cfg)
-    assert out["global_step"] == 2 and bool(out["module"].forecaster.pca.fitted)
-    rows = json.loads((tmp_path / "results.json").read_text())["rows"]
+    seen, original = [], ForesightHeadModule.training_step
+    monkeypatch.setattr(ForesightHeadModule, "training_step",
+                        lambda self, batch, i: seen.append(batch) or original(self, batch, i))
+    baseline = [*TINY, f"paths.data_dir={data_dir}", "backbone.model_kwargs.depth=4", "model.layers=[1,2,3,4]",
+                "model.pca_dim=32", "trainer.max_steps=2"]
+    step1 = train(compose_train(["stage=foresight_head", *baseline, f"paths.output_dir={tmp_path / 'head'}",
+                                 "data.label_frames=annotated", "stage.pca_batches=1", "stage.dpt.features=16",
+                                 "stage.dpt.out_channels=[8,16,32,32]"]))
+    assert step1["global_step"] == 2 and len(seen) == 2 and bool(step1["module"].pca.fitted)
+    for batch in seen:  # the world labels every frame; the head still learns on the annotated (20th) frames only
+        assert batch["has_label"].all() and batch["frames"].shape[1] == 1
+        assert torch.equal(batch["context_frame_ids"][:, 0], batch["annotated_frame_id"])
+    assert 0 <= step1["metrics"]["val/miou"] <= 100
+    head_ckpt = Path(step1["checkpoint"])
+    assert head_ckpt.is_file()
+    state = torch.load(head_ckpt, weights_only=True)["state_dict"]
+    assert {k.split(".")[0] for k in state} == {"pca", "head"}  # its own checkpoint: no predictor, no backbone
+
+    out = train(compose_train(["stage=foresight", *baseline, f"paths.output_dir={tmp_path / 'fc'}",
+                               f"stage.head_ckpt={head_ckpt}", "model.depth=1", "model.hidden_dim=48",
+                               "model.num_heads=2", "data.val_sets=[eval_short]"]))
+    assert out["global_step"] == 2
+    head = out["module"].head.state_dict()
+    assert all(torch.equal(head[k], state[f"head.{k}"]) for k in head)  # frozen through the forecasting steps
+    rows = json.loads((tmp_path / "fc" / "results.json").read_text())["rows"]
     assert {r["method"] for r in rows} == {"oracle", "copy_last", "foresight"}
-    assert all(0 <= r["miou"] <= 100 for r in rows)
+    assert all(0 <= r["miou"] <= 100 and r["label_size"] == [64, 128] for r in rows)
 
 
 def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):

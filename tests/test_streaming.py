@@ -6,7 +6,7 @@ import torch
 from test_forecaster import context_of, forecaster
 
 
-@pytest.mark.parametrize("context_attention", ["joint", "frame"])
+@pytest.mark.parametrize("context_attention", ["joint", "frame", "causal"])
 def test_streaming_equals_forward_on_the_same_window(context_attention):
     fc = forecaster(context_attention)  # random fusion weights: the queries shape the forecast
     T = fc.num_context

@@ -7,6 +7,8 @@ synthetic: null
 train_mode: forecasting          # stage configs override: segmentation | forecasting
 val_sets: [eval_short, eval_mid]  # from segmentation, eval_short, eval_mid; val loaders in this order
 image_size: [768, 1536]           # paper scale; the model runs it as two 768x768 windows
+score_at: native                  # validation scores at the labels' 1024x2048, logits upsampled (DINO-Foresight's
+                                  # protocol); model: labels resized to image_size (faster, not the protocol)
 num_context: 4
 train_strides: [2, 3, 4]
 eval_stride: 3

@@ -1,6 +1,7 @@
 # @package _global_
 # Table I: DINOv3 ViT-B/16 on Cityscapes, 768x1536 processed as two 768x768 windows, the paper's
-# hyper-parameters (AdamW 5e-5, cosine + warm-up, 400 epochs, radii {1,2,4,8}, λ_huber = λ_nce = 0.5).
+# hyper-parameters (AdamW 5e-5, cosine + warm-up, 400 epochs, radii {1,2,4,8}, λ_huber = λ_nce = 0.5), the loss
+# on every context step (Eq. 8: t = 1..T, loss.supervise=all), scored at the labels' native 1024x2048.
 # Needs a GPU, the real dataset and the real weights; see experiments/README.md for the two commands.
 defaults:
   - override /backbone: dinov3_vitb16
@@ -22,5 +23,6 @@ data:
 loss:
   lambda_huber: 0.5
   lambda_nce: 0.5
+  supervise: all          # Eq. 8 sums over every context timestep; the ablations inherit it
 segmenter:
   num_queries: 100

@@ -1,8 +1,8 @@
 # @package _global_
-# The DINO-Foresight-style baseline in the same pipeline (df3.baselines.foresight_module): PCA fitted on the
-# first pca_batches training batches, predictor (smooth-L1 on PCA features) and DPT head (cross-entropy on the
-# true target features) trained together; validation writes oracle / copy-last / foresight rows through the
-# DPT head. The fusion group is not used.
+# The DINO-Foresight-style baseline, step 2 of 2 (df3.baselines.foresight_module.ForesightModule): the predictor
+# (smooth-L1 on PCA features) trains on forecasting batches in the PCA of step 1 (stage=foresight_head), whose DPT
+# head, frozen, reads out the oracle / copy-last / foresight rows. Without stage.head_ckpt the PCA is fitted on the
+# first pca_batches training batches and only feature cosine is reported. The fusion group is not used.
 defaults:
   - override /model: foresight
 
@@ -11,11 +11,9 @@ stage:
   epochs: ${schedule.forecasting.epochs}
   val_every: ${schedule.forecasting.val_every}
   module: df3.baselines.foresight_module.ForesightModule
-  monitor: val/short/foresight/miou
-  pca_batches: 8
-  dpt:                      # DPTHead kwargs (the paper: features 256, out_channels 128, 256, 512, 512)
-    features: 256
-    out_channels: [128, 256, 512, 512]
+  monitor: val/short/foresight/feature_cos
+  head_ckpt: null           # a stage=foresight_head checkpoint (its PCA and DPT head); null: feature cosine only
+  pca_batches: 8            # without head_ckpt only
   optim:
     lr: ${schedule.forecasting.lr}
     weight_decay: 0.05

@@ -23,7 +23,7 @@ from df3.attention import ContextKV, context_block, context_kv, query_block
 from df3.backbone import FrozenViT, param_count
 from df3.fusion import build_fusion
 
-CONTEXT_ATTENTION = ("joint", "frame")
+CONTEXT_ATTENTION = ("joint", "frame", "causal")
 
 
 @dataclass
@@ -32,7 +32,8 @@ class StreamingContext:
 
     ``frames``: L1 tokens [B, N, C] per frame, oldest first. ``kv`` (context_attention="frame" only): per frame,
     each terminal block's context keys/values. In frame mode a frame's states do not depend on the other frames,
-    so a new frame costs one context pass of that frame alone; in joint mode only the L1 tokens are kept.
+    so a new frame costs one context pass of that frame alone; in joint and causal mode only the L1 tokens are kept
+    (a frame's states depend on the frames before it, and the oldest one drops out of the window).
     """
 
     num_context: int
@@ -57,8 +58,10 @@ class DF3Forecaster(nn.Module):
         image_size: (H, W) the forecaster works at (the window size); grid = backbone.grid_size(image_size).
         num_context: T, context frames per forecast (>= 2: the fusion reads the two latest).
         fusion: ``{"name": <fusion>, **hyper-parameters}`` (conf/fusion/*.yaml); None = warp_xcorr defaults.
-        context_attention: ``joint`` (context tokens attend across all T frames, the paper) or ``frame`` (within
-            their own frame only: the encoder's native regime, and the per-frame states can be cached).
+        context_attention: ``joint`` (context tokens attend across all T frames, the paper), ``frame`` (within
+            their own frame only: the encoder's native regime, and the per-frame states can be cached) or ``causal``
+            (frame j attends to frames <= j: what ``forward_all`` trains a joint forecaster on, so that a
+            ``loss.supervise=all`` model trains and evaluates alike).
         query_init_std: std of the truncated-normal init of the prediction queries.
     """
 
@@ -178,9 +181,10 @@ class DF3Forecaster(nn.Module):
         frames: [B, T+1, N, C] = the T context frames then the target. Returns ``(forecasts, targets)``, both
         [B, T, N, C]: ``forecasts[:, t]`` predicts ``frames[:, t+1]`` from frames 0..t only. One query set per
         step attends to the context keys of frames <= t; its fusion sees the window left-padded with frame 0
-        (at t = 0 the two latest frames coincide: no motion). Context rows attend per frame (frame mode, exact:
-        the last step equals ``forward``) or frame-causally (joint mode: frame j sees frames <= j, so that no
-        step sees the future; the last step then differs from ``forward``'s fully joint context).
+        (at t = 0 the two latest frames coincide: no motion). Context rows attend per frame (frame mode) or
+        frame-causally (joint and causal mode: frame j sees frames <= j, so that no step sees the future). In frame
+        and causal mode the last step equals ``forward``; in joint mode it differs, because ``forward``'s context
+        attends across all T frames: a joint model trains on a context it is not evaluated on.
         """
         self._check_context(frames, self.num_context + 1)
         B, T = frames.shape[0], self.num_context
@@ -224,7 +228,7 @@ class DF3Forecaster(nn.Module):
         if self.context_attention == "frame":
             kvs = [ContextKV.cat([frame[i] for frame in state.kv]) for i in range(len(state.kv[0]))]
         else:
-            kvs, _ = self.context_pass(context.flatten(1, 2), self.num_context, "joint")
+            kvs, _ = self.context_pass(context.flatten(1, 2), self.num_context, self.context_attention)
         return self._readout(self.query_pass(kvs, context.shape[0]), context)
 
     # --- parameters --------------------------------------------------------------------------------------

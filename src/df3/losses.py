@@ -1,9 +1,13 @@
 """The feature loss that trains the forecaster: cosine + Huber on L1 features, plus a patch InfoNCE term.
 
-loss = L_sim + lambda_nce * L_nce, with L_sim = 1 - cos + lambda_huber * Huber (the paper's objective) computed on
+loss = L_sim + lambda_nce * L_nce, with L_sim = 1 - cos + lambda_huber * Huber (the paper's Eq. 8) computed on
 the patch tokens and on the prefix tokens separately and averaged with equal weight (a per-token average would
-let the h*w patches drown the handful of prefix tokens the paper also supervises). L_nce: every forecast patch
-token must pick its own location among all locations of the same sample's true target.
+let the h*w patches drown the handful of prefix tokens the paper also supervises).
+
+L_nce is df3's reading: the paper sets lambda_nce = 0.5 but never defines the term. Here every forecast patch token
+must pick its own cell of the same sample's true target (positive) among that frame's other cells (negatives),
+logits cosine / nce_temperature (0.1). The term is not neutral (on the embedded default its weight trades mIoU
+against MO-mIoU, README), so Table II carries a ``loss.lambda_nce=0`` row (experiments/README.md).
 """
 
 from __future__ import annotations
@@ -20,13 +24,14 @@ class FeatureLoss(nn.Module):
 
     Args:
         num_prefix_tokens: P, prefix tokens at the start of every token sequence.
-        lambda_huber, lambda_nce: weights of the Huber and InfoNCE terms (the paper: 0.5, 0.5).
+        lambda_huber, lambda_nce: weights of the Huber and InfoNCE terms (the paper: 0.5, 0.5; the InfoNCE term
+            itself is df3's reading, see ``info_nce``).
         nce_temperature: softmax temperature of the InfoNCE logits (cosine / temperature).
         huber_delta: where the Huber loss turns from quadratic to linear.
         lambda_task: weight of ``task_distillation`` (df3's extension, 0 = the paper's feature-only objective),
             added by the training loop, which holds the frozen segmenter (``stage.segmenter_ckpt``).
-        supervise: ``last`` (the forecast of frame T+1: ``forecaster(context)``), ``all`` (every step of the
-            window: ``forecaster.forward_all(frames)``) or ``rollout`` (df3's extension: the K target frames of
+        supervise: ``last`` (the forecast of frame T+1 only: ``forecaster(context)``), ``all`` (the paper's Eq. 8,
+            every context step t = 1..T forecasting frame t+1: ``forecaster.forward_all(frames)``) or ``rollout`' (df3's extension: the K target frames of
             ``data.num_targets`` forecast autoregressively, ``forecaster.rollout(context, K)``, gradients through
             the fed-back forecasts, as the mid-term protocol runs it); read by the training loop, the loss
             accepts both shapes.
@@ -78,7 +83,8 @@ class FeatureLoss(nn.Module):
         return (log_t.exp() * (log_t - log_s)).sum(1).mean()
 
     def info_nce(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """InfoNCE over locations: positive = same cell of the true target, negatives = its other cells."""
+        """df3's reading of the paper's undefined L_nce: InfoNCE over locations, positive = the same cell of the true
+        target, negatives = the other cells of that frame (not other samples or frames), temperature τ."""
         # pred, target: [B, hw, C] -> scalar
         logits = F.normalize(pred, dim=-1) @ F.normalize(target, dim=-1).transpose(1, 2) / self.nce_temperature
         B, S, _ = logits.shape

@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torchmetrics.classification import MulticlassConfusionMatrix
 
 from df3.data.cityscapes import CLASS_NAMES, IGNORE_INDEX, MOVING_CLASS_IDS, NUM_CLASSES
@@ -53,12 +54,24 @@ def scores_from_confusion(
     )
 
 
+def labels_at(scores: torch.Tensor, size: Sequence[int]) -> torch.Tensor:
+    """Class ids at ``size``: the scores upsampled bilinearly (align_corners=False) to it, then the argmax.
+
+    scores: [B, K, h, w] -> [B, *size]. The one place where a prediction meets a label of another resolution."""
+    size = tuple(int(s) for s in size)
+    if tuple(scores.shape[-2:]) != size:
+        scores = F.interpolate(scores.float(), size=size, mode="bilinear", align_corners=False)
+    return scores.argmax(1)
+
+
 class SegmentationMetrics(MulticlassConfusionMatrix):
     """A confusion matrix over the train classes (``ignore_index`` pixels dropped) whose ``compute`` gives
     ``dict(miou, mo_miou, per_class={name: IoU}, pixel_acc)`` in percent.
 
-    ``update(preds, target)``: preds [B, H, W] class ids or [B, K, H, W] scores (argmax taken), target
-    [B, H, W]. ``class_names`` and ``moving_class_ids`` default to Cityscapes' for 19 classes (otherwise
+    ``update(preds, target)``: preds [B, H, W] class ids or [B, K, h, w] scores (argmax taken), target
+    [B, H, W]. Scores at another resolution than the target are upsampled bilinearly to it first: a target at its
+    native resolution (``data.score_at=native``, Cityscapes' 1024x2048) is scored as DINO-Foresight scores it,
+    logits to the label, never the label to the logits. ``class_names`` and ``moving_class_ids`` default to Cityscapes' for 19 classes (otherwise
     generic names and no moving classes).
     """
 
@@ -91,7 +104,9 @@ class SegmentationMetrics(MulticlassConfusionMatrix):
         self.moving_class_ids = tuple(int(k) for k in moving_class_ids)
 
     def update(self, preds: torch.Tensor, target: torch.Tensor) -> None:
-        # preds: [B, H, W] ids or [B, K, H, W] scores; target: [B, H, W]
+        # preds: [B, H, W] ids or [B, K, h, w] scores; target: [B, H, W]
+        if preds.dim() == target.dim() + 1 and preds.shape[-2:] != target.shape[-2:]:
+            preds = labels_at(preds, target.shape[-2:])
         if preds.shape[-2:] != target.shape[-2:] or preds.dim() not in (target.dim(), target.dim() + 1):
             raise ValueError(
                 f"metrics.update: preds {tuple(preds.shape)} do not match target {tuple(target.shape)}; "

@@ -1,6 +1,7 @@
 """Results files: ``results.json`` / ``results.md`` of one evaluation, and the paper-layout tables of many.
 
-``results.json`` = ``{"rows": [{"method", "horizon", "miou", "mo_miou", ...}], "config": {...}, "efficiency": {...}}``.
+``results.json`` = ``{"rows": [{"method", "horizon", "miou", "mo_miou", "label_size", ...}], "config": {...},
+"efficiency": {...}, "scoring": {"score_at", "label_size"}}``; ``results.md`` says at which resolution it scored.
 """
 
 from __future__ import annotations
@@ -33,14 +34,35 @@ def rows_table(rows: Sequence[Mapping]) -> str:
     return markdown_table(["method", "horizon", "mIoU", "MO-mIoU", "feature cos"], body)
 
 
+def scoring(rows: Sequence[Mapping], config: Mapping) -> dict | None:
+    """Where the rows were scored: ``data.score_at`` of the run and the label resolution the metrics saw."""
+    sizes = sorted({tuple(r["label_size"]) for r in rows if r.get("label_size")})
+    if not sizes:
+        return None
+    data = config.get("data") or next((c["data"] for c in reversed(list(config.values()))
+                                       if isinstance(c, Mapping) and "data" in c), {})  # a demo: {stage: config}
+    return {"score_at": data.get("score_at", "model"), "label_size": [list(s) for s in sizes]}
+
+
+def scoring_note(info: Mapping | None) -> str:
+    if not info:
+        return ""
+    where = ("the labels' native resolution, logits upsampled bilinearly" if info["score_at"] == "native" else
+             "the model's input resolution (data.image_size; labels resized with nearest neighbour where they differ)")
+    sizes = " / ".join(f"{h}×{w}" for h, w in info["label_size"])
+    return f"\nScored at {sizes}: {where} (data.score_at={info['score_at']}).\n"
+
+
 def write_results(out_dir: str | Path, rows: Sequence[Mapping], config: Mapping, efficiency: Mapping | None = None,
                   extra: Mapping | None = None, title: str = "df3 results") -> Path:
     """Write results.json and results.md into ``out_dir`` (written to a temp name, then renamed)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    payload = {"rows": list(rows), "config": dict(config), "efficiency": dict(efficiency or {}), **(extra or {})}
+    info = scoring(rows, config)
+    payload = {"rows": list(rows), "config": dict(config), "efficiency": dict(efficiency or {}),
+               **({"scoring": info} if info else {}), **(extra or {})}
     for name, text in (("results.json", json.dumps(payload, indent=2, default=str)),
-                       ("results.md", f"# {title}\n\n{rows_table(rows)}\n")):
+                       ("results.md", f"# {title}\n\n{rows_table(rows)}\n{scoring_note(info)}")):
         tmp = out / f".{name}.tmp"
         tmp.write_text(text)
         tmp.replace(out / name)
@@ -108,15 +130,19 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
                        e.get("gflops"), e.get("latency_ms"), e.get("peak_mem_mb"), e.get("params_total")])
     tables["table1_main"] = (["method", "fusion", "short mIoU", "short MO-mIoU", "mid mIoU", "mid MO-mIoU",
                               "GFLOPs", "latency (ms)", "peak mem (MB)", "params"], t1)
-    # Table II: fusion modes, short-term DF³.
+    # Table II: fusion modes, short-term DF³; one row per (fusion, f_T shortcut, λ_nce), so that both readings of
+    # the ablation (fusion.shortcut) and the loss.lambda_nce=0 row sit in one table.
     order = ["concat", "attn", "warp", "xcorr", "warp_xcorr"]
     t2 = {}
     for run in ok:
         name, row = _cfg(run, "fusion", "name"), _row(run, "df3", "short")
         if name and row:
-            t2[name] = [name, row.get("miou"), row.get("mo_miou")]
-    tables["table2_fusion"] = (["fusion mode", "mIoU", "MO-mIoU"],
-                               [t2[k] for k in sorted(t2, key=lambda k: order.index(k) if k in order else 99)])
+            shortcut, nce = bool(_cfg(run, "fusion", "shortcut", default=True)), _cfg(run, "loss", "lambda_nce")
+            t2[(name, shortcut, nce)] = [name, "yes" if shortcut else "no", "–" if nce is None else f"{nce:g}",
+                                         row.get("miou"), row.get("mo_miou")]
+    rank = lambda k: (not k[1], order.index(k[0]) if k[0] in order else 99, -(k[2] or 0))  # noqa: E731
+    tables["table2_fusion"] = (["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU"],
+                               [t2[k] for k in sorted(t2, key=rank)])
     # Table III: radius sets of the cross-correlation, short-term DF³.
     t3 = {}
     for run in ok:

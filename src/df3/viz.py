@@ -305,7 +305,8 @@ def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: i
     from df3.stream import checkpoint_file
 
     checkpoint_dir, out_dir = Path(checkpoint_dir), Path(out_dir)
-    overrides = {"num_workers": 0, "max_val_samples": num_samples, "val_batch_size": num_samples}
+    overrides = {"num_workers": 0, "max_val_samples": num_samples, "val_batch_size": num_samples,
+                 "score_at": "model"}  # the ground-truth panel at the maps' size
     module, run_cfg = load_forecasting(checkpoint_file(checkpoint_dir), data_overrides=overrides, horizon="short")
     if module.segmenter is None:
         raise ValueError(f"{checkpoint_dir}: the forecaster was trained without a stage-1 segmenter; fig4 needs one")

@@ -6,7 +6,9 @@ final norm) are concatenated per patch, standardised and reduced by PCA (1152 di
 transformer (12 layers, hidden 1152, 8 heads, MLP ratio 4, each layer temporal attention across the frames at one
 location, then spatial attention within a frame, then the MLP; learned broadcast spatio-temporal position
 embeddings) fills in the future frame, whose tokens are all replaced by a learned mask token. The prediction is
-mapped back by the inverse PCA, and a DPT head (:mod:`df3.baselines.dpt`) reads segmentation out of it.
+mapped back by the inverse PCA, and a DPT head (:mod:`df3.baselines.dpt`) reads segmentation out of it. As in that
+paper, the PCA and the head come first, on the true (PCA-reconstructed) features of annotated frames, and the
+predictor then learns against that fixed PCA (``stage=foresight_head``, then ``stage=foresight``).
 
 Simplified against the public code: the future frame is always fully masked (the inference setting; the paper
 also trains with partial arccos-scheduled masks), the mask token replaces the embedded token ("simple_replace"
@@ -31,6 +33,34 @@ from df3.backbone import FrozenViT
 def default_layers(num_blocks: int, num_layers: int = 4) -> list[int]:
     """Evenly spaced blocks ending at the last one (1-based): 12 blocks -> [3, 6, 9, 12], as the paper."""
     return [(i + 1) * num_blocks // num_layers for i in range(num_layers)]
+
+
+def resolve_layers(backbone: FrozenViT, layers: Sequence[int] | None = None) -> list[int]:
+    """``model.layers``, checked (increasing 1-based block indices), or the paper's default for this backbone."""
+    layers = list(layers) if layers is not None else default_layers(backbone.num_blocks)
+    if not layers or any(not 1 <= i <= backbone.num_blocks for i in layers) or sorted(set(layers)) != layers:
+        raise ValueError(f"foresight layers={layers}: expected increasing 1-based block indices in "
+                         f"1..{backbone.num_blocks}")
+    return layers
+
+
+@torch.no_grad()
+def layer_features(backbone: FrozenViT, tokens: torch.Tensor, grid: tuple[int, int], layers: Sequence[int]):
+    """One walk of the blocks collecting the final-normed patch tokens of ``layers``. tokens: [B, N, C] (embedded)
+    -> [B, hw, len(layers) * C], shallow layer first."""
+    rope = backbone.rope(backbone.positions(grid, device=tokens.device), grid)
+    x, out = tokens, []
+    for i, blk in enumerate(backbone.blocks[: layers[-1]], start=1):
+        x = block_forward(blk, x, rope)
+        if i in layers:
+            out.append(backbone.final_norm(x)[:, backbone.num_prefix_tokens:])
+    return torch.cat(out, -1)
+
+
+@torch.no_grad()
+def image_features(backbone: FrozenViT, images: torch.Tensor, layers: Sequence[int]) -> torch.Tensor:
+    """Multi-layer patch features of images [M, 3, H, W] -> [M, hw, len(layers) * C]."""
+    return layer_features(backbone, backbone.embed(images), backbone.grid_size(images.shape[-2:]), layers)
 
 
 class FeaturePCA(nn.Module):
@@ -173,11 +203,7 @@ class ForesightForecaster(nn.Module):
         self.image_size = tuple(int(v) for v in image_size)
         self.grid = backbone.grid_size(self.image_size)
         self.num_context = num_context
-        layers = list(layers) if layers is not None else default_layers(backbone.num_blocks)
-        if not layers or any(not 1 <= i <= backbone.num_blocks for i in layers) or sorted(set(layers)) != layers:
-            raise ValueError(f"foresight layers={layers}: expected increasing 1-based block indices in "
-                             f"1..{backbone.num_blocks}")
-        self.layers = layers
+        self.layers = layers = resolve_layers(backbone, layers)
         self.layer_dim = backbone.embed_dim
         self.feature_dim = len(layers) * backbone.embed_dim
         self.loss_beta = loss_beta
@@ -196,22 +222,11 @@ class ForesightForecaster(nn.Module):
     def features(self, frames: torch.Tensor) -> torch.Tensor:
         """Multi-layer patch features of every frame. frames: [B, T, 3, H, W] -> [B, T, hw, 4C]."""
         B, T = frames.shape[:2]
-        images = frames.flatten(0, 1)
-        grid = self.backbone.grid_size(images.shape[-2:])
-        return self.layer_features(self.backbone.embed(images), grid).unflatten(0, (B, T))
+        return image_features(self.backbone, frames.flatten(0, 1), self.layers).unflatten(0, (B, T))
 
-    @torch.no_grad()
     def layer_features(self, tokens: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
-        """One walk of the blocks collecting the final-normed patch tokens of ``layers``. tokens: [B, N, C] (embedded)
-        -> [B, hw, 4C], shallow layer first."""
-        bb = self.backbone
-        rope = bb.rope(bb.positions(grid, device=tokens.device), grid)
-        x, out = tokens, []
-        for i, blk in enumerate(bb.blocks[: self.layers[-1]], start=1):
-            x = block_forward(blk, x, rope)
-            if i in self.layers:
-                out.append(bb.final_norm(x)[:, bb.num_prefix_tokens:])
-        return torch.cat(out, -1)
+        """:func:`layer_features` of this forecaster's layers. tokens: [B, N, C] (embedded) -> [B, hw, 4C]."""
+        return layer_features(self.backbone, tokens, grid, self.layers)
 
     def split_layers(self, feats: torch.Tensor) -> list[torch.Tensor]:
         """[..., 4C] -> four [..., C] (what the DPT head takes)."""

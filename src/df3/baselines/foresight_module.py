@@ -1,13 +1,25 @@
-"""The DINO-Foresight-style baseline in the same Lightning pipeline as DF³: training and its accuracy rows.
+"""The DINO-Foresight-style baseline in the same Lightning pipeline as DF³: its two training steps and its rows.
+
+As DINO-Foresight trains it, in two steps with a checkpoint each:
+
+1. ``stage=foresight_head`` (:class:`ForesightHeadModule`): the PCA of the multi-layer features, fitted on the first
+   ``stage.pca_batches`` training batches, and the DPT head, trained with cross-entropy on the PCA-reconstructed true
+   features of annotated training frames (``data.train_mode=segmentation``, the frames DF³'s task queries learn on).
+   On real Cityscapes only the 20th frame of a snippet is annotated, so a head trained inside forecasting batches
+   would see a label in about one draw in eighteen.
+2. ``stage=foresight stage.head_ckpt=<step 1 ckpt>`` (:class:`ForesightModule`): the predictor learns the next
+   frame's PCA features (smooth-L1) against step 1's PCA; the head is frozen and reads out the oracle, copy-last and
+   foresight rows. Without ``stage.head_ckpt`` the PCA is fitted on forecasting batches and only feature cosine is
+   reported (as DF³ without ``stage.segmenter_ckpt``).
 
 Kept apart from :mod:`df3.baselines.foresight` so that the model (and df3-bench, which builds it) does not import
-Lightning. Run with ``df3-train stage=forecasting model=foresight stage.module=df3.baselines.foresight_module.
-ForesightModule stage.monitor=val/short/foresight/miou``.
+Lightning.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from pathlib import Path
 
 import hydra
 import lightning as L
@@ -15,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from df3.baselines.dpt import DPTHead
-from df3.baselines.foresight import ForesightForecaster
+from df3.baselines.foresight import FeaturePCA, ForesightForecaster, image_features, resolve_layers
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
 from df3.lit.common import (
     FrozenBackboneCheckpoint,
@@ -27,18 +39,112 @@ from df3.lit.common import (
     plain,
     stitch,
 )
-from df3.lit.forecasting import HORIZON_OF_VAL_SET
+from df3.lit.forecasting import HORIZON_OF_VAL_SET, read_checkpoint
+from df3.metrics import SegmentationMetrics
 
 ROWS = ("oracle", "copy_last", "foresight")  # all read out by the same DPT head
+HEAD_STAGE = "foresight_head"
+
+
+def build_head(backbone, num_layers: int, dpt: Mapping | None) -> DPTHead:
+    """The DPT head on ``num_layers`` layers of ``backbone`` (``stage.dpt``: its kwargs)."""
+    return DPTHead(backbone.embed_dim, num_layers=num_layers, num_classes=NUM_CLASSES, patch_size=backbone.patch_size,
+                   **dict(dpt or {}))
+
+
+def read_out(head: DPTHead, pca: FeaturePCA, feats: torch.Tensor, grid, size) -> torch.Tensor:
+    """The head on PCA-reconstructed features, what it was trained on. feats: [M, hw, LC] -> logits [M, K, *size].
+
+    A forecast is already a PCA reconstruction; projecting it again leaves it as it is (orthonormal components)."""
+    return head(pca.inverse(pca.transform(feats)), grid, size)
+
+
+def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, dict]:
+    """(``stage.dpt``, PCA state, head state) of a ``stage=foresight_head`` checkpoint made for this run's features."""
+    ckpt = read_checkpoint(path, "stage.head_ckpt")
+    head_cfg = ckpt.get("hyper_parameters", {}).get("cfg") or {}
+    if head_cfg.get("stage", {}).get("name") != HEAD_STAGE:
+        raise ValueError(f"stage.head_ckpt={str(path)!r} is not a stage={HEAD_STAGE} checkpoint (its stage.name is "
+                         f"{head_cfg.get('stage', {}).get('name')!r})")
+    if dict(head_cfg.get("backbone", {})) != dict(cfg["backbone"]):
+        raise ValueError(f"stage.head_ckpt={str(path)!r} was trained on backbone {head_cfg.get('backbone')}, but this "
+                         f"run uses {dict(cfg['backbone'])}: its PCA and head cannot read these features")
+    for key in ("layers", "pca_dim"):
+        theirs, ours = head_cfg.get("model", {}).get(key), cfg["model"].get(key)
+        if theirs != ours:
+            raise ValueError(f"stage.head_ckpt={str(path)!r} was trained with model.{key}={theirs}, this run has "
+                             f"model.{key}={ours}: set the same value in both steps")
+    state = ckpt["state_dict"]
+    part = lambda prefix: {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}  # noqa: E731
+    return dict(head_cfg["stage"].get("dpt") or {}), part("pca."), part("head.")
+
+
+class ForesightHeadModule(FrozenBackboneCheckpoint, L.LightningModule):
+    """Step 1: PCA + DPT head on the true (PCA-reconstructed) features of annotated frames; validates mIoU.
+
+    Its checkpoint holds ``pca.*`` and ``head.*`` (and the run config), what ``stage.head_ckpt`` of step 2 reads.
+    """
+
+    def __init__(self, cfg: Mapping):
+        super().__init__()
+        cfg = plain(cfg)
+        if cfg["data"].get("train_mode") != "segmentation":
+            raise ValueError(f"stage={HEAD_STAGE} trains on annotated frames: expected data.train_mode=segmentation, "
+                             f"got {cfg['data'].get('train_mode')!r}")
+        self.init_stage(cfg)
+        self.layers = resolve_layers(self.backbone, cfg["model"].get("layers"))
+        dim = len(self.layers) * self.backbone.embed_dim
+        self.pca = FeaturePCA(dim, min(int(cfg["model"]["pca_dim"]), dim))
+        self.head = build_head(self.backbone, len(self.layers), cfg["stage"].get("dpt"))
+        self.grid = self.backbone.grid_size(self.window)
+        self.pca_batches = int(cfg["stage"].get("pca_batches", 8))
+        self.val_metrics = SegmentationMetrics()
+
+    def window_features(self, batch: Mapping):
+        # batch["frames"]: [B, 1, 3, H, W] (one annotated frame) -> features of every window [B*nw, hw, LC], layout
+        windows, layout = clip_windows(batch["frames"], self.window, self.stride)
+        return image_features(self.backbone, windows[:, 0], self.layers), layout
+
+    def on_train_start(self) -> None:
+        if bool(self.pca.fitted):  # resumed: the checkpoint carries the fitted PCA
+            return
+        feats = []
+        for i, batch in enumerate(self.trainer.train_dataloader):
+            if i >= self.pca_batches:
+                break
+            feats.append(self.window_features({"frames": batch["frames"].to(self.device)})[0].flatten(0, 1))
+        self.pca.fit(torch.cat(feats))
+
+    def training_step(self, batch, batch_idx):
+        feats, _ = self.window_features(batch)
+        labels = label_windows(batch["label"], self.window, self.stride)
+        logits = read_out(self.head, self.pca, feats, self.grid, self.window)
+        loss = F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
+        check_finite(loss, self)
+        self.log("train/loss", loss, prog_bar=True, batch_size=len(labels))
+        return loss
+
+    def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
+        feats, layout = self.window_features(batch)
+        logits = stitch(read_out(self.head, self.pca, feats, self.grid, self.window), layout)
+        self.val_metrics.update(logits, batch["label"])  # upsampled to the label's size (data.score_at)
+
+    def on_validation_epoch_end(self):
+        m = self.val_metrics.compute()
+        self.log_dict({"val/miou": m["miou"], "val/mo_miou": m["mo_miou"]}, prog_bar=True)
+        self.val_metrics.reset()
+
+    def configure_optimizers(self):
+        o = self.cfg["stage"]["optim"]
+        return paper_optimizer(self, self.head.parameters(), o["lr"], o["weight_decay"], o["warmup"])
 
 
 class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
-    """Trains the baseline on the forecasting data and scores its rows (oracle, copy-last, foresight).
+    """Step 2: trains the predictor on the forecasting data; scores its rows through step 1's frozen head.
 
-    As DINO-Foresight: the DPT head learns segmentation from the *true* features (here of each batch's target
-    frame, cross-entropy), the predictor learns the next frame's PCA features (smooth-L1); no gradient crosses
-    between them. The PCA is fitted on the first ``stage.pca_batches`` training batches before the first step.
-    The ``fusion`` group is ignored; ``+stage.dpt={...}`` sets the head, ``+stage.pca_batches=N`` the PCA sample.
+    The predictor learns the next frame's PCA features (smooth-L1) in the PCA of ``stage.head_ckpt`` (or, without
+    one, a PCA fitted on the first ``stage.pca_batches`` training batches, and then only feature cosine is scored).
+    The ``fusion`` group is ignored.
     """
 
     def __init__(self, cfg: Mapping):
@@ -52,12 +158,23 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
                                                   _convert_="all")
         if not isinstance(self.forecaster, ForesightForecaster):
             raise TypeError(f"ForesightModule needs model=foresight; model._target_ built {type(self.forecaster)}")
-        self.head = DPTHead(self.backbone.embed_dim, num_layers=len(self.forecaster.layers), num_classes=NUM_CLASSES,
-                            patch_size=self.backbone.patch_size, **dict(cfg["stage"].get("dpt") or {}))
+        self.head = None
+        if cfg["stage"].get("head_ckpt"):  # step 1's PCA and head, frozen
+            dpt, pca_state, head_state = head_from_checkpoint(cfg["stage"]["head_ckpt"], cfg)
+            self.head = build_head(self.backbone, len(self.forecaster.layers), dpt)
+            self.head.load_state_dict(head_state)
+            self.forecaster.pca.load_state_dict(pca_state)
+            self.head.requires_grad_(False).eval()
         self.pca_batches = int(cfg["stage"].get("pca_batches", 8))
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in cfg["data"]["val_sets"] if v in HORIZON_OF_VAL_SET]
-        self.paper_rows = PaperRows(self.horizons, ROWS)
+        self.paper_rows = PaperRows(self.horizons, ROWS, scored=self.head is not None)
         self.rows: list[dict] = []
+
+    def train(self, mode: bool = True):
+        super().train(mode)
+        if self.head is not None:
+            self.head.eval()  # step 1 is done: its batch norm statistics stay as trained
+        return self
 
     # --- features ----------------------------------------------------------------------------------------
     def clip_features(self, frames: torch.Tensor):
@@ -67,10 +184,10 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
 
     def segment(self, feats: torch.Tensor, layout) -> torch.Tensor:
         # feats: [B*nw, hw, 4C] -> logits [B, K, H, W]
-        return stitch(self.head(feats, self.forecaster.grid, self.window), layout)
+        return stitch(read_out(self.head, self.forecaster.pca, feats, self.forecaster.grid, self.window), layout)
 
     def on_train_start(self) -> None:
-        if bool(self.forecaster.pca.fitted):  # resumed: the checkpoint carries the fitted PCA
+        if bool(self.forecaster.pca.fitted):  # step 1's PCA, or resumed: the checkpoint carries the fitted PCA
             return
         feats = []
         for i, batch in enumerate(self.trainer.train_dataloader):
@@ -84,18 +201,9 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
     def training_step(self, batch, batch_idx):
         context, _ = self.clip_features(batch["frames"])  # [B', T, hw, 4C]
         target = self.clip_features(batch["target_frames"][:, -1:])[0][:, 0]  # [B', hw, 4C]
-        feature_loss = self.forecaster.loss(self.forecaster(context), target)
-        labels = label_windows(batch["label"], self.window, self.stride)
-        logits = self.head(target, self.forecaster.grid, self.window)
-        if (labels != IGNORE_INDEX).any():
-            head_loss = F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
-        else:  # no label in this batch: a zero that still reaches the head
-            head_loss = logits.sum() * 0.0
-        loss = feature_loss + head_loss
+        loss = self.forecaster.loss(self.forecaster(context), target)
         check_finite(loss, self)
-        n = context.shape[0]
-        self.log_dict({"train/feature_loss": feature_loss.detach(), "train/head_ce": head_loss.detach()}, batch_size=n)
-        self.log("train/loss", loss, prog_bar=True, batch_size=n)
+        self.log("train/loss", loss, prog_bar=True, batch_size=context.shape[0])
         return loss
 
     # --- validation: the rows ----------------------------------------------------------------------------
@@ -111,12 +219,12 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
             if method != "oracle":
                 cos = F.cosine_similarity(f, target, dim=-1).mean()
                 self.paper_rows.update_cosine(horizon, method, cos, bsz)
-            self.paper_rows.update_segmentation(horizon, method, self.segment(f, layout).argmax(1), batch["label"])
+            if self.head is not None:
+                self.paper_rows.update_segmentation(horizon, method, self.segment(f, layout), batch["label"])
 
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="foresight")
 
     def configure_optimizers(self):
         o = self.cfg["stage"]["optim"]
-        params = [*self.forecaster.parameters(), *self.head.parameters()]
-        return paper_optimizer(self, params, o["lr"], o["weight_decay"], o["warmup"])
+        return paper_optimizer(self, self.forecaster.parameters(), o["lr"], o["weight_decay"], o["warmup"])

@@ -231,7 +231,8 @@ class CityscapesSequences(Dataset):
     - `eval`: the protocol of `horizon` (`protocol_frame_ids`), scored on the annotated frame.
 
     Items: `frames` [T, 3, H, W] float32 (normalised), `target_frames` [K, 3, H, W] (not in segmentation),
-    `label` [H, W] int64 (trainIds of `target_frame_ids[-1]`; all IGNORE_INDEX when `has_label` is False),
+    `label` [H, W] int64 (trainIds of `target_frame_ids[-1]`; all IGNORE_INDEX when `has_label` is False; with
+    `native_label` at the label file's own resolution, e.g. 1024x2048, instead of `image_size`),
     `has_label`, `context_frame_ids` [T], `target_frame_ids` [K], `annotated_frame_id`, `stride`,
     `city`, `sequence`.
     """
@@ -254,6 +255,7 @@ class CityscapesSequences(Dataset):
         missing: str = "strict",
         label_frames: str = "annotated",
         num_targets: int = 1,
+        native_label: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -288,6 +290,12 @@ class CityscapesSequences(Dataset):
         if augment is None:
             augment = split == "train" and mode in ("forecasting", "segmentation")
         self.augment = bool(augment)
+        # scoring at the label's resolution (the DINO-Foresight protocol): the label is read as it is on disk, and
+        # the logits are upsampled to it; a random crop would give every item its own size
+        self.native_label = bool(native_label)
+        if self.native_label and self.augment:
+            raise ValueError(f"native_label=True with augment=True ({split!r} split, mode {mode!r}): labels kept at "
+                             "their own resolution cannot follow a random crop; expected augment=False")
         self.transform = ClipTransform(self.image_size, mean, std, self.augment, crop_scale, flip_prob)
 
         snippets = index_snippets(self.root, split)
@@ -385,9 +393,12 @@ class CityscapesSequences(Dataset):
                     f"label map {label_path} is {label.shape[1]}x{label.shape[0]} (WxH) but its frame "
                     f"{self._frame_path(snippet, target_ids[-1])} is {frame_hw[1]}x{frame_hw[0]}"
                 )
-        frames, label_t = self.transform(images, label, rng)
+        frames, label_t = self.transform(images, None if self.native_label else label, rng)
+        if self.native_label:  # no augmentation: the file's label as it is
+            label_t = None if label is None else torch.from_numpy(label).long()
         if label_t is None:
-            label_t = torch.full(self.image_size, IGNORE_INDEX, dtype=torch.int64)
+            size = images[ids.index(target_ids[-1])].shape[:2] if self.native_label else self.image_size
+            label_t = torch.full(size, IGNORE_INDEX, dtype=torch.int64)
         item = {
             "frames": frames[: len(context_ids)],
             "label": label_t,

@@ -23,6 +23,7 @@ from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 SOURCES = ("cityscapes", "synthetic")
 TRAIN_MODES = ("segmentation", "forecasting")
+SCORE_AT = ("native", "model")  # validation labels at their file's resolution, or resized to data.image_size
 VAL_SETS: dict[str, dict] = {  # val set name -> reader mode (and horizon)
     "segmentation": {"mode": "segmentation"},
     "eval_short": {"mode": "eval", "horizon": "short"},
@@ -64,7 +65,10 @@ class DF3DataModule(L.LightningDataModule):
     """Train and validation loaders for a DF³ stage.
 
     `train_mode` picks what the training loader yields (`segmentation` for task queries, `forecasting` for
-    prediction queries); `val_sets` from {segmentation, eval_short, eval_mid}.
+    prediction queries); `val_sets` from {segmentation, eval_short, eval_mid}. `score_at`: the resolution the
+    validation sets score at, `native` (labels as on disk, the logits upsampled to them: Cityscapes' 1024x2048, as
+    DINO-Foresight scores) or `model` (labels resized to `image_size` with nearest neighbour: the fast path).
+    Training labels are always at `image_size`.
     """
 
     def __init__(
@@ -92,12 +96,20 @@ class DF3DataModule(L.LightningDataModule):
         pin_memory: bool = False,
         label_frames: str = "annotated",
         num_targets: int = 1,
+        score_at: str = "model",
     ) -> None:
         super().__init__()
         if source not in SOURCES:
             raise ValueError(f"unknown data source {source!r}; expected one of {list(SOURCES)}")
         if train_mode not in TRAIN_MODES:
             raise ValueError(f"unknown train_mode {train_mode!r}; expected one of {list(TRAIN_MODES)}")
+        if score_at not in SCORE_AT:
+            raise ValueError(f"data.score_at={score_at!r}; expected one of {list(SCORE_AT)}")
+        if score_at == "native" and augment:
+            raise ValueError("data.score_at=native with data.augment=true: validation labels kept at their own "
+                             "resolution cannot follow a random crop; set data.augment=null (training split only) "
+                             "or data.score_at=model")
+        self.score_at = score_at
         val_sets = [str(v) for v in val_sets]
         unknown = [v for v in val_sets if v not in VAL_SETS]
         if unknown:
@@ -153,6 +165,7 @@ class DF3DataModule(L.LightningDataModule):
                         self.root,
                         self.val_split,
                         augment=self.augment,
+                        native_label=self.score_at == "native",
                         **VAL_SETS[name],
                         **self.reader_kwargs,
                     ),

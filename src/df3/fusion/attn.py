@@ -3,7 +3,7 @@
 Keys are every token of the T context frames (prefix and patch). L1 tokens of a RoPE backbone carry no absolute
 position, so queries and keys get a fixed 2D sin-cos embedding of their cell (prefix tokens none) and keys a
 learned per-frame embedding. patch = q + (f_T - q) + Attn(q, context): the output projection starts at zero, so
-the residual starts at copy-last.
+the residual starts at copy-last. ``shortcut=False``: q + Attn(q, context).
 """
 
 from __future__ import annotations
@@ -20,8 +20,9 @@ from df3.fusion.base import ContextFusion, register_fusion
 class AttnFusion(ContextFusion):
     """One multi-head cross-attention layer from patch queries to the T*N context tokens, residual."""
 
-    def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, num_heads: int = 4):
-        super().__init__(dim, grid, num_prefix, num_context, hidden_dim)
+    def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, num_heads: int = 4,
+                 shortcut: bool = True):
+        super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         if dim % num_heads or dim % 4:
             raise ValueError(f"fusion.num_heads={num_heads}: embed dim {dim} must be divisible by it (and by 4)")
         self.num_heads = num_heads
@@ -43,5 +44,5 @@ class AttnFusion(ContextFusion):
         k = heads(self.to_k(kv_in.flatten(1, 2)))
         v = heads(self.to_v(self.norm_kv(context).flatten(1, 2)))
         out = self.proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(2))
-        last = self.patches(context)[:, -1]
-        return q_patch + (last - q_patch) + out
+        base = self.patches(context)[:, -1] if self.shortcut else q_patch  # q + (f_T - q), or q alone
+        return base + out

@@ -7,6 +7,10 @@ The queries leave the terminal blocks in a deeper feature space than the L1 feat
 variant therefore builds its residual around an L1 *proposal* (f_T warped by the predicted flow, or f_T itself)
 and is initialised so that an untrained forecaster returns that proposal, i.e. copy-last: the gates start open
 (sigmoid(gate_init)), the last layer of each shortcut-carrying MLP starts at zero, and the flow starts at zero.
+
+``shortcut=False`` (``fusion.shortcut=false``) builds a variant as the paper's equations state it, for Table II:
+patch = q + residual, with no f_T - q term and no identity path around an MLP; the residual's last layer still
+starts at zero, so an untrained forecaster returns the queries' own outputs q, not copy-last.
 """
 
 from __future__ import annotations
@@ -38,13 +42,15 @@ class ContextFusion(nn.Module):
     Args:
         dim: embed dim C; grid: patch grid (h, w); num_prefix: prefix tokens P; num_context: frames T.
         hidden_dim: width of the fusion MLPs (``None`` = dim // 2).
+        shortcut: build the residual around the L1 proposal (default) or, False, around q alone (the module doc).
     """
 
     name: str = "base"
 
     def __init__(self, dim: int, grid: tuple[int, int], num_prefix: int, num_context: int,
-                 hidden_dim: int | None = None):
+                 hidden_dim: int | None = None, shortcut: bool = True):
         super().__init__()
+        self.shortcut = bool(shortcut)
         if num_context < 2:
             raise ValueError(f"fusion {self.name!r} needs num_context >= 2 (the two latest frames), got {num_context}")
         self.dim, self.grid, self.num_prefix, self.num_context = dim, tuple(grid), num_prefix, num_context

@@ -33,18 +33,19 @@ def warp(fmap: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
 class WarpBranch(nn.Module):
     """Delta p = MLP_flow(q_patch); M_warp = MLP_warp(warp(f_T, Delta p) - q_patch), MLP_warp(x) = x + mlp(x).
 
-    Starts with zero flow and MLP_warp = identity, so M_warp = f_T - q_patch at init.
+    Starts with zero flow and MLP_warp = identity, so M_warp = f_T - q_patch at init. ``shortcut=False``: MLP_warp
+    is a plain MLP (default init, no identity path), as the paper writes it.
 
     ``motion_dim`` > 0 (df3's extension, off in the paper's formulation): the flow also reads the cross-correlation's
     historical match offsets, Delta p = P(d_hist) + MLP_flow([q_patch, d_hist]), with P starting at the
     constant-velocity prior -mean over radii of d_hist (content keeps moving as it moved from T-1 to T).
     """
 
-    def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0):
+    def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0, shortcut: bool = True):
         super().__init__()
-        self.grid = tuple(grid)
+        self.grid, self.shortcut = tuple(grid), bool(shortcut)
         self.mlp_flow = MLP([dim] + ([motion_dim] if motion_dim else []), hidden_dim, 2, zero_init=True)
-        self.mlp_warp = MLP([dim], hidden_dim, dim, zero_init=True)
+        self.mlp_warp = MLP([dim], hidden_dim, dim, zero_init=self.shortcut)
         self.prior = None
         if motion_dim:  # (dx, dy) per radius -> (dx, dy): minus their mean
             self.prior = nn.Linear(motion_dim, 2, bias=False)
@@ -61,20 +62,23 @@ class WarpBranch(nn.Module):
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]
         warped = to_tokens(warp(to_map(last, self.grid), to_map(self.flow(q_patch, motion), self.grid)))
         offset = warped - q_patch
-        return offset + self.mlp_warp(offset)
+        return offset + self.mlp_warp(offset) if self.shortcut else self.mlp_warp(offset)
 
 
 @register_fusion("warp")
 class WarpFusion(ContextFusion):
-    """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x)."""
+    """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x) (``shortcut=False``:
+    mlp(x), and MLP_warp without its identity path)."""
 
-    def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0):
-        super().__init__(dim, grid, num_prefix, num_context, hidden_dim)
-        self.warp = WarpBranch(dim, self.grid, self.hidden_dim)
+    def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0,
+                 shortcut: bool = True):
+        super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
+        self.warp = WarpBranch(dim, self.grid, self.hidden_dim, shortcut=self.shortcut)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim], self.hidden_dim, dim, zero_init=True)
 
     def fuse_patch(self, q_patch, context):
         # q_patch: [B, hw, C]; context: [B, T, N, C] -> [B, hw, C]
         m_warp = self.warp(q_patch, self.patches(context)[:, -1])
-        return q_patch + self.gate(q_patch) * (m_warp + self.mlp_fuse(m_warp))
+        fused = m_warp + self.mlp_fuse(m_warp) if self.shortcut else self.mlp_fuse(m_warp)
+        return q_patch + self.gate(q_patch) * fused

@@ -2,6 +2,7 @@
 
 patch = q + sigmoid(G(q)) * MLP_fuse([M_warp, M_xcorr]), MLP_fuse([a, m]) = a + mlp([a, m]) (starts at M_warp,
 i.e. at f_T warped by a zero flow minus q: an untrained forecaster is copy-last up to the gate, sigmoid(4) = 0.98).
+``shortcut=False``: the paper's equations as written, MLP_fuse = mlp and MLP_warp a plain MLP (no identity paths).
 
 ``flow_from_xcorr`` (df3's extension; false = the paper's Delta p = MLP_flow(q)): the flow also reads the
 correlation branch's match offsets and starts at the constant-velocity prior, so an untrained forecaster is
@@ -24,10 +25,11 @@ class WarpXcorrFusion(ContextFusion):
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
                  radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0,
-                 flow_from_xcorr: bool = False):
-        super().__init__(dim, grid, num_prefix, num_context, hidden_dim)
+                 flow_from_xcorr: bool = False, shortcut: bool = True):
+        super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.flow_from_xcorr = bool(flow_from_xcorr)
-        self.warp = WarpBranch(dim, self.grid, self.hidden_dim, 2 * len(radii) if flow_from_xcorr else 0)
+        self.warp = WarpBranch(dim, self.grid, self.hidden_dim, 2 * len(radii) if flow_from_xcorr else 0,
+                               shortcut=self.shortcut)
         self.xcorr = XcorrBranch(dim, self.grid, self.hidden_dim, radii, tau)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)
@@ -37,4 +39,5 @@ class WarpXcorrFusion(ContextFusion):
         frames = self.patches(context)
         m_xcorr, offsets = self.xcorr(frames[:, -1], frames[:, -2])
         m_warp = self.warp(q_patch, frames[:, -1], offsets if self.flow_from_xcorr else None)
-        return q_patch + self.gate(q_patch) * (m_warp + self.mlp_fuse(m_warp, m_xcorr))
+        fused = self.mlp_fuse(m_warp, m_xcorr)
+        return q_patch + self.gate(q_patch) * (m_warp + fused if self.shortcut else fused)

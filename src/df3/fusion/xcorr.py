@@ -112,20 +112,23 @@ class XcorrFusion(ContextFusion):
     """The correlation branch alone: patch = q + sigmoid(G(q)) * MLP_fuse([f_T - q, M_xcorr]).
 
     Without a warp branch nothing proposes the future, so MLP_fuse's shortcut is f_T - q (the warp branch at zero
-    flow): MLP_fuse([a, m]) = a + mlp([a, m]).
+    flow): MLP_fuse([a, m]) = a + mlp([a, m]). ``shortcut=False``: patch = q + sigmoid(G(q)) * mlp(M_xcorr), the
+    correlation branch alone as the paper's ablation states it.
     """
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
-                 radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0):
-        super().__init__(dim, grid, num_prefix, num_context, hidden_dim)
+                 radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0, shortcut: bool = True):
+        super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.xcorr = XcorrBranch(dim, self.grid, self.hidden_dim, radii, tau)
         self.gate = Gate(dim, gate_init)
-        self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)
+        self.mlp_fuse = MLP([dim, dim] if self.shortcut else [dim], self.hidden_dim, dim, zero_init=True)
 
     def fuse_patch(self, q_patch, context):
         # q_patch: [B, hw, C]; context: [B, T, N, C] -> [B, hw, C]
         frames = self.patches(context)
         last = frames[:, -1]
-        offset = last - q_patch
         m_xcorr, _ = self.xcorr(last, frames[:, -2])
+        if not self.shortcut:
+            return q_patch + self.gate(q_patch) * self.mlp_fuse(m_xcorr)
+        offset = last - q_patch
         return q_patch + self.gate(q_patch) * (offset + self.mlp_fuse(offset, m_xcorr))

@@ -161,14 +161,16 @@ class PaperRows(nn.Module):
         super().__init__()
         self.horizons, self.methods, self.scored = list(horizons), list(methods), scored
         self.seg = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in self.methods})
+        self.label_size: list[int] | None = None  # the resolution scored at (data.score_at), for the results file
         self.cos = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in self.methods[1:]})
 
     def update_cosine(self, horizon: str, method: str, cosine: torch.Tensor, weight: int) -> None:
         self.cos[f"{horizon}_{method}"].update(cosine, weight)
 
-    def update_segmentation(self, horizon: str, method: str, pred: torch.Tensor, label: torch.Tensor) -> None:
-        # pred, label: [B, H, W]
-        self.seg[f"{horizon}_{method}"].update(pred, label)
+    def update_segmentation(self, horizon: str, method: str, logits: torch.Tensor, label: torch.Tensor) -> None:
+        # logits: [B, K, h, w] at the model's resolution (upsampled to the label's); label: [B, H, W]
+        self.seg[f"{horizon}_{method}"].update(logits, label)
+        self.label_size = list(label.shape[-2:])
 
     def compute(self, module: L.LightningModule, prog_bar_method: str) -> list[dict]:
         """Rows ``{method, horizon, feature_cos, miou, mo_miou}``; logs ``val/<horizon>/<method>/<key>``, resets."""
@@ -181,7 +183,7 @@ class PaperRows(nn.Module):
                     self.cos[f"{h}_{method}"].reset()
                 if self.scored:
                     m = self.seg[f"{h}_{method}"].compute()
-                    row.update(miou=float(m["miou"]), mo_miou=float(m["mo_miou"]))
+                    row.update(miou=float(m["miou"]), mo_miou=float(m["mo_miou"]), label_size=self.label_size)
                     self.seg[f"{h}_{method}"].reset()
                 rows.append(row)
                 for k in ("miou", "mo_miou", "feature_cos"):

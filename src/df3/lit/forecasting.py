@@ -154,8 +154,8 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
             return
         label = batch["label"]
         for method, t in tokens.items():
-            logits = stitch(self.segmenter.semantic_logits(t, self.window), layout)
-            self.paper_rows.update_segmentation(horizon, method, logits.argmax(1), label)
+            logits = stitch(self.segmenter.semantic_logits(t, self.window), layout)  # scored at the label's size
+            self.paper_rows.update_segmentation(horizon, method, logits, label)
 
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="df3")

@@ -56,7 +56,7 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         tokens, layout = self.encode(batch)
         logits = stitch(self.segmenter.semantic_logits(tokens, self.window), layout)
-        self.val_metrics.update(logits.argmax(1), batch["label"])
+        self.val_metrics.update(logits, batch["label"])  # upsampled to the label's size (data.score_at)
 
     def on_validation_epoch_end(self):
         m = self.val_metrics.compute()

@@ -1,0 +1,32 @@
+"""Results files and df3-report: the scoring resolution is stated, and Table II holds both readings and the λ_nce row."""
+
+import json
+
+from df3.results import report_tables, write_results
+
+
+def _run(fusion: str, miou: float, shortcut: bool | None = None, nce: float = 0.5) -> dict:
+    cfg = {"fusion": {"name": fusion, **({} if shortcut is None else {"shortcut": shortcut})},
+           "loss": {"lambda_nce": nce}}
+    return {"config": cfg, "rows": [{"method": "df3", "horizon": "short", "miou": miou, "mo_miou": miou / 2}]}
+
+
+def test_table2_has_a_row_per_fusion_shortcut_and_nce_weight():
+    runs = [_run("warp_xcorr", 70.0, True), _run("concat", 60.0), _run("warp_xcorr", 65.0, True, nce=0.0),
+            _run("concat", 50.0, False), _run("warp_xcorr", 66.0, False)]
+    header, body = report_tables(runs)["table2_fusion"]
+    assert header == ["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU"]
+    assert [r[:4] for r in body] == [["concat", "yes", "0.5", 60.0], ["warp_xcorr", "yes", "0.5", 70.0],
+                                     ["warp_xcorr", "yes", "0", 65.0], ["concat", "no", "0.5", 50.0],
+                                     ["warp_xcorr", "no", "0.5", 66.0]]
+
+
+def test_results_say_at_which_resolution_they_were_scored(tmp_path):
+    rows = [{"method": "oracle", "horizon": "short", "miou": 50.0, "mo_miou": 40.0, "label_size": [1024, 2048]}]
+    write_results(tmp_path / "native", rows, {"data": {"score_at": "native"}})
+    assert json.loads((tmp_path / "native" / "results.json").read_text())["scoring"] == {
+        "score_at": "native", "label_size": [[1024, 2048]]}
+    assert "Scored at 1024×2048: the labels' native resolution" in (tmp_path / "native" / "results.md").read_text()
+    rows = [{**rows[0], "label_size": [768, 1536]}]
+    write_results(tmp_path / "model", rows, {"forecasting": {"data": {"score_at": "model"}}})  # a demo's configs
+    assert "Scored at 768×1536: the model's input resolution" in (tmp_path / "model" / "results.md").read_text()
