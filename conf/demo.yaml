@@ -15,10 +15,12 @@ demo:
   pretrain_overrides: [experiment=pretrain_tiny]
   segmentation: [experiment=demo, stage=segmentation]
   forecasting: [experiment=demo, stage=forecasting, stage.feature_cache=true, data.augment=false]
-  floors:
+  floors:                   # issue 13's floors 4-6, checked and printed by the demo (mIoU and MO-mIoU each)
     minutes: 15
-    short_gap_closed_pct: 60   # DF³ closes this share of the copy-last -> oracle gap (mIoU and MO-mIoU)
-    mid_beats_copy_last: true
+    oracle: {miou: 65, mo_miou: 50}                       # stage-1 task queries on the true features, t+1
+    copy_last_share_of_oracle: {miou: 80, mo_miou: 70}    # at most: forecasting must matter
+    warp_true_gap_closed: 70                              # f_T warped by the true motion closes this much (t+1)
+    df3_gap_closed: {short: 50, mid: 30}                  # % of the copy-last -> oracle gap DF³ closes
   strict: false             # true: exit non-zero when a floor is missed
   ceilings: true            # synthetic world: also score f_T warped by the true motion (df3.ceiling), the headroom
 hydra:

@@ -3,39 +3,50 @@
 import numpy as np
 import torch
 
-from df3.ceiling import true_flow
+from df3.ceiling import cell_flows
 from df3.data import synthetic as S
 from df3.data.cityscapes import LABEL_ID_TO_TRAIN_ID, MOVING_CLASS_IDS
 from df3.fusion.warp import warp
 
-WORLD = {"image_size": [128, 256], "num_sequences": {"train": 3, "val": 0}, "num_objects": [4, 6]}
+WORLD = {"num_sequences": {"train": 3, "val": 0}}
 
 
 def _warp_labels(label: np.ndarray, flow: np.ndarray) -> np.ndarray:
-    # nearest-neighbour backward warp of a label map [H, W] by a pixel flow [H, W] (dx only)
+    # backward warp of a label map [H, W] by a pixel flow [2, H, W] (one-hot, bilinear, argmax)
     onehot = torch.nn.functional.one_hot(torch.from_numpy(label).long().clamp(max=19), 20).permute(2, 0, 1)
-    f = torch.from_numpy(flow)[None]
-    moved = warp(onehot[None].float(), torch.cat([f, torch.zeros_like(f)])[None])
-    return moved[0].argmax(0).numpy()
+    return warp(onehot[None].float(), torch.from_numpy(flow)[None])[0].argmax(0).numpy()
 
 
-def test_true_flow_moves_frame_labels_onto_the_next_frame():
+def test_true_flow_moves_frame_labels_onto_a_later_frame():
     cfg = S.SyntheticCityConfig.from_dict(WORLD)
-    acc = {"copy": [], "ego": [], "true": []}  # all pixels
-    moving_acc = {"copy": [], "true": []}  # pixels of the moving classes at the destination frame
+    cam = S.Camera.of(cfg)
+    err = {"copy": [], "ego": [], "true": []}  # pixels whose label changed between the two frames
+    moving = {"copy": [], "true": []}  # pixels of the moving classes at the destination frame
     for index in range(3):
-        plan = S.plan_of(cfg, "train", index)
-        labels = [LABEL_ID_TO_TRAIN_ID[lab] for _, lab in S.render_snippet(cfg, "train", index)]
-        for t in range(6, 26, 4):
-            src, dst = labels[t - 1], labels[t]
-            moved = {"copy": src, "ego": _warp_labels(src, true_flow(plan, dst, t, t - 1, ego_only=True)),
-                     "true": _warp_labels(src, true_flow(plan, dst, t, t - 1))}
-            moving = np.isin(dst, list(MOVING_CLASS_IDS))
+        r = S.renderer_of(cfg, "train", index)
+        frames = [r.frame(t) for t in range(S.SNIPPET_LENGTH)]
+        for t in range(7, 29, 3):  # context steps of stride 3
+            src, dst = (LABEL_ID_TO_TRAIN_ID[frames[k]["label"]] for k in (t - 3, t))
+            flows = {name: S.true_flow(cam, r.plan, frames[t], t, t - 3, ego_only=name == "ego")
+                     for name in ("ego", "true")}
+            moved = {"copy": src, **{k: _warp_labels(src, f) for k, f in flows.items()}}
+            changed, mo = (src != dst) & (dst != 255), np.isin(dst, list(MOVING_CLASS_IDS))  # 255: the hood
             for k, v in moved.items():
-                acc[k].append((v == dst).mean())
-                if k in moving_acc:
-                    moving_acc[k].append((v == dst)[moving].mean())
-    err = {k: 1 - np.mean(v) for k, v in acc.items()}
-    assert err["true"] < err["ego"] < err["copy"], err
-    # what the objects' flow leaves wrong is content that enters the view or is uncovered
-    assert np.mean(moving_acc["true"]) > 0.85 and np.mean(moving_acc["copy"]) < 0.7, moving_acc
+                err[k].append((v != dst)[changed].mean() if changed.any() else 0.0)
+                if k in moving and mo.any():
+                    moving[k].append((v == dst)[mo].mean())
+    err = {k: float(np.mean(v)) for k, v in err.items()}
+    assert err["true"] < err["ego"] < err["copy"] == 1.0, err
+    # what is left: background uncovered behind passing facades and objects, label boundaries at pixel resolution
+    assert err["true"] < 0.45, err
+    assert np.mean(moving["true"]) > 0.85 > np.mean(moving["copy"]) + 0.05, moving
+
+
+def test_cell_flows_average_the_pixel_flow_in_cells():
+    cfg = S.SyntheticCityConfig.from_dict(WORLD)
+    flows = cell_flows(cfg, "train", 0, 19, 16, patch=8)
+    assert set(flows) == {"warp_ego", "warp_true"}
+    assert all(f.shape == (1, 2, 16, 16) for f in flows.values())
+    ego = flows["warp_ego"][0]
+    # the camera drives forward: the lower left of the image moves left and down, the lower right right and down
+    assert ego[0, 12, :4].mean() < 0 < ego[0, 12, -4:].mean() and ego[1, 12:14].mean() > 0

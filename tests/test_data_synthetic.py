@@ -13,9 +13,17 @@ import pytest
 
 from df3.cli import synth as synth_cli
 from df3.data import synthetic as S
-from df3.data.cityscapes import LABEL_ID_TO_TRAIN_ID, MOVING_CLASS_IDS, CityscapesSequences, DatasetError
+from df3.data.cityscapes import (
+    CLASS_NAMES,
+    LABEL_ID_TO_TRAIN_ID,
+    LABEL_IDS,
+    MOVING_CLASS_IDS,
+    TRAIN_ID_TO_LABEL_ID,
+    CityscapesSequences,
+    DatasetError,
+)
 
-TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 128]}
+TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 64]}
 
 
 def tree_hashes(root: Path) -> dict[str, str]:
@@ -37,43 +45,51 @@ def test_same_config_gives_identical_bytes_and_layout(tmp_path):
     assert "leftImg8bit_sequence/train/simburg/simburg_000000_000048_leftImg8bit.png" in hashes
     other = S.generate({**TINY, "seed": 1}, tmp_path / "c")
     assert tree_hashes(other) != hashes
-    ds = CityscapesSequences(a, "train", "eval", horizon="mid", image_size=(64, 128))
+    ds = CityscapesSequences(a, "train", "eval", horizon="mid", image_size=(64, 64))
     assert [int(x) for x in ds[0]["context_frame_ids"]] == [8, 11, 14, 17]  # simburg, annotated frame 26
 
 
-def test_moving_classes_change_far_more_than_static_ones():
-    cfg = S.SyntheticCityConfig.from_dict({**TINY, "num_sequences": {"train": 3, "val": 0}})
-    changed, total = np.zeros(256), np.zeros(256)
-    for index in range(3):
-        labels = [LABEL_ID_TO_TRAIN_ID[lab] for _, lab in S.render_snippet(cfg, "train", index)]
-        for a, b in zip(labels[:-1], labels[1:]):
-            total += np.bincount(a.ravel(), minlength=256)
-            changed += np.bincount(a[a != b].ravel(), minlength=256)
-    moving = list(MOVING_CLASS_IDS)
-    static = [c for c in range(19) if c not in moving]
-    share_moving = changed[moving].sum() / total[moving].sum()
-    share_static = changed[static].sum() / total[static].sum()
-    assert share_moving > 0.5 and share_static < 0.15 and share_moving > 4 * share_static
+def test_frames_show_the_street_classes_and_the_hood_is_the_only_ignored_label():
+    cfg = S.SyntheticCityConfig.from_dict({**TINY, "num_sequences": {"train": 4, "val": 0}})
+    total = np.zeros(256)
+    for index in range(4):
+        for t, (rgb, lab) in enumerate(S.render_snippet(cfg, "train", index)):
+            assert rgb.shape == (64, 64, 3) and rgb.dtype == np.uint8 and lab.shape == (64, 64)
+            if t % 5 == 0:
+                total += np.bincount(LABEL_ID_TO_TRAIN_ID[lab].ravel(), minlength=256)
+                hood = lab == LABEL_IDS["ego vehicle"]
+                assert hood[-3:].all() and not hood[:40].any()  # the ego vehicle's hood: the bottom rows only
+                assert set(np.unique(lab[~hood])) <= set(TRAIN_ID_TO_LABEL_ID)  # everything else is a class
     present = {c for c in range(19) if total[c] > 0}
-    assert {
-        0,
-        1,
-        2,
-        8,
-        10,
-        11,
-        12,
-        13,
-        18,
-    } <= present  # road sidewalk building vegetation sky person rider car bike
-    assert 255 not in {int(c) for c in np.flatnonzero(total)}  # labelIds written are all mapped classes
+    names = {CLASS_NAMES[c] for c in present}
+    assert {"road", "sidewalk", "building", "pole", "traffic sign", "vegetation", "sky", "person", "car"} <= names
+    assert len(present & set(MOVING_CLASS_IDS)) >= 3
 
 
-def test_default_world_moves_objects_more_than_four_patches_per_context_step():
-    stats = S.motion_statistics(S.default_config())
+def test_default_world_statistics_are_in_the_documented_ranges():
+    """docs/data.md: motion per context step, sizes and entries in patches of the shipped 8-px backbone."""
+    cfg = S.default_config()
+    stats = S.motion_statistics(cfg, patch_size=8)  # every snippet of the default world, from the plans (~5 s)
     print(S.format_statistics(stats))
-    assert stats["object_share"] >= 0.3 and stats["objects"] > 300
-    assert stats["per_class_objects_fast"]["person"][1] == 0  # pedestrians stay slow
+    static, objects = stats["static"], stats["objects"]
+    assert stats["grid"] == [16, 16]
+    assert static["median"] <= 1.0 and 1.5 <= static["p90"] <= 3.0 and static["share_gt_8"] == 0
+    assert objects["median"] <= 1.0 and 2.5 <= objects["p99"] <= 8 and objects["share_gt_8"] < 0.01
+    assert stats["enter_or_leave_share"] < 0.15 and stats["in_view_share"] > 0.95
+    sizes = stats["object_size_cells"]
+    assert sizes["car"]["median_width"] >= 4
+    assert sizes["person"]["median_width"] >= 1 and sizes["person"]["median_height"] >= 3
+
+
+def test_another_ego_path_keeps_the_street_and_the_objects():
+    """A counterfactual drive: only the camera's path changes (separate random streams)."""
+    cfg = S.default_config()
+    logged = S.plan_of(cfg, "val", 3)
+    stop = S.plan_of(cfg, "val", 3, ego_speed=np.zeros(S.SNIPPET_LENGTH))
+    assert not np.allclose(logged.camera_z, stop.camera_z) and np.all(stop.camera_z == 0)
+    assert [(o.kind, o.width) for o in logged.objects] == [(o.kind, o.width) for o in stop.objects]
+    assert all(np.array_equal(a.z, b.z) and np.array_equal(a.x, b.x) for a, b in zip(logged.objects, stop.objects))
+    assert np.array_equal(logged.street.segments[1], stop.street.segments[1])
 
 
 def test_label_all_frames_writes_every_frame_label_for_the_reader(tmp_path):
@@ -136,10 +152,10 @@ def test_unknown_key_is_named():
 
 def test_cli_writes_and_reports_motion(tmp_path, capsys):
     synth_cli.main(
-        [f"root={tmp_path / 'cli'}", "num_sequences.train=2", "num_sequences.val=1", "image_size=[64,128]"]
+        [f"root={tmp_path / 'cli'}", "num_sequences.train=2", "num_sequences.val=1", "image_size=[64,64]"]
     )
     out = capsys.readouterr().out
-    assert "wrote 3 snippets" in out and "displaced > 64 px" in out
+    assert "wrote 3 snippets" in out and "per-cell displacement per context step" in out
     assert os.path.isfile(tmp_path / "cli" / S.MARKER)
 
 

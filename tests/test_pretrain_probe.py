@@ -25,18 +25,20 @@ def test_pretrain_runs_and_its_export_loads_through_backbone_checkpoint(tmp_path
         cfg = compose("train", overrides=[
             "experiment=pretrain_tiny", f"paths.data_dir={tmp_path}", f"paths.output_dir={tmp_path / 'run'}",
             "backbone.model_kwargs.embed_dim=64", "backbone.model_kwargs.depth=3", "backbone.model_kwargs.num_heads=2",
-            "backbone.context_layer=2", "data.image_size=[64,128]", "data.synthetic.image_size=[64,128]",
+            "backbone.model_kwargs.patch_size=16", "backbone.context_layer=2", "data.image_size=[64,64]",
+            "data.synthetic.image_size=[64,64]",
             "data.synthetic.num_sequences.train=4", "data.synthetic.num_sequences.val=2", "data.batch_size=4",
             "data.num_workers=0", "trainer.max_steps=3", "callbacks.progress_bar=null", f"stage.export={export}"])
     out = train(cfg)
     assert out["global_step"] == 3 and export.is_file()
     card = json.loads(export.with_suffix(".json").read_text())
-    assert card["architecture"]["model_kwargs"] == {"embed_dim": 64, "depth": 3, "num_heads": 2}
+    kwargs = {"patch_size": 16, "embed_dim": 64, "depth": 3, "num_heads": 2}
+    assert card["architecture"]["model_kwargs"] == kwargs
     assert card["seed"] == 0 and card["objective"] == "masked_segmentation"
     # the same loader and code path as real DINOv3 weights
     bcfg = OmegaConf.load(CONF_DIR / "backbone" / "tiny.yaml")
     bcfg.checkpoint, bcfg.context_layer = str(export), 2
-    bcfg.model_kwargs = {"embed_dim": 64, "depth": 3, "num_heads": 2}
+    bcfg.model_kwargs = kwargs
     loaded = hydra.utils.instantiate(bcfg)
     trained = out["module"].vit.state_dict()
     for k, v in loaded.vit.state_dict().items():
@@ -55,7 +57,7 @@ def test_shipped_backbone_is_the_architecture_its_config_says():
     assert card["architecture"]["context_layer"] == cfg.context_layer
     bb = FrozenViT(cfg.source, cfg.name, checkpoint=str(SHIPPED), context_layer=cfg.context_layer,
                    model_kwargs=OmegaConf.to_container(cfg.model_kwargs))  # strict load: every key, every shape
-    assert (bb.embed_dim, bb.num_blocks, bb.num_prefix_tokens, bb.patch_size) == (192, 6, 5, 16)
+    assert (bb.embed_dim, bb.num_blocks, bb.num_prefix_tokens, bb.patch_size) == (192, 6, 5, 8)
     assert len(bb.terminal_blocks) == 3 and layer_scale(bb) > 1e-3
 
 

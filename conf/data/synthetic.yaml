@@ -5,7 +5,7 @@ source: synthetic
 root: ${paths.data_dir}/${df3_world:${data.synthetic}}   # synthetic_city-<id of the config below>: one folder per world
 train_mode: forecasting
 val_sets: [eval_short, eval_mid]
-image_size: [128, 256]
+image_size: [128, 128]
 num_context: 4
 train_strides: [2, 3, 4]
 eval_stride: 3
@@ -24,13 +24,21 @@ num_targets: 1                    # forecasting training: target frames after th
 synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
   seed: 0
   num_sequences: {train: 48, val: 48}
-  image_size: [128, 256]          # (H, W) of the written frames
-  ego_speed: [0.0, 8.0]           # camera speed along the street, px/frame (smooth within a snippet)
-  object_speed: [8.0, 40.0]       # vehicles, px/frame relative to the ground, both directions
-  cyclist_speed: [3.0, 16.0]
-  pedestrian_speed: [0.5, 2.5]
-  num_objects: [5, 10]            # per snippet
-  class_weights: {car: 0.44, truck: 0.08, bus: 0.08, person: 0.22, rider: 0.18}
+  image_size: [128, 128]          # (H, W) of the written frames: 16x16 cells of the shipped ViT's 8-px patches
+  focal: 1.5                      # focal length / image width (37 degrees field of view)
+  horizon: 0.42                   # row of the vanishing point / height
+  camera_height: 1.2              # m
+  hood: 0.1                       # bottom rows showing the ego vehicle (labelId "ego vehicle": ignored)
+  ego_speed: [0.3, 0.9]           # m/frame at 17 fps (5 to 15 m/s) a snippet starts at
+  ego_accel: [0.01, 0.03]         # m/frame^2 of a speed change
+  ego_event_rate: 0.6             # share of snippets in which the ego brakes, stops or speeds up
+  vehicle_speed: [0.15, 0.5]      # oncoming and crossing traffic, m/frame
+  cyclist_speed: [0.1, 0.3]
+  pedestrian_speed: [0.03, 0.08]
+  num_objects: [6, 12]            # per snippet
+  object_distance: [3.0, 15.0]    # m ahead of the camera where an object is placed in view
+  class_weights: {car: 0.46, truck: 0.07, bus: 0.07, person: 0.25, rider: 0.15}
+  supersample: 2                  # rendered at twice the size and area-downsampled
   label_all_frames: true          # also write labels of every frame under gtFine_sequence/
   cities: {train: [synthtown, simburg], val: [mockholm, pixelton]}
   continuous_cities: [simburg, pixelton]  # recorded as one long run (seq 000000, frame numbers keep counting)

@@ -4,9 +4,10 @@ The synthetic world knows its own motion (camera and object trajectories, df3.da
 context frame's L1 features can be warped by the *true* motion to the scored frame and read out by the same
 frozen stage-1 segmenter as the other rows. Two rows come out of it:
 
-- ``warp_ego``: f_T shifted by the true camera displacement (the static world; sky stays put).
-- ``warp_true``: f_T backward-warped by the true destination flow of every patch cell (camera for the static
-  world, each object's own displacement where that object is at the scored frame, zero on sky).
+- ``warp_ego``: f_T warped by the flow the camera's own motion gives every pixel (as if the whole world were
+  static; sky and the ego hood stay put).
+- ``warp_true``: f_T backward-warped by the true destination flow of every patch cell (the camera's motion for
+  the static world, and each object's own motion added where that object is at the scored frame).
 
 Neither is a method (both read the generator's trajectories, which a forecaster never sees); they measure how
 much a motion-compensated copy of f_T can recover at this patch grid, which bounds any warp-based fusion and
@@ -23,55 +24,41 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from df3.data import synthetic as S
-from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS, CityscapesSequences
+from df3.data.cityscapes import CityscapesSequences
 from df3.data.datamodule import collate
 from df3.fusion.warp import warp
 from df3.lit.common import stitch
 from df3.lit.forecasting import patch_cosine
-from df3.metrics import SegmentationMetrics
+from df3.metrics import SegmentationMetrics, bootstrap_gap_closed, sample_confusions
 from df3.results import gap_closed
 
 ROWS = ("oracle", "copy_last", "warp_ego", "warp_true", "df3")
-SKY_TRAIN_ID = CLASS_NAMES.index("sky")
 
 
-def snippet_plans(cfg: S.SyntheticCityConfig) -> dict[tuple[str, str, int], S.SnippetPlan]:
-    """Every snippet's trajectories, keyed by (city, sequence, annotated frame number) as the reader names it."""
-    plans = {}
-    for split, index in S._all_sequences(cfg):
-        city, seq, start = S.snippet_location(cfg, split, index)
-        plans[(city, seq, start + S.ANNOTATED_INDEX)] = S.plan_of(cfg, split, index)
-    return plans
+def snippet_index(cfg: S.SyntheticCityConfig) -> dict[tuple[str, str, int], tuple[str, int]]:
+    """(split, index) of every snippet, keyed by (city, sequence, annotated frame number) as the reader names it."""
+    index = {}
+    for split, i in S.all_sequences(cfg):
+        city, seq, start = S.snippet_location(cfg, split, i)
+        index[(city, seq, start + S.ANNOTATED_INDEX)] = (split, i)
+    return index
 
 
-def true_flow(plan: S.SnippetPlan, label: np.ndarray, to_t: int, from_t: int, ego_only: bool = False) -> np.ndarray:
-    """Horizontal pixel flow [H, W] at frame ``to_t`` (destination), displacement since frame ``from_t``.
-
-    label: trainIds [H, W] of frame ``to_t``. The static world moves by minus the camera's displacement, sky not at
-    all; a moving-class pixel inside an object's box at ``to_t`` moves with that object (the nearest box wins, as
-    the renderer draws far to near). Vertical motion is zero in this world.
-    """
-    H, W = label.shape
-    flow = np.full((H, W), -(plan.camera[to_t] - plan.camera[from_t]), np.float32)
-    flow[label == SKY_TRAIN_ID] = 0.0
-    if ego_only:
-        return flow
-    moving = np.isin(label, list(MOVING_CLASS_IDS))
-    for i in sorted(range(len(plan.objects)), key=lambda i: (plan.objects[i].bottom, i)):
-        o = plan.objects[i]
-        left = o.left(to_t, plan.camera)
-        x0, x1 = int(max(0, round(left))), int(min(W, round(left + o.width)))
-        y0, y1 = max(0, o.bottom + 1 - o.height), min(H, o.bottom + 1)
-        if x1 > x0 and y1 > y0:
-            box = moving[y0:y1, x0:x1]
-            flow[y0:y1, x0:x1][box] = left - o.left(from_t, plan.camera)
-    return flow
+def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
+               patch: int) -> dict[str, torch.Tensor]:  # fmt: skip
+    """The flows of frame ``to_t`` since ``from_t`` that the two warp rows use, averaged over each patch cell, in
+    cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}."""
+    renderer = S.renderer_of(world, split, index)
+    geometry = renderer.frame(to_t)  # the rendered frame's surface / depth / billboard maps
+    cam = S.Camera.of(world)
+    return {name: F.avg_pool2d(torch.from_numpy(S.true_flow(cam, renderer.plan, geometry, to_t, from_t,
+                                                             ego_only=name == "warp_ego"))[None], patch) / patch
+            for name in ("warp_ego", "warp_true")}  # fmt: skip
 
 
 @torch.no_grad()
@@ -87,7 +74,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
     if module.segmenter is None:
         raise ValueError("warp ceilings read out through the stage-1 segmenter; this checkpoint has none")
     world = S.SyntheticCityConfig.from_dict(cfg["synthetic"])
-    plans = snippet_plans(world)
+    snippets = snippet_index(world)
     ds = CityscapesSequences(cfg["root"], split, "eval", horizon=horizon, image_size=cfg["image_size"],
                              num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False)
     if tuple(ds.image_size) != tuple(world.image_size):
@@ -96,6 +83,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
     patch, P = module.backbone.patch_size, module.backbone.num_prefix_tokens
     grid = (ds.image_size[0] // patch, ds.image_size[1] // patch)
     metrics = {m: SegmentationMetrics() for m in ROWS}
+    confusions: dict[str, list[torch.Tensor]] = {m: [] for m in ROWS}  # per sample, for the bootstrap
     cosines: dict[str, list[torch.Tensor]] = {m: [] for m in ROWS[1:]}
     module.eval()
     for batch in DataLoader(ds, batch_size=batch_size, collate_fn=collate):
@@ -109,24 +97,22 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
         last = context[:, -1]
         flows = {"warp_ego": [], "warp_true": []}
         for b in range(last.shape[0]):
-            plan = plans[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
+            split_index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
             offset = int(batch["annotated_frame_id"][b]) - S.ANNOTATED_INDEX  # frame number of plan index 0
             to_t = int(batch["target_frame_ids"][b, -1]) - offset
             from_t = int(batch["context_frame_ids"][b, -1]) - offset
-            label = batch["label"][b].numpy()
-            for name in flows:
-                fx = true_flow(plan, label, to_t, from_t, ego_only=name == "warp_ego")
-                flows[name].append(F.avg_pool2d(torch.from_numpy(fx)[None, None], patch) / patch)  # cells
+            for name, flow in cell_flows(world, *split_index, to_t, from_t, patch).items():
+                flows[name].append(flow)
         tokens = {"oracle": target, "copy_last": last,
                   "df3": module.forecaster.rollout(context, steps)[:, -1]}
         last_map = last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2)  # [B, C, h, w]
-        for name, fx in flows.items():
-            fx = torch.cat(fx).to(last_map)
-            moved = warp(last_map, torch.cat([fx, torch.zeros_like(fx)], 1))
+        for name, flow in flows.items():
+            moved = warp(last_map, torch.cat(flow).to(last_map))
             tokens[name] = torch.cat([last[:, :P], moved.flatten(2).transpose(1, 2)], 1)
         for name, t in tokens.items():
-            logits = stitch(module.segmenter.semantic_logits(t, module.window), layout)
-            metrics[name].update(logits.argmax(1), batch["label"])
+            pred = stitch(module.segmenter.semantic_logits(t, module.window), layout).argmax(1)
+            metrics[name].update(pred, batch["label"])
+            confusions[name].append(sample_confusions(pred, batch["label"]))
             if name != "oracle":
                 cosines[name].append(patch_cosine(t, target, P))
     rows = []  # the project's row format (df3.results), one per ROWS entry
@@ -137,18 +123,32 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
         if name in cosines:
             row["feature_cos"] = float(torch.cat(cosines[name]).mean())
         rows.append(row)
-    return {"horizon": horizon, "split": split, "samples": len(ds), "rows": rows}
+    per_sample = {m: torch.cat(c) for m, c in confusions.items()}
+    spread = {m: {k: bootstrap_gap_closed(per_sample, m, k) for k in ("miou", "mo_miou")}
+              for m in ("warp_ego", "warp_true", "df3")}  # fmt: skip
+    return {"horizon": horizon, "split": split, "samples": len(ds), "rows": rows, "gap_closed": spread}
 
 
 def format_ceilings(result: Mapping) -> str:
     rows, h = result["rows"], result["horizon"]
-    lines = [f"warp ceilings, {h} horizon, {result['split']} ({result['samples']} samples)",
+    spread = result.get("gap_closed", {})
+    lines = [f"warp ceilings, {h} horizon, {result['split']} ({result['samples']} samples; gap closed with its 95 % "
+             f"bootstrap interval over the samples)",
              "| row | mIoU | MO-mIoU | gap closed mIoU % | gap closed MO % | feature cos |", "|---|---|---|---|---|---|"]
+
+    def closed(method: str, key: str) -> str:
+        if method in ("oracle", "copy_last"):
+            return "–"
+        b = spread.get(method, {}).get(key)
+        if b is None:
+            g = gap_closed(rows, h, key, method=method)
+            return "–" if g is None else f"{g:.0f}"
+        return f"{b['value']:.0f} [{b['low']:.0f}, {b['high']:.0f}]"
+
     for r in rows:
         cos = f"{r['feature_cos']:.3f}" if "feature_cos" in r else "–"
-        closed = [gap_closed(rows, h, key, method=r["method"]) for key in ("miou", "mo_miou")]
-        closed = ["–" if r["method"] in ("oracle", "copy_last") or g is None else f"{g:.0f}" for g in closed]
-        lines.append(f"| {r['method']} | {r['miou']:.1f} | {r['mo_miou']:.1f} | {closed[0]} | {closed[1]} | {cos} |")
+        lines.append(f"| {r['method']} | {r['miou']:.1f} | {r['mo_miou']:.1f} | {closed(r['method'], 'miou')} | "
+                     f"{closed(r['method'], 'mo_miou')} | {cos} |")
     return "\n".join(lines)
 
 

@@ -12,7 +12,7 @@ has NaN in ``per_class``. MO-mIoU is the same average over the moving-object cla
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -116,3 +116,40 @@ class SegmentationMetrics(MulticlassConfusionMatrix):
 
     def compute(self) -> dict:
         return scores_from_confusion(self.confmat, self.class_names, self.moving_class_ids)
+
+
+def sample_confusions(preds: torch.Tensor, target: torch.Tensor, num_classes: int = NUM_CLASSES,
+                      ignore_index: int = IGNORE_INDEX) -> torch.Tensor:  # fmt: skip
+    """One confusion matrix per sample (rows = target): [B, H, W] class ids, [B, H, W] labels -> [B, K, K]."""
+    B = preds.shape[0]
+    p, t = preds.reshape(B, -1).long(), target.reshape(B, -1).long()
+    keep = t != ignore_index
+    idx = (torch.arange(B, device=t.device)[:, None] * num_classes * num_classes + t * num_classes + p)[keep]
+    return torch.bincount(idx, minlength=B * num_classes**2).reshape(B, num_classes, num_classes)
+
+
+def bootstrap_gap_closed(confusions: Mapping[str, torch.Tensor], method: str, metric: str, draws: int = 1000,
+                         seed: int = 0, level: float = 0.95) -> dict:  # fmt: skip
+    """How much of the copy-last -> oracle gap ``method`` closes, and its bootstrap interval over the samples.
+
+    confusions: {"oracle", "copy_last", method: [S, K, K]} per-sample confusion matrices of the same S samples.
+    Each draw resamples the S samples with replacement (the same draw for the three rows) and recomputes the
+    metric from the summed matrices. -> {"value", "low", "high", "draws"} in percent of the gap.
+    """
+    if metric not in ("miou", "mo_miou"):
+        raise ValueError(f"bootstrap_gap_closed: metric={metric!r}; expected 'miou' or 'mo_miou'")
+    key = metric
+
+    def closed(index: torch.Tensor | None) -> float:
+        s = {m: (c if index is None else c[index]).sum(0) for m, c in confusions.items()}
+        o, c, d = (float(scores_from_confusion(s[m], CLASS_NAMES, MOVING_CLASS_IDS)[key])
+                   for m in ("oracle", "copy_last", method))  # fmt: skip
+        return 100.0 * (d - c) / (o - c) if abs(o - c) > 1e-9 else float("nan")
+
+    S = next(iter(confusions.values())).shape[0]
+    g = torch.Generator().manual_seed(seed)
+    values = torch.tensor([closed(torch.randint(S, (S,), generator=g)) for _ in range(draws)])
+    values = values[~values.isnan()]
+    q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
+    low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)
+    return {"value": closed(None), "low": low, "high": high, "draws": int(values.numel()), "level": level}

@@ -9,11 +9,13 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+import torch
 from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
 from df3.ceiling import format_ceilings, warp_ceilings
 from df3.cli.runner import train
+from df3.data.cityscapes import HORIZONS
 from df3.results import gap_closed, rows_table, write_results
 from df3.viz import demo_figures
 
@@ -27,21 +29,35 @@ def _stage(name: str, overrides: Sequence[str], out: Path) -> dict:
     return train(cfg)
 
 
-def check_floors(rows: Sequence[Mapping], minutes: float, floors: Mapping) -> list[dict]:
-    """The demo's floors, each with its measured value and whether it is met."""
+def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: float, floors: Mapping) -> list[dict]:
+    """The demo's floors (issue 13: headroom, DF³ learns the future, still fast), each with its value and whether
+    it is met. rows: the demo's rows; ceilings: df3.ceiling results (warp_true), one per horizon."""
+    by = {(r["horizon"], r["method"]): r for r in rows}
     checks = [{"floor": f"finishes in under {floors['minutes']} min", "value": round(minutes, 2),
                "met": minutes < floors["minutes"]}]
-    for metric in ("miou", "mo_miou"):
-        g = gap_closed(rows, "short", metric)
-        checks.append({"floor": f"short-term DF³ closes >= {floors['short_gap_closed_pct']}% of the copy-last→oracle "
-                                f"gap in {metric}", "value": None if g is None else round(g, 1),
-                       "met": g is not None and g >= floors["short_gap_closed_pct"]})
-    if floors.get("mid_beats_copy_last"):
-        by = {r["method"]: r for r in rows if r["horizon"] == "mid"}
-        for metric in ("miou", "mo_miou"):
-            d, c = by.get("df3", {}).get(metric), by.get("copy_last", {}).get(metric)
-            checks.append({"floor": f"mid-term DF³ beats copy-last in {metric}",
-                           "value": None if d is None else round(d - c, 2), "met": d is not None and d > c})
+
+    def add(text: str, value: float | None, ok) -> None:
+        checks.append({"floor": text, "value": None if value is None else round(value, 1),
+                       "met": value is not None and bool(ok(value))})
+
+    for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):
+        oracle, copy = by.get(("short", "oracle"), {}).get(metric), by.get(("short", "copy_last"), {}).get(metric)
+        low = floors["oracle"][metric]
+        add(f"oracle >= {low} {name}", oracle, lambda v, low=low: v >= low)
+        most = floors["copy_last_share_of_oracle"][metric]
+        share = None if oracle is None or copy is None or oracle <= 0 else 100 * copy / oracle
+        add(f"copy-last at t+1 keeps <= {most}% of the oracle's {name}", share, lambda v, most=most: v <= most)
+    for c in ceilings:
+        if c["horizon"] != "short":
+            continue
+        for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):
+            low = floors["warp_true_gap_closed"]
+            add(f"warp_true closes >= {low}% of the t+1 gap in {name}", gap_closed(c["rows"], "short", metric, "warp_true"),
+                lambda v, low=low: v >= low)
+    for horizon, low in floors["df3_gap_closed"].items():
+        for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):
+            add(f"DF³ closes >= {low}% of the t+{HORIZONS[horizon]} gap in {name}", gap_closed(rows, horizon, metric),
+                lambda v, low=low: v >= low)
     return checks
 
 
@@ -79,10 +95,11 @@ def run_demo(cfg: DictConfig) -> dict:
     efficiency = _efficiency(configs["forecasting"])
     figures = [str(p) for p in demo_figures(ckpt_dir, out / "figures")]
     minutes = (time.time() - t0) / 60
-    checks = check_floors(rows, minutes, d.floors)
+    checks = check_floors(rows, ceilings, minutes, d.floors)
+    run = {"minutes": round(minutes, 2), "torch_threads": torch.get_num_threads(),
+           "extensions": _extensions(configs["forecasting"])}
     write_results(out, rows, configs, efficiency=efficiency,
-                  extra={"floors": checks, "minutes": round(minutes, 2), "figures": figures,
-                         "warp_ceilings": ceilings},
+                  extra={"floors": checks, **run, "figures": figures, "warp_ceilings": ceilings},
                   title="df3 demo (embedded default: synthetic world, shipped small ViT)")
     floors = [f"  [{'ok' if c['met'] else 'MISSED'}] {c['floor']}: {c['value']}" for c in checks]
     with open(out / "results.md", "a") as f:
@@ -90,11 +107,26 @@ def run_demo(cfg: DictConfig) -> dict:
         if ceilings:
             f.write("\n## headroom: warping f_T by the world's true motion (python -m df3.ceiling)\n\n"
                     + "\n\n".join(format_ceilings(c) for c in ceilings) + "\n")
-    print("\n".join([rows_table(rows), "", f"finished in {minutes:.1f} min; results in {out}", "floors:", *floors,
+    print("\n".join([rows_table(rows), "", f"DF³ as trained here: {run['extensions']}",
+                      f"finished in {minutes:.1f} min wall time, {run['torch_threads']} torch threads; results in {out}",
+                      "floors:", *floors,
                       *(["", *(format_ceilings(c) for c in ceilings)] if ceilings else [])]), flush=True)
     if d.strict and not all(c["met"] for c in checks):
         sys.exit(1)
     return {"rows": rows, "floors": checks}
+
+
+def _extensions(run_cfg: Mapping) -> str:
+    """What the demo's DF³ is: the paper's fusion and radii, and any df3 extension its training used."""
+    fusion, loss = run_cfg["fusion"], run_cfg["loss"]
+    parts = [f"fusion {fusion['name']} radii {fusion.get('radii')}"]
+    if loss.get("supervise") == "rollout":
+        parts.append(f"df3 extension: {run_cfg['data']['num_targets']}-step rollout supervision (loss.supervise=rollout)")
+    if loss.get("lambda_task"):
+        parts.append(f"df3 extension: task distillation (loss.lambda_task={loss['lambda_task']})")
+    if fusion.get("flow_from_xcorr"):
+        parts.append("df3 extension: fusion.flow_from_xcorr")
+    return "; ".join(parts)
 
 
 def _efficiency(run_cfg: Mapping) -> dict:

@@ -1,7 +1,12 @@
 """df3-synth: write the synthetic moving-city world in the Cityscapes layout.
 
     df3-synth [root=data/synthetic_city-<id>] [seed=0] [num_sequences.train=48] [label_all_frames=true] ...
+    df3-synth stats_only=true [patch_size=8] [context_stride=3]   # the motion statistics alone, from the plans
     df3-synth bench=true            # also print dataloader samples/s for forecasting batches
+
+Every run prints the world's statistics in patch units (patch_size: the backbone's patch, 8 for the shipped
+small ViT; 16 on the paper's DINOv3 at 768x768 windows): per-cell displacement per context step of the static
+world and of moving objects, entries and exits, how much of the next frame was in view, object sizes in cells.
 
 Overrides are `key=value` on top of the `synthetic` node of conf/data/synthetic.yaml (or the dataclass
 defaults of df3.data.synthetic.SyntheticCityConfig when conf/ is absent).
@@ -25,7 +30,7 @@ from df3.data.synthetic import (
 )
 
 DATA_DIR = "data"  # the default root is data/<world_dir_name(config)>, where df3-train's data=synthetic looks
-CLI_KEYS = {"root", "bench", "stats_only"}
+CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride"}
 
 
 def _yaml_defaults() -> dict:
@@ -44,7 +49,7 @@ def parse(argv: Sequence[str]) -> tuple[SyntheticCityConfig, dict]:
     if bad:
         raise SystemExit(f"df3-synth: arguments must be key=value, got {bad}; see `df3-synth --help`")
     overrides = OmegaConf.from_dotlist(list(argv))
-    options = {"root": None, "bench": False, "stats_only": False}
+    options = {"root": None, "bench": False, "stats_only": False, "patch_size": 8, "context_stride": 3}
     for key in CLI_KEYS & set(overrides):
         options[key] = overrides.pop(key)
     merged = OmegaConf.merge(OmegaConf.create(_yaml_defaults()), overrides)
@@ -61,10 +66,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         print("generator keys:", ", ".join(default_config().to_dict()))
         return
     cfg, options = parse(argv)
+    if not options["stats_only"]:
+        root = generate(cfg, options["root"], verbose=True)
+    print(format_statistics(motion_statistics(cfg, int(options["patch_size"]), int(options["context_stride"]))))
     if options["stats_only"]:
-        print(format_statistics(motion_statistics(cfg)))
         return
-    root = generate(cfg, options["root"], verbose=True)
     if options["bench"]:
         from df3.data.datamodule import benchmark
 

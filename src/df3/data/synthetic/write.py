@@ -1,0 +1,162 @@
+"""Writing a world in the Cityscapes layout, safely: the tree is built in ``<root>.tmp-<pid>`` with its
+completion marker ``df3_synthetic.json`` and renamed into place; PNGs with a fixed compression level, so equal
+configs give identical bytes."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from collections.abc import Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from df3.data.cityscapes import DatasetError, frame_name, label_name
+from df3.data.synthetic.config import FORMAT_VERSION, SyntheticCityConfig
+from df3.data.synthetic.geometry import motion_statistics
+from df3.data.synthetic.plan import ANNOTATED_INDEX, SNIPPET_LENGTH, all_sequences
+from df3.data.synthetic.render import render_snippet
+
+log = logging.getLogger(__name__)
+
+MARKER = "df3_synthetic.json"
+
+
+def snippet_location(cfg: SyntheticCityConfig, split: str, index: int) -> tuple[str, str, int]:
+    """(city, sequence, first frame number): cities take snippets in turn; a continuous city is one long run
+    under sequence 000000 whose frame numbers keep counting, as real frankfurt is."""
+    cities = cfg.cities[split]
+    city, k = cities[index % len(cities)], index // len(cities)
+    if city in cfg.continuous_cities:
+        return city, "000000", 7 + 41 * k
+    return city, f"{k:06d}", 0
+
+
+def _write_png(path: Path, image: np.ndarray, level: int) -> None:
+    ok, data = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, int(level)])
+    if not ok:
+        raise OSError(f"cannot encode {path}")
+    path.write_bytes(data.tobytes())
+
+
+def _write_snippet(cfg: SyntheticCityConfig, split: str, index: int, root: Path) -> None:
+    city, seq, start = snippet_location(cfg, split, index)
+    frames_dir = root / "leftImg8bit_sequence" / split / city
+    labels_dir, all_labels_dir = root / "gtFine" / split / city, root / "gtFine_sequence" / split / city
+    for d in (frames_dir, labels_dir) + ((all_labels_dir,) if cfg.label_all_frames else ()):
+        d.mkdir(parents=True, exist_ok=True)
+    for t, (rgb, lab) in enumerate(render_snippet(cfg, split, index)):
+        frame = start + t
+        _write_png(frames_dir / frame_name(city, seq, frame), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                   cfg.png_compression)  # fmt: skip
+        if t == ANNOTATED_INDEX:
+            _write_png(labels_dir / label_name(city, seq, frame), lab, cfg.png_compression)
+        if cfg.label_all_frames:
+            _write_png(all_labels_dir / label_name(city, seq, frame), lab, cfg.png_compression)
+
+
+def _read_marker(root: Path) -> dict | None:
+    path = root / MARKER
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise DatasetError(
+            f"completion marker {path} is unreadable ({err}); delete {root} to regenerate"
+        ) from err
+
+
+def _differences(old: dict, new: dict) -> list[str]:
+    return [f"{k}: {old.get(k)!r} (on disk) != {new.get(k)!r} (requested)"
+            for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]  # fmt: skip
+
+
+def _check_existing(root: Path, cfg: SyntheticCityConfig) -> bool:
+    """True when `root` already holds this world; raises when it holds anything else."""
+    marker = _read_marker(root)
+    if marker is not None:
+        diff = _differences(marker.get("config", {}), cfg.to_dict())
+        if marker.get("format") != FORMAT_VERSION:
+            diff.insert(0, f"format: {marker.get('format')!r} (on disk) != {FORMAT_VERSION} (this df3)")
+        if not diff:
+            return True
+        raise DatasetError(
+            f"{root} already holds a synthetic world made with a different config ({'; '.join(diff)}). "
+            f"Choose another root for this config, or delete {root} to regenerate it."
+        )
+    if root.exists() and (not root.is_dir() or any(root.iterdir())):
+        raise DatasetError(
+            f"{root} exists but has no completion marker {MARKER}: it is not a finished synthetic world (an "
+            f"interrupted run of an older df3, or another dataset). Delete it or choose another root."
+        )
+    return False
+
+
+def _clean_leftovers(root: Path) -> None:
+    """Remove temporary folders of killed runs (their process is gone); a live run's folder is left alone."""
+    for tmp in root.parent.glob(f"{root.name}.tmp-*"):
+        try:
+            pid = int(tmp.name.rsplit("-", 1)[1])
+            os.kill(pid, 0)
+            alive = pid != os.getpid()
+        except (ValueError, ProcessLookupError):
+            alive = False
+        except PermissionError:
+            alive = True
+        if not alive:
+            log.info("removing leftover temporary folder %s", tmp)
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def generate(cfg: SyntheticCityConfig | Mapping | None, root: str | Path, verbose: bool = False) -> Path:
+    """Write the world of `cfg` at `root` (idempotent: a finished identical world is kept as is)."""
+    cfg = SyntheticCityConfig.from_dict(cfg)
+    root = Path(root).expanduser().absolute()
+    if _check_existing(root, cfg):
+        if verbose:
+            print(f"{root} already holds this synthetic world ({MARKER} matches); nothing to do")
+        return root
+    root.parent.mkdir(parents=True, exist_ok=True)
+    _clean_leftovers(root)
+    tmp = root.parent / f"{root.name}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    threads = cv2.getNumThreads()
+    # OpenCV's thread pool must not start in a process that later forks DataLoader workers (they would deadlock
+    # in cv2.setNumThreads); rendering is single-threaded anyway, the writer is the bottleneck
+    cv2.setNumThreads(0)
+    try:
+        counts = {}
+        for split, index in all_sequences(cfg):
+            _write_snippet(cfg, split, index, tmp)
+            counts[split] = counts.get(split, 0) + 1
+        stats = motion_statistics(cfg)
+        marker = {"format": FORMAT_VERSION, "config": cfg.to_dict(), "sequences": counts, "motion": stats}
+        # The marker is written inside the temporary tree, so the rename below is the single commit point.
+        (tmp / MARKER).write_text(json.dumps(marker, indent=2, sort_keys=True) + "\n")
+        if root.is_dir() and not any(root.iterdir()):
+            root.rmdir()
+        try:
+            os.replace(tmp, root)
+        except OSError:
+            if not _check_existing(root, cfg):  # another process finished first with the same world
+                raise
+    finally:
+        cv2.setNumThreads(threads)
+        shutil.rmtree(tmp, ignore_errors=True)
+    if verbose:
+        frames = sum(counts.values()) * SNIPPET_LENGTH
+        print(f"wrote {sum(counts.values())} snippets ({counts}), {frames} frames of "
+              f"{cfg.image_size[0]}x{cfg.image_size[1]} to {root}")  # fmt: skip
+    return root
+
+
+def ensure_synthetic(
+    root: str | Path, cfg: SyntheticCityConfig | Mapping | None = None, verbose: bool = False
+) -> Path:
+    """Generate the world at `root` unless that exact world is already there (used by prepare_data)."""
+    return generate(cfg, root, verbose=verbose)
