@@ -10,10 +10,11 @@ stage:
   name: demo
 demo:
   output_dir: outputs/demo
-  pretrain: false           # true: retrain the small backbone from scratch first (experiment=pretrain_tiny)
+  pretrain: false           # true: retrain the small backbone from scratch first (experiment=pretrain_tiny), then stage 1
+  segmenter_ckpt: ${df3_asset:tiny_segmenter_synthetic.ckpt}  # the shipped stage 1 (docs/segmenter.md); null: train it
   overrides: []
   pretrain_overrides: [experiment=pretrain_tiny]
-  segmentation: [experiment=demo, stage=segmentation]
+  segmentation: [experiment=demo, stage=segmentation, stage.feature_cache=true, data.augment=false]
   forecasting: [experiment=demo, stage=forecasting, stage.feature_cache=true, data.augment=false]
   floors:                   # issue 13's floors 4-6, checked and printed by the demo (mIoU and MO-mIoU each)
     minutes: 15

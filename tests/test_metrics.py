@@ -107,3 +107,23 @@ def test_empty_metric_is_nan_and_bad_input_is_refused():
         m.update(torch.zeros(1, 4, 4, dtype=torch.long), torch.zeros(1, 4, 5, dtype=torch.long))
     with pytest.raises(ValueError, match="class_names"):
         SegmentationMetrics(num_classes=3, class_names=("a",))
+
+
+def test_bootstrap_gap_closed_matches_the_rows_and_brackets_them():
+    from df3.metrics import bootstrap_gap_closed, sample_confusions
+
+    torch.manual_seed(0)
+    label = torch.randint(0, 19, (12, 16, 16))
+    label[:, 0] = 255  # ignored pixels count nowhere
+    copy = torch.randint(0, 19, label.shape)
+    half = torch.where(torch.rand(label.shape) < 0.5, label, copy)
+    per_sample = {m: sample_confusions(p, label) for m, p in (("oracle", label), ("copy_last", copy), ("df3", half))}
+    whole = SegmentationMetrics()
+    whole.update(half, label)
+    assert torch.equal(per_sample["df3"].sum(0), whole.confmat.to(per_sample["df3"].dtype))  # same confusion matrix
+    b = bootstrap_gap_closed(per_sample, "df3", "miou", draws=200)
+    assert b["low"] <= b["value"] <= b["high"] and 20 < b["value"] < 80 and b["draws"] == 200
+    perfect = bootstrap_gap_closed({**per_sample, "df3": per_sample["oracle"]}, "df3", "mo_miou", draws=50)
+    assert perfect["value"] == pytest.approx(100) and perfect["low"] == pytest.approx(100)
+    with pytest.raises(ValueError, match="metric='pixel_acc'"):
+        bootstrap_gap_closed(per_sample, "df3", "pixel_acc")

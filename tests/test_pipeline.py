@@ -22,7 +22,7 @@ BIN = Path(sys.executable).parent
 
 # A tiny world and a tiny random-init DINOv3-architecture backbone: plumbing, not learning.
 TINY = [
-    "backbone=tiny", "backbone.checkpoint=null", "backbone.context_layer=2",
+    "backbone=tiny", "backbone.checkpoint=null", "backbone.context_layer=2", "backbone.model_kwargs.patch_size=16",
     "backbone.model_kwargs.embed_dim=64", "backbone.model_kwargs.depth=3", "backbone.model_kwargs.num_heads=2",
     "data.image_size=[64,128]", "data.synthetic.image_size=[64,128]",
     "data.synthetic.num_sequences.train=4", "data.synthetic.num_sequences.val=2", "data.synthetic.num_objects=[2,3]",
@@ -256,13 +256,15 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
     small = [*TINY, "backbone.model_kwargs.depth=4", f"paths.data_dir={data_dir}", "schedule.segmentation.epochs=1", "schedule.forecasting.epochs=1",
              "schedule.segmentation.val_every=1", "schedule.forecasting.val_every=1"]
     overrides = "demo.overrides=[" + ",".join(f'"{o}"' for o in small) + "]"
-    out = run_cli("df3-demo", overrides, "demo.output_dir=demo", cwd=tmp_path).stdout
+    out = run_cli("df3-demo", overrides, "demo.output_dir=demo", "demo.segmenter_ckpt=null", cwd=tmp_path).stdout
     assert "floors:" in out and "Oracle" in out
     demo = tmp_path / "demo"
     results = json.loads((demo / "results.json").read_text())
     assert {(r["method"], r["horizon"]) for r in results["rows"]} == {
         (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
-    assert {c["floor"].split(" ")[0] for c in results["floors"]} >= {"finishes", "short-term", "mid-term"}
+    assert {c["floor"].split(" ")[0] for c in results["floors"]} == {"finishes", "oracle", "copy-last", "warp_true",
+                                                                    "DF³"}
+    assert len(results["floors"]) == 11 and "torch threads" in out and "rollout" not in results["extensions"]
     assert results["efficiency"]["df3"]["gflops"] > results["efficiency"]["copy_last"]["gflops"] > 0
     # the headroom rows: f_T warped by the world's true motion, read out by the same segmenter
     assert [c["horizon"] for c in results["warp_ceilings"]] == ["short", "mid"]

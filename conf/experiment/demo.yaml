@@ -1,10 +1,12 @@
 # @package _global_
-# The embedded default on a laptop CPU: the synthetic world (conf/data/synthetic.yaml) and the small ViT that
-# df3 pretrained on its single frames and ships (conf/backbone/tiny.yaml). df3-demo runs stage 1 and stage 2
-# with this file. Stage 2 trains without augmentation so the frozen backbone's L1 features of every frame are
-# computed once (stage.feature_cache, applied by df3-demo to stage 2). Stage 2 trains on 3-step autoregressive
-# rollouts (loss.supervise=rollout, df3's extension; the paper supervises one step): trained on one step only,
-# the t+3 rollout drifted below copy-last on this world (docs/forecaster.md).
+# The embedded default on a laptop CPU: the synthetic world (conf/data/synthetic.yaml, 128x128 frames) and the
+# small patch-8 ViT that df3 pretrained on its single frames and ships (conf/backbone/tiny.yaml): 16x16 cells.
+# df3-demo runs stage 2 with this file, from the shipped stage-1 checkpoint (made with this file too:
+# docs/segmenter.md). Both stages train without augmentation, so the frozen backbone's L1 features of every frame
+# are computed once (stage.feature_cache). Stage 2 trains on 3-step autoregressive rollouts
+# (loss.supervise=rollout, df3's extension; the paper supervises every context step one frame ahead,
+# loss.supervise=all), and its context attends within each frame (model.context_attention=frame: at 16x16 cells
+# a joint pass over T x N context tokens costs 1.6x more per step; docs/forecaster.md).
 defaults:
   - override /backbone: tiny
   - override /data: synthetic
@@ -12,15 +14,17 @@ defaults:
 
 seed: 0
 schedule:
-  segmentation: {epochs: 50, lr: 1.0e-3, val_every: 50}
-  forecasting: {epochs: 40, lr: 1.0e-3, val_every: 40}
+  segmentation: {epochs: 80, lr: 1.0e-3, val_every: 80}
+  forecasting: {epochs: 30, lr: 1.0e-3, val_every: 30}
+model:
+  context_attention: frame
 loss:
   supervise: rollout
 data:
   num_targets: 3          # stage 2: the 3 frames after the context, forecast autoregressively (t+1..t+3)
   batch_size: 8
-  num_workers: 0          # decoding 128x256 PNGs is cheap; no worker processes competing for 2 cores
+  num_workers: 0          # decoding 128x128 PNGs is cheap; no worker processes competing for 2 cores
 segmenter:
   num_queries: 32
   loss:
-    num_points: 1024      # the 1/4-resolution masks have 32x64 = 2048 pixels
+    num_points: 1024      # the 1/4-resolution masks have 32x32 = 1024 pixels

@@ -7,6 +7,7 @@ stage:
   module: df3.lit.segmentation.SegmentationModule
   monitor: val/miou
   feature_cache: false      # true needs data.augment=false: L1 features computed once, reused every epoch
+  export: null              # also write a slim stage-1 checkpoint here at the end (what stage.segmenter_ckpt reads)
   optim:
     lr: ${schedule.segmentation.lr}
     weight_decay: 0.05

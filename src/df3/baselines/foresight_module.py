@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from df3.baselines.dpt import DPTHead
 from df3.baselines.foresight import FeaturePCA, ForesightForecaster, image_features, resolve_layers
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
+from df3.lit.checkpoint import load_run
 from df3.lit.common import (
     FrozenBackboneCheckpoint,
     PaperRows,
@@ -39,7 +40,7 @@ from df3.lit.common import (
     plain,
     stitch,
 )
-from df3.lit.forecasting import HORIZON_OF_VAL_SET, read_checkpoint
+from df3.lit.forecasting import HORIZON_OF_VAL_SET, same_backbone
 from df3.metrics import SegmentationMetrics
 
 ROWS = ("oracle", "copy_last", "foresight")  # all read out by the same DPT head
@@ -61,12 +62,11 @@ def read_out(head: DPTHead, pca: FeaturePCA, feats: torch.Tensor, grid, size) ->
 
 def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, dict]:
     """(``stage.dpt``, PCA state, head state) of a ``stage=foresight_head`` checkpoint made for this run's features."""
-    ckpt = read_checkpoint(path, "stage.head_ckpt")
-    head_cfg = ckpt.get("hyper_parameters", {}).get("cfg") or {}
+    head_cfg, ckpt = load_run(path, "stage.head_ckpt")  # its stored config passes the allowlist first
     if head_cfg.get("stage", {}).get("name") != HEAD_STAGE:
         raise ValueError(f"stage.head_ckpt={str(path)!r} is not a stage={HEAD_STAGE} checkpoint (its stage.name is "
                          f"{head_cfg.get('stage', {}).get('name')!r})")
-    if dict(head_cfg.get("backbone", {})) != dict(cfg["backbone"]):
+    if not same_backbone(head_cfg.get("backbone", {}), cfg["backbone"]):
         raise ValueError(f"stage.head_ckpt={str(path)!r} was trained on backbone {head_cfg.get('backbone')}, but this "
                          f"run uses {dict(cfg['backbone'])}: its PCA and head cannot read these features")
     for key in ("layers", "pca_dim"):

@@ -16,6 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 from df3.ceiling import format_ceilings, warp_ceilings
 from df3.cli.runner import train
 from df3.data.cityscapes import HORIZONS
+from df3.lit.checkpoint import load_run
 from df3.results import gap_closed, rows_table, write_results
 from df3.viz import demo_figures
 
@@ -76,9 +77,16 @@ def run_demo(cfg: DictConfig) -> dict:
         configs["pretrain"] = res["module"].cfg
         common.append(f"backbone.checkpoint={backbone_file}")
 
-    res = _stage("segmentation", [*d.segmentation, *common], out)
-    shutil.copyfile(res["checkpoint"], ckpt_dir / "segmenter.ckpt")
-    configs["segmentation"] = res["module"].cfg
+    if d.segmenter_ckpt and not d.pretrain:  # stage 1 made the documented way (docs/segmenter.md), shipped
+        log.info("stage segmentation: the shipped stage-1 checkpoint %s", d.segmenter_ckpt)
+        shutil.copyfile(d.segmenter_ckpt, ckpt_dir / "segmenter.ckpt")
+        configs["segmentation"] = load_run(ckpt_dir / "segmenter.ckpt", "demo.segmenter_ckpt")[0]
+        stage1 = f"shipped stage-1 checkpoint {Path(d.segmenter_ckpt).name} (demo.segmenter_ckpt; null trains it here)"
+    else:
+        res = _stage("segmentation", [*d.segmentation, *common], out)
+        shutil.copyfile(res["checkpoint"], ckpt_dir / "segmenter.ckpt")
+        configs["segmentation"] = res["module"].cfg
+        stage1 = "stage 1 trained in this run"
 
     res = _stage("forecasting", [*d.forecasting, *common, f"stage.segmenter_ckpt={ckpt_dir / 'segmenter.ckpt'}"], out)
     shutil.copyfile(res["checkpoint"], ckpt_dir / "forecaster.ckpt")
@@ -97,7 +105,7 @@ def run_demo(cfg: DictConfig) -> dict:
     minutes = (time.time() - t0) / 60
     checks = check_floors(rows, ceilings, minutes, d.floors)
     run = {"minutes": round(minutes, 2), "torch_threads": torch.get_num_threads(),
-           "extensions": _extensions(configs["forecasting"])}
+           "extensions": _extensions(configs["forecasting"]), "stage1": stage1}
     write_results(out, rows, configs, efficiency=efficiency,
                   extra={"floors": checks, **run, "figures": figures, "warp_ceilings": ceilings},
                   title="df3 demo (embedded default: synthetic world, shipped small ViT)")
@@ -107,7 +115,7 @@ def run_demo(cfg: DictConfig) -> dict:
         if ceilings:
             f.write("\n## headroom: warping f_T by the world's true motion (python -m df3.ceiling)\n\n"
                     + "\n\n".join(format_ceilings(c) for c in ceilings) + "\n")
-    print("\n".join([rows_table(rows), "", f"DF³ as trained here: {run['extensions']}",
+    print("\n".join([rows_table(rows), "", f"segmenter: {stage1}", f"DF³ as trained here: {run['extensions']}",
                       f"finished in {minutes:.1f} min wall time, {run['torch_threads']} torch threads; results in {out}",
                       "floors:", *floors,
                       *(["", *(format_ceilings(c) for c in ceilings)] if ceilings else [])]), flush=True)

@@ -38,6 +38,7 @@ ALLOWED_TARGETS = frozenset({
     "lightning.pytorch.loggers.WandbLogger",
 })
 ALLOWED_MODULES = frozenset({  # stage.module: the LightningModule of each stage
+    "df3.baselines.foresight_module.ForesightHeadModule",
     "df3.baselines.foresight_module.ForesightModule",
     "df3.lit.forecasting.ForecastingModule",
     "df3.lit.pretrain.PretrainModule",

@@ -7,6 +7,7 @@ all read out by one frozen stage-1 segmenter.
 
 from __future__ import annotations
 
+import filecmp
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -38,11 +39,26 @@ def segmenter_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[
     cfg, ckpt = load_run(path, "stage.segmenter_ckpt")
     if "segmenter" not in cfg:
         raise ValueError(f"{path} is not a df3 segmentation checkpoint (no hyper_parameters.cfg.segmenter)")
-    if dict(cfg.get("backbone", {})) != dict(backbone_cfg):
+    if not same_backbone(cfg.get("backbone", {}), backbone_cfg):
         raise ValueError(f"segmenter checkpoint {path} was trained on backbone {cfg.get('backbone')}, but this run "
                          f"uses {dict(backbone_cfg)}: its task queries cannot read these features")
     state = {k[len("segmenter."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("segmenter.")}
     return cfg["segmenter"], state
+
+
+def same_backbone(stored: Mapping, current: Mapping) -> bool:
+    """Whether a stored run's backbone config is this run's: every key equal, and the weights the same file, the
+    same bytes, or (a stored path that is not on this machine: a checkpoint made in another clone, such as the
+    shipped stage 1) a file of the same name."""
+    stored, current = dict(stored), dict(current)
+    a, b = stored.pop("checkpoint", None), current.pop("checkpoint", None)
+    if stored != current:
+        return False
+    if a is None or b is None or a == b:
+        return a == b
+    if Path(a).is_file() and Path(b).is_file():
+        return filecmp.cmp(a, b, shallow=False)
+    return not Path(a).exists() and Path(a).name == Path(b).name
 
 
 def patch_cosine(pred: torch.Tensor, target: torch.Tensor, num_prefix: int) -> torch.Tensor:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Mapping
+from pathlib import Path
 
 import hydra
 import lightning as L
@@ -14,6 +16,7 @@ from df3.lit.common import (
     check_finite,
     clip_windows,
     frame_keys,
+    is_backbone_key,
     label_windows,
     paper_optimizer,
     plain,
@@ -70,4 +73,26 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
     def configure_optimizers(self):
         o = self.cfg["stage"]["optim"]
         return paper_optimizer(self, self.segmenter.parameters(), o["lr"], o["weight_decay"], o["warmup"])
+
+    def on_train_end(self):
+        export = self.cfg["stage"].get("export")
+        if export and self.trainer.is_global_zero:
+            export_segmenter(self, export)
+
+
+def export_segmenter(module: SegmentationModule, path: str | Path) -> Path:
+    """A stage-1 checkpoint without optimizer or loop state: what ``stage.segmenter_ckpt`` reads (the trained
+    task queries and heads, the run config), written atomically, with a JSON card of how it was made."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {f"segmenter.{k}": v.detach().cpu().clone() for k, v in module.segmenter.state_dict().items()
+             if not is_backbone_key(f"segmenter.{k}")}  # fmt: skip
+    tmp = path.with_suffix(".tmp")
+    torch.save({"state_dict": state, "hyper_parameters": dict(module.hparams)}, tmp)
+    tmp.replace(path)
+    metrics = {k: float(v) for k, v in module.trainer.callback_metrics.items() if k.startswith("val/")}
+    card = {"file": path.name, "steps": module.trainer.global_step, "seed": module.cfg["seed"],
+            "command": module.cfg.get("command"), "final_validation": metrics}  # fmt: skip
+    path.with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
+    return path
 
