@@ -264,7 +264,7 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
         (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
     assert {c["floor"].split(" ")[0] for c in results["floors"]} == {"finishes", "oracle", "copy-last", "warp_true",
                                                                     "DF³"}
-    assert len(results["floors"]) == 11 and "torch threads" in out and "rollout" not in results["extensions"]
+    assert len(results["floors"]) == 11 and "torch threads" in out and "rollout supervision" in results["extensions"]
     assert results["efficiency"]["df3"]["gflops"] > results["efficiency"]["copy_last"]["gflops"] > 0
     # the headroom rows: f_T warped by the world's true motion, read out by the same segmenter
     assert [c["horizon"] for c in results["warp_ceilings"]] == ["short", "mid"]

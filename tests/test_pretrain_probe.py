@@ -107,3 +107,35 @@ def _synthetic_clip(bb, T=4):
     x = torch.from_numpy(np.stack(frames)).float().div(255).permute(0, 3, 1, 2)
     mean, std = torch.tensor(bb.mean)[:, None, None], torch.tensor(bb.std)[:, None, None]
     return ((x - mean) / std)[None]
+
+
+SHIPPED_SEGMENTER = ASSETS_DIR / "tiny_segmenter_synthetic.ckpt"
+
+
+def test_shipped_stage1_checkpoint_fits_the_shipped_backbone_and_is_small():
+    """What df3-demo starts stage 2 from (demo.segmenter_ckpt): trained on the shipped backbone, slim, checked."""
+    from df3.lit.forecasting import segmenter_from_checkpoint
+
+    if not SHIPPED_SEGMENTER.is_file():
+        pytest.fail(f"{SHIPPED_SEGMENTER} is missing: see docs/segmenter.md for the command that makes it")
+    assert SHIPPED_SEGMENTER.stat().st_size < 5 * 2**20
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = OmegaConf.to_container(compose("train", overrides=["experiment=demo"]).backbone, resolve=True)
+    seg_cfg, state = segmenter_from_checkpoint(SHIPPED_SEGMENTER, cfg)  # the allowlist and the backbone check
+    assert seg_cfg["num_queries"] == 32 and state and not any(k.startswith("backbone.") for k in state)
+
+
+def test_same_backbone_compares_the_weights_not_where_the_clone_lives(tmp_path):
+    from df3.lit.forecasting import same_backbone
+
+    a, b, c = (tmp_path / n / "w.safetensors" for n in ("a", "b", "c"))
+    for path, data in ((a, b"x" * 8), (b, b"x" * 8), (c, b"y" * 8)):
+        path.parent.mkdir()
+        path.write_bytes(data)
+    cfg = {"name": "vit", "context_layer": 3}
+    assert same_backbone({**cfg, "checkpoint": str(a)}, {**cfg, "checkpoint": str(b)})  # same bytes
+    assert not same_backbone({**cfg, "checkpoint": str(a)}, {**cfg, "checkpoint": str(c)})
+    moved = str(tmp_path / "gone" / "w.safetensors")  # made in another clone: matched by the file's name
+    assert same_backbone({**cfg, "checkpoint": moved}, {**cfg, "checkpoint": str(c)})
+    assert not same_backbone({**cfg, "checkpoint": str(a)}, {**cfg, "context_layer": 2, "checkpoint": str(a)})
+    assert not same_backbone({**cfg, "checkpoint": None}, {**cfg, "checkpoint": str(a)})

@@ -14,8 +14,8 @@ defaults:
 
 seed: 0
 schedule:
-  segmentation: {epochs: 80, lr: 1.0e-3, val_every: 80}
-  forecasting: {epochs: 30, lr: 1.0e-3, val_every: 30}
+  segmentation: {epochs: 50, lr: 1.0e-3, val_every: 50}
+  forecasting: {epochs: 20, lr: 1.0e-3, val_every: 20}
 model:
   context_attention: frame
 loss:

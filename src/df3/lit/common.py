@@ -73,6 +73,15 @@ class FrozenBackboneCheckpoint:
         return result
 
 
+def command_line() -> str | None:
+    """The df3-train command line of this run, as Hydra parsed it (for the cards of exported assets)."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():
+        return None
+    return " ".join(["df3-train", *HydraConfig.get().overrides.task])
+
+
 def check_finite(loss: torch.Tensor, module: L.LightningModule) -> None:
     """Stop on a NaN/inf loss, naming the step; the last good checkpoint on disk is left as it was."""
     if not torch.isfinite(loss.detach()).all():

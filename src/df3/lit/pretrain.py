@@ -24,7 +24,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
-from df3.lit.common import check_finite, paper_optimizer, plain
+from df3.lit.common import check_finite, command_line, paper_optimizer, plain
 from df3.metrics import SegmentationMetrics
 
 
@@ -104,10 +104,13 @@ class PretrainModule(L.LightningModule):
     def on_train_end(self):
         export = self.cfg["stage"].get("export")
         if export and self.trainer.is_global_zero:
-            export_backbone(self.vit, export, self.cfg)
+            metrics = {k: round(float(v), 2) for k, v in self.trainer.callback_metrics.items() if k.startswith("val/")}
+            export_backbone(self.vit, export, self.cfg,
+                            result={"steps": self.trainer.global_step, "final_validation": metrics})
 
 
-def export_backbone(vit: nn.Module, path: str | Path, cfg: Mapping, dtype: torch.dtype = torch.float16) -> Path:
+def export_backbone(vit: nn.Module, path: str | Path, cfg: Mapping, dtype: torch.dtype = torch.float16,
+                    result: Mapping | None = None) -> Path:
     """Write the ViT as a timm-format safetensors file (+ a JSON of how it was made next to it).
 
     float16 keeps the shipped file under 10 MB; timm's loader copies it into the float32 model.
@@ -130,7 +133,8 @@ def export_backbone(vit: nn.Module, path: str | Path, cfg: Mapping, dtype: torch
         "data": {k: cfg["data"].get(k) for k in ("source", "image_size", "synthetic")},
         "trainer": {k: cfg["trainer"].get(k) for k in ("max_epochs", "max_steps")},
         "stage": {k: v for k, v in cfg["stage"].items() if k != "export"},
-        "command": cfg.get("command", "df3-train experiment=pretrain_tiny"),
+        "command": command_line(),
+        "result": dict(result or {}),
     }
     path.with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
     return path

@@ -15,6 +15,7 @@ from df3.lit.common import (
     FrozenBackboneCheckpoint,
     check_finite,
     clip_windows,
+    command_line,
     frame_keys,
     is_backbone_key,
     label_windows,
@@ -92,7 +93,7 @@ def export_segmenter(module: SegmentationModule, path: str | Path) -> Path:
     tmp.replace(path)
     metrics = {k: float(v) for k, v in module.trainer.callback_metrics.items() if k.startswith("val/")}
     card = {"file": path.name, "steps": module.trainer.global_step, "seed": module.cfg["seed"],
-            "command": module.cfg.get("command"), "final_validation": metrics}  # fmt: skip
+            "command": command_line(), "final_validation": metrics}  # fmt: skip
     path.with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
     return path
 
