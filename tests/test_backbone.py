@@ -37,6 +37,9 @@ def test_encode_layout_and_context(kind):
     assert ctx.shape == (2, 3, bb.num_prefix_tokens + 24, bb.embed_dim)
     assert torch.allclose(ctx[:, 1], bb.encode(frames[:, 1]), atol=1e-6)
     assert bb.grid_size((4 * bb.patch_size, 6 * bb.patch_size)) == (4, 6)
+    # encoded frame by frame, equal to one batch of all B*T images
+    batched = bb.encode(frames.flatten(0, 1)).unflatten(0, (2, 3))
+    torch.testing.assert_close(ctx, batched, rtol=1e-5, atol=1e-6)
 
 
 def test_masked_tokens_do_not_influence_masked_rows(backbone):

@@ -247,6 +247,21 @@ class ContextKV:
         return ContextKV(torch.cat([c.k for c in kvs], 2), torch.cat([c.v for c in kvs], 2))
 
 
+def _frames(num_frames: int, length: int) -> list[slice]:
+    """The token range of each of ``num_frames`` frames laid end to end in a sequence of ``length`` tokens."""
+    if num_frames < 1 or length % num_frames:
+        raise ValueError(f"a context of {length} tokens does not split into num_frames={num_frames} frames")
+    n = length // num_frames
+    return [slice(t * n, (t + 1) * n) for t in range(num_frames)]
+
+
+def _project_frames(ops: BlockOps, ctx: torch.Tensor, rope: Rope | None, frames: list[slice]):
+    # ctx: [B, T*N, C] -> q, k, v [B, H, T*N, D], projected frame by frame (the projections are per token, so
+    # the working memory is one frame's; each of q, k, v comes out as its own tensor, not a view of a fused qkv)
+    parts = [_project(ops, ctx[:, f], None if rope is None else rope.index(f))[1:] for f in frames]
+    return tuple(torch.cat(z, 2) for z in zip(*parts))
+
+
 def context_block(
     block: nn.Module, ctx: torch.Tensor, rope: Rope | None, num_frames: int, context_attention: str = "joint"
 ) -> tuple[torch.Tensor, ContextKV]:
@@ -256,29 +271,31 @@ def context_block(
     ``joint`` (across all T frames, the paper), ``frame`` (within each frame; cacheable per frame) or ``causal``
     (frame t attends to frames <= t: every step of a window supervised in one pass, see DF3Forecaster.forward_all).
     Returns the block's output for the context and the keys/values the queries attend to.
+
+    Everything but the attention is per token, so it runs frame by frame: the working memory beyond the
+    context's q, k, v is one frame's, whatever T (the same result as one pass over all T*N tokens).
     """
     ops = block_ops(block)
-    xn, q, k, v = _project(ops, ctx, rope)
+    frames = _frames(num_frames, ctx.shape[1])
+    q, k, v = _project_frames(ops, ctx, rope, frames)
     if context_attention == "joint":
         o = F.scaled_dot_product_attention(q, k, v)
     elif context_attention == "frame":
-        B, H, S, D = q.shape
-        per_frame = lambda t: t.reshape(B, H, num_frames, S // num_frames, D).transpose(1, 2).flatten(0, 1)  # noqa: E731
-        o = F.scaled_dot_product_attention(per_frame(q), per_frame(k), per_frame(v))
-        o = o.reshape(B, num_frames, H, S // num_frames, D).transpose(1, 2).reshape(B, H, S, D)
+        o = torch.cat([F.scaled_dot_product_attention(q[:, :, f], k[:, :, f], v[:, :, f]) for f in frames], 2)
     elif context_attention == "causal":  # one unmasked call per frame over the frames up to it
-        n = q.shape[2] // num_frames
-        o = torch.cat([F.scaled_dot_product_attention(q[:, :, t * n:(t + 1) * n], k[:, :, :(t + 1) * n],
-                                                      v[:, :, :(t + 1) * n]) for t in range(num_frames)], 2)
+        o = torch.cat([F.scaled_dot_product_attention(q[:, :, f], k[:, :, :f.stop], v[:, :, :f.stop])
+                       for f in frames], 2)
     else:
         raise ValueError(f"context_attention={context_attention!r}; expected 'joint', 'frame' or 'causal'")
-    return _finish(ops, ctx, xn, o), ContextKV(k, v)
+    del q
+    out = torch.cat([_finish(ops, ctx[:, f], ops.norm1(ctx[:, f]), o[:, :, f]) for f in frames], 1)
+    return out, ContextKV(k, v)
 
 
-def context_kv(block: nn.Module, ctx: torch.Tensor, rope: Rope | None) -> ContextKV:
+def context_kv(block: nn.Module, ctx: torch.Tensor, rope: Rope | None, num_frames: int = 1) -> ContextKV:
     """Keys/values of the context at a block's input without running the block (the last terminal block:
-    queries read its keys, nobody reads its context output). ctx: [B, S, C]."""
-    _, _, k, v = _project(block_ops(block), ctx, rope)
+    queries read its keys, nobody reads its context output). ctx: [B, T*N, C], projected frame by frame."""
+    _, k, v = _project_frames(block_ops(block), ctx, rope, _frames(num_frames, ctx.shape[1]))
     return ContextKV(k, v)
 
 

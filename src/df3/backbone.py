@@ -328,9 +328,10 @@ class FrozenViT(nn.Module):
         return self.run_blocks(self.context_blocks, self.embed(images), grid)
 
     def encode_context(self, frames: torch.Tensor) -> torch.Tensor:
-        """frames: [B, T, 3, H, W] -> context [B, T, N, C]."""
-        B, T = frames.shape[:2]
-        return self.encode(frames.flatten(0, 1)).unflatten(0, (B, T))
+        """frames: [B, T, 3, H, W] -> context [B, T, N, C], encoded frame by frame: the frames are independent
+        images, so the working memory of the context blocks is that of B images, whatever T (the same result as
+        one batch of B*T images)."""
+        return torch.stack([self.encode(frames[:, t]) for t in range(frames.shape[1])], 1)
 
     @torch.no_grad()
     def forward_features(self, images: torch.Tensor) -> torch.Tensor:

@@ -113,10 +113,14 @@ class SeparableLayer(nn.Module):
         B, T, S, D = x.shape
         xt = x.transpose(1, 2).reshape(B * S, T, D)  # each location across the frames
         xt = xt + self.attn_t(self.norm_t(xt))
-        xs = xt.reshape(B, S, T, D).transpose(1, 2).reshape(B * T, S, D)  # each frame across the locations
-        xs = xs + self.attn_s(self.norm_s(xs))
-        xs = xs + self.mlp(self.norm_m(xs))
-        return xs.reshape(B, T, S, D)
+        xs = xt.reshape(B, S, T, D).transpose(1, 2)  # [B, T, hw, D]: each frame across the locations
+        return torch.stack([self._spatial(xs[:, t]) for t in range(T)], 1)
+
+    def _spatial(self, x: torch.Tensor) -> torch.Tensor:
+        # x: [B, hw, D], one frame: spatial attention and MLP run frame by frame (working memory of one frame,
+        # as DF³'s terminal blocks run theirs; the same result as one batch of B*T frames)
+        x = x + self.attn_s(self.norm_s(x))
+        return x + self.mlp(self.norm_m(x))
 
 
 class BroadcastPosEmbed(nn.Module):
@@ -194,11 +198,11 @@ class ForesightForecaster(nn.Module):
     # --- features ----------------------------------------------------------------------------------------
     @torch.no_grad()
     def features(self, frames: torch.Tensor) -> torch.Tensor:
-        """Multi-layer patch features of every frame. frames: [B, T, 3, H, W] -> [B, T, hw, 4C]."""
-        B, T = frames.shape[:2]
-        images = frames.flatten(0, 1)
-        grid = self.backbone.grid_size(images.shape[-2:])
-        return self.layer_features(self.backbone.embed(images), grid).unflatten(0, (B, T))
+        """Multi-layer patch features of every frame, frame by frame (as ``FrozenViT.encode_context``).
+        frames: [B, T, 3, H, W] -> [B, T, hw, 4C]."""
+        grid = self.backbone.grid_size(frames.shape[-2:])
+        return torch.stack([self.layer_features(self.backbone.embed(frames[:, t]), grid)
+                            for t in range(frames.shape[1])], 1)
 
     @torch.no_grad()
     def layer_features(self, tokens: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
