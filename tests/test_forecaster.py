@@ -167,6 +167,36 @@ def test_model_config_instantiates_with_backbone_and_fusion():
     assert 0 < fc.num_trainable_parameters() == sum(p.numel() for p in fc.trainable_parameters())
 
 
+def test_structured_pass_runs_block_by_block_and_matches_the_cached_form(monkeypatch):
+    """forward interleaves each terminal block's context rows with its query rows (one block's keys/values held
+    at a time) and equals the query pass over every block's keys/values computed first."""
+    fc = forecaster("joint")
+    ctx = context_of(fc)
+    calls = []
+    for name in ("_context_block", "_context_kv", "_query_block"):
+        fn = getattr(fc, name)
+        monkeypatch.setattr(fc, name, lambda *a, fn=fn, name=name: calls.append(name) or fn(*a))
+    with torch.no_grad():
+        out = fc(ctx)
+        n = len(fc.backbone.terminal_blocks)
+        assert calls == ["_context_block", "_query_block"] * (n - 1) + ["_context_kv", "_query_block"]
+        kvs, _ = fc.context_pass(ctx.flatten(1, 2), fc.num_context, "joint")  # all blocks' keys/values first
+        torch.testing.assert_close(out, fc._readout(fc.query_pass(kvs, ctx.shape[0]), ctx))
+
+
+def test_compiled_terminal_passes_give_the_same_forecast():
+    """model.compile: the terminal-block passes through torch.compile (backend eager here: the graph capture,
+    no code generation) give the same forecast; a bad value names the key."""
+    fc = forecaster("joint")
+    compiled = DF3Forecaster(fc.backbone, fc.image_size, fusion=None, compile={"backend": "eager"})
+    compiled.load_state_dict(fc.state_dict())
+    ctx = context_of(fc)
+    with torch.no_grad():
+        torch.testing.assert_close(compiled(ctx), fc(ctx))
+    with pytest.raises(ValueError, match="model.compile='yes'"):
+        DF3Forecaster(fc.backbone, fc.image_size, compile="yes")
+
+
 def test_bad_input_errors():
     fc = forecaster()
     with pytest.raises(ValueError, match=r"T=3 frames, expected 4"):

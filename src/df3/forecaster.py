@@ -13,7 +13,7 @@ numbers quoted in docs/forecaster.md.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -49,6 +49,18 @@ class StreamingContext:
         return torch.stack(self.frames, 1)
 
 
+def compile_options(value: bool | Mapping | None, key: str) -> dict | None:
+    """None (no torch.compile) or torch.compile's keyword arguments, from False / True / a dict."""
+    if value is None or value is False:
+        return None
+    if value is True:
+        return {}
+    if isinstance(value, Mapping):
+        return dict(value)
+    raise ValueError(f"{key}={value!r}; expected false, true or a dict of torch.compile arguments "
+                     "(e.g. {mode: max-autotune})")
+
+
 class DF3Forecaster(nn.Module):
     """Forecast the next frame's L1 tokens from T context frames' L1 tokens, inside the frozen ViT.
 
@@ -60,10 +72,14 @@ class DF3Forecaster(nn.Module):
         context_attention: ``joint`` (context tokens attend across all T frames, the paper) or ``frame`` (within
             their own frame only: the encoder's native regime, and the per-frame states can be cached).
         query_init_std: std of the truncated-normal init of the prediction queries.
+        compile: ``torch.compile`` the terminal-block passes (each block's context rows and query rows):
+            False (default), True (torch.compile's defaults) or a dict of torch.compile keyword arguments,
+            e.g. ``{mode: max-autotune}``. The same results; what it gains is measured on a GPU only.
     """
 
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
-                 fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02):
+                 fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02,
+                 compile: bool | Mapping = False):
         super().__init__()
         if context_attention not in CONTEXT_ATTENTION:
             raise ValueError(f"model.context_attention={context_attention!r}; expected one of {CONTEXT_ATTENTION}")
@@ -81,6 +97,11 @@ class DF3Forecaster(nn.Module):
         nn.init.trunc_normal_(self.prediction_queries, std=query_init_std, a=-2 * query_init_std,
                               b=2 * query_init_std)
         self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context)
+        self.compile_options = compile_options(compile, "model.compile")
+        wrap = (lambda fn: fn) if self.compile_options is None else (
+            lambda fn: torch.compile(fn, **self.compile_options))
+        self._context_block, self._context_kv, self._query_block = (wrap(f) for f in
+                                                                    (context_block, context_kv, query_block))
 
     # --- checks --------------------------------------------------------------------------------------------
     def _check_tokens(self, tokens: torch.Tensor, what: str, dims: int) -> None:
@@ -106,40 +127,58 @@ class DF3Forecaster(nn.Module):
         q = self.backbone.add_positions(self.prediction_queries.expand(batch, -1, -1), pos, self.grid)
         return q, self.backbone.rope(pos, self.grid)
 
-    def context_pass(self, context_tokens: torch.Tensor, num_frames: int, mode: str,
-                     keep_states: bool = False) -> tuple[list[ContextKV], list[torch.Tensor]]:
-        """The context rows of the structured mask through every terminal block.
+    def context_kvs(self, context_tokens: torch.Tensor, num_frames: int, mode: str,
+                    states: list[torch.Tensor] | None = None) -> Iterator[ContextKV]:
+        """The context rows of the structured mask through every terminal block, one block at a time.
 
-        context_tokens: [B, T*N, C]. Returns each block's context keys/values (what the queries attend to) and,
-        with ``keep_states``, the context tokens after every block (the last block's context output is otherwise
-        skipped: nothing reads it).
+        context_tokens: [B, T*N, C]. Yields each block's context keys/values (what the queries attend to) as it
+        goes, so that a consumer that reads them in block order (``query_pass``) holds one block's at a time;
+        appends the context tokens after every block to ``states`` if given (the last block's context output is
+        otherwise skipped: nothing reads it).
         """
         rope = self.backbone.rope(self.backbone.positions(self.grid, num_frames, context_tokens.device), self.grid)
         blocks = self.backbone.terminal_blocks
-        kvs, states, x = [], [], context_tokens
+        x = context_tokens
         for i, blk in enumerate(blocks):
-            if i == len(blocks) - 1 and not keep_states:
-                kvs.append(context_kv(blk, x, rope))
-                break
-            x, kv = context_block(blk, x, rope, num_frames, mode)
-            kvs.append(kv)
-            states.append(x)
+            if i == len(blocks) - 1 and states is None:
+                yield self._context_kv(blk, x, rope, num_frames)
+                return
+            x, kv = self._context_block(blk, x, rope, num_frames, mode)
+            if states is not None:
+                states.append(x)
+            yield kv
+            del kv  # before the next block runs: the consumer holds the only reference
+
+    def context_pass(self, context_tokens: torch.Tensor, num_frames: int, mode: str,
+                     keep_states: bool = False) -> tuple[list[ContextKV], list[torch.Tensor]]:
+        """Every terminal block's context keys/values at once (to cache them, or to read prefixes of them), and
+        with ``keep_states`` the context tokens after every block. context_tokens: [B, T*N, C]."""
+        states: list[torch.Tensor] = []
+        kvs = list(self.context_kvs(context_tokens, num_frames, mode, states if keep_states else None))
         return kvs, states
 
-    def query_pass(self, kvs: list[ContextKV], batch: int) -> torch.Tensor:
-        """The query rows: prediction queries through every terminal block, attending to [queries ; context]."""
-        q, rope = self._queries(batch, kvs[0].k.device)
+    def query_pass(self, kvs: Iterable[ContextKV], batch: int, device=None) -> torch.Tensor:
+        """The query rows: prediction queries through every terminal block, attending to [queries ; context].
+
+        ``kvs`` in block order: a list, or ``context_kvs`` itself, so that each block's context runs just before
+        its query rows and its keys/values are dropped after them (same result, a quarter of the memory at four
+        terminal blocks). ``device``: where the queries go (default: that of the first keys).
+        """
+        q = rope = None
         for blk, kv in zip(self.backbone.terminal_blocks, kvs, strict=True):
-            q = query_block(blk, q, rope, kv)
+            if q is None:
+                q, rope = self._queries(batch, device or kv.k.device)
+            q = self._query_block(blk, q, rope, kv)
+            del kv
         return q  # [B, N, C]
 
     def structured_pass(self, context: torch.Tensor, keep_context_states: bool = False):
         """Terminal-block outputs of the queries [B, N, C] (and the context states after every block, if asked)."""
         # context: [B, T, N, C]
         self._check_context(context)
-        kvs, states = self.context_pass(context.flatten(1, 2), context.shape[1], self.context_attention,
-                                        keep_context_states)
-        return self.query_pass(kvs, context.shape[0]), (states if keep_context_states else None)
+        states = [] if keep_context_states else None
+        kvs = self.context_kvs(context.flatten(1, 2), context.shape[1], self.context_attention, states)
+        return self.query_pass(kvs, context.shape[0]), states
 
     def _readout(self, q: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
         # q: [B, N, C] query outputs; context: [B, T, N, C] -> forecast L1 tokens [B, N, C]
@@ -224,7 +263,7 @@ class DF3Forecaster(nn.Module):
         if self.context_attention == "frame":
             kvs = [ContextKV.cat([frame[i] for frame in state.kv]) for i in range(len(state.kv[0]))]
         else:
-            kvs, _ = self.context_pass(context.flatten(1, 2), self.num_context, "joint")
+            kvs = self.context_kvs(context.flatten(1, 2), self.num_context, "joint")
         return self._readout(self.query_pass(kvs, context.shape[0]), context)
 
     # --- parameters --------------------------------------------------------------------------------------
