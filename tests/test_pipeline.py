@@ -119,6 +119,19 @@ def test_multirun_sweep_and_report(tmp_path, data_dir, seg_ckpt):
     assert (tmp_path / "table2_fusion.csv").read_text().count("\n") == 4  # header + 3 fusion modes
 
 
+def test_submitit_local_sweep_and_report(tmp_path, data_dir, seg_ckpt):
+    """The ablation grid through Hydra's submitit launcher (real submitit, local processes): two jobs, one report."""
+    run_cli("df3-train", "-m", "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=20", "stage=forecasting",
+            *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=2", f"stage.segmenter_ckpt={seg_ckpt}",
+            "data.val_sets=[eval_short]", "fusion=concat,warp_xcorr", "hydra.sweep.dir=sweep", cwd=tmp_path)
+    sweep = tmp_path / "sweep"
+    assert sorted(p.parent.name for p in sweep.glob("*/results.json")) == ["0", "1"]
+    assert len(list((sweep / ".submitit").glob("*/*_result.pkl"))) == 2  # each job ran as a submitit job
+    out = run_cli("df3-report", str(sweep), cwd=tmp_path).stdout
+    assert "table2_fusion" in out and "| concat |" in out and "| warp_xcorr |" in out
+    assert "failed jobs" not in out
+
+
 def _train_inproc(tmp: Path, data_dir: Path, extra: list[str]):
 
     cfg = compose_train(["stage=segmentation", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp}",

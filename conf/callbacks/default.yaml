@@ -12,3 +12,6 @@ progress_bar:
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: step
+float32_matmul_precision:   # on a CUDA device: high = TF32 tensor-core matmuls, highest = full float32; nothing on a CPU
+  _target_: df3.lit.callbacks.Float32MatmulPrecision
+  precision: high

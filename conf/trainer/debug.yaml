@@ -1,4 +1,4 @@
-# One train and one val batch through everything: trainer=debug
+# One train and one val batch through everything, no progress bar: trainer=debug
 defaults:
   - cpu
 fast_dev_run: true

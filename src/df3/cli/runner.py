@@ -30,6 +30,8 @@ def build_trainer(cfg: Mapping, with_callbacks: bool = True, **overrides) -> L.T
     callbacks = [hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c] if with_callbacks else []
     if not loggers:
         callbacks = [c for c in callbacks if type(c).__name__ != "LearningRateMonitor"]
+    if not cfg["trainer"].get("enable_progress_bar", True):  # e.g. trainer=debug: no bar, so no bar callback
+        callbacks = [c for c in callbacks if not isinstance(c, L.pytorch.callbacks.ProgressBar)]
     return hydra.utils.instantiate(cfg["trainer"], logger=loggers or False, callbacks=callbacks, **overrides)
 
 
