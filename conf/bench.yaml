@@ -2,6 +2,7 @@
 #   df3-bench bench=paper bench.measure=[flops,params]    # paper scale, counted on the meta device: instant
 #   df3-bench bench=small                                 # everything, on this machine
 #   df3-bench bench=paper bench.repeats=2 bench.warmup=1 bench.only=[df3_warp_xcorr,df3_streaming,foresight]
+#   df3-bench bench=published bench.measure=[flops,params]   # also the baseline as DINO-Foresight publishes it
 # Writes bench.json + bench.md to the Hydra run dir, or bench.output=PATH/bench.json.
 defaults:
   - _self_
@@ -31,13 +32,15 @@ bench:
   repeats: 10                # timed rounds (round-robin over methods) after `warmup` untimed ones
   warmup: 2
   device: auto               # auto = cuda if available, else cpu
+  tf32: false                # on a GPU: float32 matmuls on TF32 tensor cores (torch.set_float32_matmul_precision high)
+  compile: false             # torch.compile DF³'s terminal-block passes: true or torch.compile kwargs (warm-up absorbs compiling)
   memory_jobs: 1             # CPU peak-RSS processes run at a time (RSS is per process; timing is not affected)
   memory_warmup: 1           # forwards before the measured one in each peak-memory process
   output: null               # PATH (a .json file or a directory); null = the Hydra run directory
   seed: 0
-  ratios_vs: foresight
+  ratios_vs: foresight       # a method, or a list of them: one table of ratios each (bench=published)
   targets_preset: paper      # the preset the targets are set for
-  targets:                   # ratio method / ratios_vs must be <= max
+  targets:                   # ratio method / vs (default: the first of ratios_vs) must be <= max
     gflops: {method: df3_warp_xcorr, metric: gflops, max: 0.5, paper: 0.64}
     streaming_gflops: {method: df3_streaming, metric: gflops, max: 0.25}
     params: {method: df3_warp_xcorr, metric: params, max: 0.5, paper: 0.59}

@@ -14,7 +14,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from conftest import TINY
 from df3.attention import block_forward
 from df3.backbone import FrozenViT
-from df3.bench import Meter, build, count_flops, count_params, measure_latency, run_bench
+from df3.bench import Meter, build, count_flops, count_params, markdown, measure_latency, run_bench
 from df3.config import conf_dir
 
 TINY_OVERRIDES = [
@@ -126,3 +126,55 @@ def test_bench_module_imports_torch_only_and_refuses_unknown_methods():
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
     with pytest.raises(ValueError, match="unknown methods"):
         run_bench({**tiny_cfg(), "only": ["df3_nope"]}, echo=False)
+
+
+def test_a_method_in_its_own_setting_and_one_table_per_baseline():
+    """A baseline on its own backbone and input (as bench=published runs DINO-Foresight's published setting):
+    methods on the same backbone share it, each method's setting is recorded, one ratio table per baseline."""
+    other = {"pipeline": "foresight", "image_size": [56, 112], "window": None,
+             "backbone": {"source": "timm", "name": "vit_small_patch14_reg4_dinov2", "checkpoint": None,
+                          "context_layer": 2, "model_kwargs": {"embed_dim": 48, "depth": 4, "num_heads": 2,
+                                                               "img_size": [56, 112]}}}
+    cfg = tiny_cfg()
+    cfg["methods"]["foresight_v2"] = other
+    cfg.update(only=["df3_warp_xcorr", "foresight", "foresight_v2"], ratios_vs=["foresight", "foresight_v2"],
+               measure=["flops", "params"])
+    pipes = build(cfg, cfg["only"], "meta")
+    assert pipes["df3_warp_xcorr"].backbone is pipes["foresight"].backbone is not pipes["foresight_v2"].backbone
+    assert pipes["foresight_v2"].grid == (4, 8) and pipes["foresight_v2"].window == (56, 112)
+    report = run_bench(cfg, echo=False)
+    assert set(report["comparisons"]) == {"foresight", "foresight_v2"} and report["ratios_vs"] == "foresight"
+    assert report["comparisons"]["foresight_v2"]["foresight_v2"]["gflops"] == 1.0
+    assert report["ratios"] == report["comparisons"]["foresight"]
+    setting = report["methods"]["foresight_v2"]["setting"]
+    assert setting["backbone"] == "vit_small_patch14_reg4_dinov2" and setting["num_windows"] == 1
+    assert setting["tokens_per_window"] == 5 + 32 and report["methods"]["foresight"]["setting"]["num_windows"] == 2
+    md = markdown(report)
+    assert md.count("Ratios (×) are to") == 2 and "Settings:" in md and "as one window" in md
+
+
+def test_published_preset_composes():
+    with initialize_config_dir(conf_dir(), version_base="1.3"):
+        cfg = OmegaConf.to_container(compose("bench", overrides=["bench=published"]).bench, resolve=True)
+    assert cfg["ratios_vs"] == ["foresight", "foresight_published"] and cfg["preset"] == "published"
+    assert cfg["image_size"] == [768, 1536] and cfg["backbone"]["name"] == "vit_base_patch16_dinov3"  # DF³: paper
+    for name in ("foresight_published", "foresight_published_cached"):
+        spec = cfg["methods"][name]
+        assert spec["backbone"]["name"] == "vit_base_patch14_reg4_dinov2", name
+        assert spec["image_size"] == [448, 896] and spec["window"] is None, name
+        assert name in cfg["only"]
+
+
+def test_training_flops_count_the_frozen_passes_once():
+    from df3.bench import count_train_flops
+
+    cfg = tiny_cfg()
+    pipes = build(cfg, ["df3_warp_xcorr", "foresight"], "meta")
+    train = count_train_flops(pipes["df3_warp_xcorr"], batch=1)
+    stages = count_flops(pipes["df3_warp_xcorr"], batch=1)["flops_breakdown"]
+    encode = (stages["embed"] + stages["context_blocks"]) / cfg["num_context"]  # one frame, both windows
+    forecast = stages["forecast_terminal"] + stages["fusion"]
+    # T+1 frozen encodes, the forecast pass once, its query rows and fusion twice more (backward)
+    assert (cfg["num_context"] + 1) * encode + forecast < train["forecasting"] < (cfg["num_context"] + 1) * encode + 3 * forecast
+    assert train["segmentation"] > encode + 3 * stages["task"] * 0.9
+    assert count_train_flops(pipes["foresight"], batch=1) is None

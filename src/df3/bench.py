@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-MEASURES = ("flops", "params", "latency", "memory")
+MEASURES = ("flops", "params", "latency", "memory", "train_flops")
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
           "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
 MEMORY_MEASURE = {
@@ -156,6 +156,10 @@ class Pipeline:
         with meter("context_blocks"):
             return bb.run_blocks(bb.context_blocks, tokens, self.grid)
 
+    def _encode_context(self, clips: torch.Tensor, meter: Meter) -> torch.Tensor:
+        # clips: [M, T, 3, h, w] -> context [M, T, N, C], frame by frame as FrozenViT.encode_context
+        return torch.stack([self._encode(clips[:, t], meter) for t in range(clips.shape[1])], 1)
+
 
 class _Segmented(Pipeline):
     """Read-out by EoMT task queries through the terminal blocks (DF³ and copy-last)."""
@@ -185,7 +189,8 @@ class DF3Pipeline(_Segmented):
             raise ValueError(f"bench method fusion={name!r} is not in bench.fusions ({sorted(fusions)})")
         self.forecaster = DF3Forecaster(backbone, self.window, num_context=self.num_context,
                                         fusion=dict(fusions[name]),
-                                        context_attention=spec.get("context_attention", "joint")).eval()
+                                        context_attention=spec.get("context_attention", "joint"),
+                                        compile=cfg.get("compile", False)).eval()
 
     def modules(self):
         return [self.backbone, self.forecaster, self.segmenter]
@@ -193,7 +198,7 @@ class DF3Pipeline(_Segmented):
     def run(self, inputs, meter):
         # frames: [B, T, 3, H, W]
         win, layout = clip_windows(inputs["frames"], self.window)
-        context = self._encode(win.flatten(0, 1), meter).unflatten(0, win.shape[:2])  # [B*nw, T, N, C]
+        context = self._encode_context(win, meter)  # [B*nw, T, N, C]
         with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
             forecast = self.forecaster(context)
         return _stitch(self._task(forecast, meter), layout)
@@ -247,7 +252,7 @@ class CopyLastPipeline(_Segmented):
 
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"][:, -1:], self.window)
-        context = self._encode(win.flatten(0, 1), meter).unflatten(0, win.shape[:2])  # [B*nw, 1, N, C]
+        context = self._encode_context(win, meter)  # [B*nw, 1, N, C]
         return _stitch(self._task(self.forecaster(context), meter), layout)
 
 
@@ -274,6 +279,10 @@ class ForesightPipeline(Pipeline):
         with meter("backbone_blocks"):
             return self.forecaster.layer_features(tokens, self.grid)
 
+    def _context_features(self, clips: torch.Tensor, meter: Meter) -> torch.Tensor:
+        # clips: [M, T, 3, h, w] -> [M, T, hw, 4C], frame by frame as ForesightForecaster.features
+        return torch.stack([self._features(clips[:, t], meter) for t in range(clips.shape[1])], 1)
+
     def _read_out(self, feats: torch.Tensor, layout, meter: Meter) -> torch.Tensor:
         with meter("predictor"):
             pred = self.forecaster(feats)
@@ -283,7 +292,7 @@ class ForesightPipeline(Pipeline):
 
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"], self.window)
-        feats = self._features(win.flatten(0, 1), meter).unflatten(0, win.shape[:2])  # [B*nw, T, hw, 4C]
+        feats = self._context_features(win, meter)  # [B*nw, T, hw, 4C]
         return self._read_out(feats, layout, meter)
 
 
@@ -295,7 +304,7 @@ class ForesightCachedPipeline(ForesightPipeline):
         H, W = self.image_size
         win, _ = clip_windows(torch.randn(batch, self.num_context - 1, 3, H, W, device=device), self.window)
         with torch.no_grad():
-            self.cache = self._features(win.flatten(0, 1), Meter()).unflatten(0, win.shape[:2])
+            self.cache = self._context_features(win, Meter())
         return {"frame": torch.randn(batch, 3, H, W, device=device)}
 
     def state(self):
@@ -332,6 +341,15 @@ def selected_methods(cfg: Mapping) -> dict[str, dict]:
     return methods
 
 
+# What a method may set for itself (bench.methods.<name>.<key>), e.g. a baseline in its own published setting.
+SETTING_KEYS = ("backbone", "image_size", "window", "num_context", "segmenter", "foresight", "dpt")
+
+
+def method_setting(cfg: Mapping, spec: Mapping) -> dict:
+    """The preset's config with the method's own setting keys (``SETTING_KEYS``) laid over it."""
+    return {**cfg, **{k: spec[k] for k in SETTING_KEYS if k in spec}}
+
+
 def build_backbone(cfg: Mapping) -> nn.Module:
     from df3.backbone import FrozenViT
 
@@ -339,12 +357,28 @@ def build_backbone(cfg: Mapping) -> nn.Module:
 
 
 def build(cfg: Mapping, names: Iterable[str], device) -> dict[str, Pipeline]:
-    """The named pipelines on ``device`` (``meta`` builds without allocating), sharing one frozen backbone."""
+    """The named pipelines on ``device`` (``meta`` builds without allocating); methods on the same backbone
+    share one frozen backbone."""
     methods = selected_methods(cfg)
     torch.manual_seed(int(cfg.get("seed", 0)))
+    backbones: dict[str, nn.Module] = {}
+    pipes = {}
     with torch.device(device):
-        backbone = build_backbone(cfg)
-        return {n: PIPELINES[methods[n]["pipeline"]](cfg, methods[n], backbone) for n in names}
+        for n in names:
+            setting = method_setting(cfg, methods[n])
+            key = json.dumps(setting["backbone"], sort_keys=True)
+            if key not in backbones:
+                backbones[key] = build_backbone(setting)
+            pipes[n] = PIPELINES[methods[n]["pipeline"]](setting, methods[n], backbones[key])
+    return pipes
+
+
+def describe_setting(pipe: Pipeline) -> dict:
+    """Backbone, input, windows and tokens per frame of one built method (what its cost is measured at)."""
+    bb = pipe.backbone
+    return {"backbone": bb.name, "image_size": list(pipe.image_size), "window": list(pipe.window),
+            "num_windows": math.prod(math.ceil(i / w) for i, w in zip(pipe.image_size, pipe.window)),
+            "tokens_per_window": bb.num_tokens(pipe.grid), "num_context": pipe.num_context}
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -380,6 +414,46 @@ def count_flops(pipe: Pipeline, batch: int) -> dict[str, float]:
         pipe.run(inputs, meter)
     breakdown = {k: v / batch / 1e9 for k, v in meter.flops.items()}
     return {"gflops": sum(breakdown.values()), "flops_breakdown": breakdown}
+
+
+def count_train_flops(pipe: Pipeline, batch: int) -> dict[str, float] | None:
+    """GFLOPs of one training clip (per image) of each of DF³'s two stages, on the meta device; None for a method
+    that is not DF³. What the GPU-hour estimates of docs/cluster.md start from.
+
+    stage 1 (segmentation): the frozen encode of one frame + 3x the forward of the EoMT task queries through the
+    terminal blocks in training mode (every block's prediction). stage 2 (forecasting): the frozen encode of the
+    T context frames and the target + the context rows of the forecast pass (no gradient reaches them) + 3x its
+    query rows and the fusion. 3x = forward + a backward of twice the forward, the
+    usual rule (an upper bound here: the frozen blocks need input gradients only); FlopCounterMode's own count
+    of the backward is not used, it overcounts transposed convolutions. The losses' own FLOPs (the matching
+    loss's point sampling, the InfoNCE similarities) are left out.
+    """
+    if not isinstance(pipe, DF3Pipeline):
+        return None
+    from torch.utils.flop_counter import FlopCounterMode
+
+    def flops(fn) -> float:
+        with FlopCounterMode(display=False) as counter:
+            fn()
+        return counter.get_total_flops() / batch / 1e9
+
+    H, W = pipe.image_size
+    win, _ = clip_windows(torch.randn(batch, pipe.num_context + 1, 3, H, W, device="meta"), pipe.window)
+    with torch.enable_grad():  # on meta, as count_flops
+        tokens, clip = pipe.backbone.encode(win[:, -1]), pipe.backbone.encode_context(win)  # [M, N, C], [M, T+1, N, C]
+        pipe.segmenter.train()
+        try:
+            segmentation = flops(lambda: pipe.segmenter(tokens))
+        finally:
+            pipe.segmenter.eval()
+        forecasting = flops(lambda: pipe.forecaster(clip[:, :-1]))
+        T = pipe.num_context
+        context_rows = flops(lambda: pipe.forecaster.context_pass(clip[:, :-1].flatten(1, 2), T,
+                                                                  pipe.forecaster.context_attention))
+        encode = flops(lambda: pipe.backbone.encode(win[:, -1]))
+    # the context rows never see the queries: no gradient flows through them
+    return {"segmentation": encode + 3 * segmentation,
+            "forecasting": (T + 1) * encode + context_rows + 3 * (forecasting - context_rows)}
 
 
 def _sync(device: torch.device) -> None:
@@ -542,14 +616,22 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
     device = resolve_device(str(cfg.get("device", "auto")))
     results: dict[str, dict] = {n: {"pipeline": selected_methods(cfg)[n]["pipeline"]} for n in names}
 
+    tf32 = bool(cfg.get("tf32", False))
+    if device.type == "cuda":
+        torch.set_float32_matmul_precision("high" if tf32 else "highest")
+    meta = build(cfg, names, "meta")
+    for n, p in meta.items():
+        results[n]["setting"] = describe_setting(p)
     if "flops" in measures or "params" in measures:
-        meta = build(cfg, names, "meta")
         for n, p in meta.items():
             if "params" in measures:
                 results[n].update(count_params(p))
             if "flops" in measures:
                 results[n].update(count_flops(p, batch))
-        del meta
+    if "train_flops" in measures:
+        for n, p in meta.items():
+            results[n]["train_gflops"] = count_train_flops(p, batch)
+    del meta
     memory_measure = None
     if "latency" in measures or ("memory" in measures and device.type == "cuda"):
         pipes = build(cfg, names, device)
@@ -570,25 +652,32 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
         for key in ("gflops", "params_total", "params_trainable", "params_mb", "latency_ms", "latency_spread_ms",
                     "peak_mem_mb", "flops_breakdown"):
             r.setdefault(key, None)
-    base_name = cfg.get("ratios_vs", "foresight")
-    ratios = {}
-    if base_name in results:
+    bases = cfg.get("ratios_vs", "foresight")
+    bases = [bases] if isinstance(bases, str) else list(bases)
+    comparisons = {}
+    for base_name in bases:
+        if base_name not in results:
+            continue
         base = results[base_name]
-        for n, r in results.items():
-            ratios[n] = {"gflops": _ratio(r["gflops"], base["gflops"]),
-                         "params": _ratio(r["params_total"], base["params_total"]),
-                         "latency": _ratio(r["latency_ms"], base["latency_ms"]),
-                         "peak_mem": _ratio(r["peak_mem_mb"], base["peak_mem_mb"])}
+        comparisons[base_name] = {n: {"gflops": _ratio(r["gflops"], base["gflops"]),
+                                      "params": _ratio(r["params_total"], base["params_total"]),
+                                      "latency": _ratio(r["latency_ms"], base["latency_ms"]),
+                                      "peak_mem": _ratio(r["peak_mem_mb"], base["peak_mem_mb"])}
+                                  for n, r in results.items()}
+    base_name = bases[0]
+    ratios = comparisons.get(base_name, {})
     targets = {}
     for key, t in (cfg.get("targets") or {}).items():
-        ratio = ratios.get(t["method"], {}).get(t["metric"])
-        targets[key] = {"method": t["method"], "metric": t["metric"], "max": t["max"], "paper": t.get("paper"),
-                        "ratio": ratio, "met": None if ratio is None else bool(ratio <= t["max"])}
+        vs = t.get("vs", base_name)
+        ratio = comparisons.get(vs, {}).get(t["method"], {}).get(t["metric"])
+        targets[key] = {"method": t["method"], "metric": t["metric"], "vs": vs, "max": t["max"],
+                        "paper": t.get("paper"), "ratio": ratio, "met": None if ratio is None else bool(ratio <= t["max"])}
     report = {"device": describe_device(device), "preset": cfg.get("preset"), "batch_size": batch,
               "image_size": list(cfg["image_size"]), "window": list(cfg.get("window") or cfg["image_size"]),
               "num_context": int(cfg["num_context"]), "measures": measures, "methods": results,
-              "ratios_vs": base_name, "ratios": ratios, "targets": targets, "targets_preset": cfg.get("targets_preset"),
-              "memory_measure": memory_measure,
+              "ratios_vs": base_name, "ratios": ratios, "comparisons": comparisons, "targets": targets,
+              "targets_preset": cfg.get("targets_preset"), "memory_measure": memory_measure,
+              "compile": cfg.get("compile", False), "tf32": tf32 if device.type == "cuda" else None,
               "flops_note": "FlopCounterMode on the meta device; 2 FLOPs per multiply-add; per image"}
     if output is not None:
         path = Path(output)
@@ -620,26 +709,40 @@ def _gflops(v: float) -> str:
     return f"{v:.1f}" if v >= 10 else f"{v:.3g}"
 
 
+def _setting(s: Mapping) -> str:
+    win = "one window" if s["num_windows"] == 1 else f"{s['num_windows']} windows of {s['window'][0]}x{s['window'][1]}"
+    return (f"{s['backbone']}, {s['image_size'][0]}x{s['image_size'][1]} as {win}, {s['tokens_per_window']} tokens "
+            f"per window and frame, T={s['num_context']}")
+
+
 def markdown(report: Mapping) -> str:
-    """The paper's efficiency columns, each method with its ratio to the baseline; then stages and targets."""
-    base = report["ratios_vs"]
+    """The paper's efficiency columns, one table per baseline of ``ratios_vs`` with each method's ratio to it;
+    then the methods' settings where they differ, stages and targets."""
+    comparisons = report.get("comparisons") or {report["ratios_vs"]: report["ratios"]}
     lines = [f"# df3-bench: preset `{report['preset']}` on {report['device']}", "",
              f"Input {report['image_size'][0]}x{report['image_size'][1]} as {report['window'][0]}x"
-             f"{report['window'][1]} windows, T={report['num_context']} context frames, batch {report['batch_size']}. "
-             f"Ratios (×) are to `{base}`.", "",
-             "| Method | GFLOPs ↓ | Latency (ms) ↓ | Memory (MB) ↓ | Params (M) ↓ | Trainable (M) |",
-             "|---|---|---|---|---|---|"]
-    for n, r in report["methods"].items():
-        q = report["ratios"].get(n, {})
-        lat = _cell(r["latency_ms"], q.get("latency"), ".1f", r.get("latency_spread_ms"))
-        params = None if r["params_total"] is None else r["params_total"] / 1e6
-        train = "–" if r["params_trainable"] is None else f"{r['params_trainable'] / 1e6:.2f}"
-        lines.append(f"| {n} | {_cell(r['gflops'], q.get('gflops'), '.1f')} | {lat} | "
-                     f"{_cell(r['peak_mem_mb'], q.get('peak_mem'), '.0f')} | {_cell(params, q.get('params'), '.1f')} "
-                     f"| {train} |")
-    lines += ["", "Latency: median ± half the interquartile range. "
+             f"{report['window'][1]} windows, T={report['num_context']} context frames, batch {report['batch_size']}"
+             + (", torch.compile on the terminal-block passes" if report.get("compile") else "")
+             + (", TF32 matmuls" if report.get("tf32") else "") + ".", ""]
+    for base, ratios in comparisons.items():
+        lines += [f"Ratios (×) are to `{base}`:", "",
+                  "| Method | GFLOPs ↓ | Latency (ms) ↓ | Memory (MB) ↓ | Params (M) ↓ | Trainable (M) |",
+                  "|---|---|---|---|---|---|"]
+        for n, r in report["methods"].items():
+            q = ratios.get(n, {})
+            lat = _cell(r["latency_ms"], q.get("latency"), ".1f", r.get("latency_spread_ms"))
+            params = None if r["params_total"] is None else r["params_total"] / 1e6
+            train = "–" if r["params_trainable"] is None else f"{r['params_trainable'] / 1e6:.2f}"
+            lines.append(f"| {n} | {_cell(r['gflops'], q.get('gflops'), '.1f')} | {lat} | "
+                         f"{_cell(r['peak_mem_mb'], q.get('peak_mem'), '.0f')} | "
+                         f"{_cell(params, q.get('params'), '.1f')} | {train} |")
+        lines.append("")
+    lines += ["Latency: median ± half the interquartile range. "
               f"Memory: {report['memory_measure'] or 'not measured'}. "
               "Params: every parameter needed to forecast and read out, the frozen backbone once.", ""]
+    settings = {n: r["setting"] for n, r in report["methods"].items() if r.get("setting")}
+    if len({json.dumps(s, sort_keys=True) for s in settings.values()}) > 1:
+        lines += ["Settings:", ""] + [f"- {n}: {_setting(s)}" for n, s in settings.items()] + [""]
     found = {s for r in report["methods"].values() for s in (r.get("flops_breakdown") or {})}
     stages = [s for s in STAGES if s in found] + sorted(found - set(STAGES))
     if stages:
@@ -649,17 +752,23 @@ def markdown(report: Mapping) -> str:
             b = r.get("flops_breakdown") or {}
             lines.append(f"| {n} | " + " | ".join(_gflops(b[s]) if s in b else "–" for s in stages) + " |")
         lines.append("")
+    train = {n: r["train_gflops"] for n, r in report["methods"].items() if r.get("train_gflops")}
+    if train:
+        lines += ["Training GFLOPs per clip (frozen passes once, 3x the differentiated ones; losses left out):", "",
+                  "| Method | stage 1 (segmentation) | stage 2 (forecasting) |", "|---|---|---|"]
+        lines += [f"| {n} | {t['segmentation']:.1f} | {t['forecasting']:.1f} |" for n, t in train.items()]
+        lines.append("")
     if report["targets"]:
         where = report.get("targets_preset")
         note = f" (targets are set for bench={where})" if where and where != report["preset"] else ""
-        lines += [f"Targets, ratio to `{base}`{note}:", ""]
+        lines += [f"Targets{note}:", ""]
         for key, t in report["targets"].items():
             if t["ratio"] is None:
                 verdict = "not measured"
             else:
                 verdict = f"{t['ratio']:.3f} <= {t['max']}: " + ("met" if t["met"] else "MISSED")
             paper = "" if t.get("paper") is None else f" (paper: {t['paper']})"
-            lines.append(f"- {key} ({t['method']} {t['metric']}): {verdict}{paper}")
+            lines.append(f"- {key} ({t['method']} / {t.get('vs', report['ratios_vs'])} {t['metric']}): {verdict}{paper}")
         lines.append("")
     return "\n".join(lines)
 
