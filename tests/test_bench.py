@@ -178,3 +178,13 @@ def test_training_flops_count_the_frozen_passes_once():
     assert (cfg["num_context"] + 1) * encode + forecast < train["forecasting"] < (cfg["num_context"] + 1) * encode + 3 * forecast
     assert train["segmentation"] > encode + 3 * stages["task"] * 0.9
     assert count_train_flops(pipes["foresight"], batch=1) is None
+
+
+def test_peak_heap_by_stage_names_the_stages_of_a_forecast():
+    report = run_bench({**tiny_cfg(), "only": ["df3_warp_xcorr"], "measure": ["memory_stages"]}, echo=False)
+    heap = report["methods"]["df3_warp_xcorr"]["peak_heap_by_stage"]
+    if heap is None:
+        pytest.skip("glibc's mallinfo2 is not available")
+    assert {"resident", "embed", "context_blocks", "forecast_terminal", "task"} <= set(heap)
+    assert all(v >= heap["resident"] > 0 for k, v in heap.items() if k != "resident")
+    assert "Peak live CPU heap by stage" in markdown(report)

@@ -32,7 +32,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-MEASURES = ("flops", "params", "latency", "memory", "train_flops")
+MEASURES = ("flops", "params", "latency", "memory", "memory_stages", "train_flops")
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
           "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
 MEMORY_MEASURE = {
@@ -560,12 +560,76 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
 CHILD_PRELOAD = ["df3.bench", "df3.backbone", "df3.segmenter", "df3.forecaster", "df3.baselines"]
 
 
-def measure_cpu_memory(cfg: Mapping, names: Iterable[str], jobs: int = 1) -> tuple[dict[str, float], str]:
-    """Peak RSS of each method in a fresh process of its own (``peak_rss_child``), ``jobs`` at a time.
+def _glibc_live_heap():
+    """A function returning the bytes glibc's malloc has handed out and not taken back (mallinfo2: arena +
+    mmapped), or None where glibc is not the allocator."""
+    import ctypes
+
+    class Info(ctypes.Structure):
+        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
+                                                    "fsmblks", "uordblks", "fordblks", "keepcost")]
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallinfo2.restype = Info
+    except (OSError, AttributeError):
+        return None
+
+    def live() -> int:
+        info = libc.mallinfo2()
+        return info.uordblks + info.hblkhd
+
+    return live
+
+
+class _StageMeter(Meter):
+    """Only names the stage in progress (for ``peak_heap_child``)."""
+
+    def __init__(self):
+        super().__init__()
+        self.stage = "other"
+
+    @contextmanager
+    def __call__(self, stage: str, split: Mapping[str, nn.Module] | None = None):
+        outer, self.stage = self.stage, stage
+        try:
+            yield
+        finally:
+            self.stage = outer
+
+
+def peak_heap_child(cfg: Mapping, name: str) -> dict:
+    """In a fresh process: where one method's working memory goes. The peak live CPU heap (glibc mallinfo2, read
+    after every tensor op) during each stage of a forward, above the heap before building the method; ``resident``
+    is the heap once weights, inputs and state are in place. Live bytes, not RSS: what the allocator keeps after
+    freeing is not in it. None without glibc."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    live = _glibc_live_heap()
+    if live is None:
+        return {"peak_heap_by_stage": None}
+    build(cfg, [name], "meta")
+    base = live()
+    pipe = build(cfg, [name], "cpu")[name]
+    inputs = pipe.inputs(int(cfg.get("batch_size", 1)), torch.device("cpu"))
+    meter, peaks = _StageMeter(), {"resident": live() - base}
+
+    class Probe(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            peaks[meter.stage] = max(peaks.get(meter.stage, 0), live() - base)
+            return out
+
+    with torch.inference_mode(), Probe():
+        pipe.run(inputs, meter)
+    return {"peak_heap_by_stage": {k: v / 2**20 for k, v in peaks.items()}}
+
+
+def in_fresh_processes(child, cfg: Mapping, names: Iterable[str], jobs: int = 1) -> dict[str, dict]:
+    """``child(cfg, name)`` for each method in a fresh process of its own, ``jobs`` at a time.
 
     The processes are forked from a forkserver that has only imported df3 (no tensor op has run there), so each
-    starts clean without paying the imports again; ``python -m df3.bench --peak-rss METHOD`` is the same
-    measurement from the shell.
+    starts clean without paying the imports again.
     """
     import multiprocessing as mp
 
@@ -573,7 +637,13 @@ def measure_cpu_memory(cfg: Mapping, names: Iterable[str], jobs: int = 1) -> tup
     ctx.set_forkserver_preload(CHILD_PRELOAD)
     names = list(names)
     with ctx.Pool(processes=max(1, min(int(jobs), len(names))), maxtasksperchild=1) as pool:
-        results = dict(zip(names, pool.starmap(peak_rss_child, [(dict(cfg), n) for n in names], chunksize=1)))
+        return dict(zip(names, pool.starmap(child, [(dict(cfg), n) for n in names], chunksize=1)))
+
+
+def measure_cpu_memory(cfg: Mapping, names: Iterable[str], jobs: int = 1) -> tuple[dict[str, float], str]:
+    """Peak RSS of each method in a fresh process of its own (``peak_rss_child``), ``jobs`` at a time;
+    ``python -m df3.bench --peak-rss METHOD`` is the same measurement from the shell."""
+    results = in_fresh_processes(peak_rss_child, cfg, names, jobs)
     measures = {r["memory_measure"] for r in results.values()}
     return {n: r["peak_mem_mb"] for n, r in results.items()}, " / ".join(sorted(measures))
 
@@ -643,6 +713,9 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
                 results[n]["peak_mem_mb"] = mb
             memory_measure = MEMORY_MEASURE["cuda"]
         del pipes
+    if "memory_stages" in measures:
+        for n, r in in_fresh_processes(peak_heap_child, dict(cfg), names, int(cfg.get("memory_jobs", 1))).items():
+            results[n].update(r)
     if "memory" in measures and device.type != "cuda":
         mem, memory_measure = measure_cpu_memory(dict(cfg), names, int(cfg.get("memory_jobs", 1)))
         for n, mb in mem.items():
@@ -751,6 +824,15 @@ def markdown(report: Mapping) -> str:
         for n, r in report["methods"].items():
             b = r.get("flops_breakdown") or {}
             lines.append(f"| {n} | " + " | ".join(_gflops(b[s]) if s in b else "–" for s in stages) + " |")
+        lines.append("")
+    heap = {n: r["peak_heap_by_stage"] for n, r in report["methods"].items() if r.get("peak_heap_by_stage")}
+    if heap:
+        cols = ["resident"] + [s for s in (*STAGES, "other") if any(s in h for h in heap.values())]
+        lines += ["Peak live CPU heap by stage (MiB above the start; resident = weights + inputs + state; "
+                  "glibc mallinfo2 after every op):", "", "| Method | " + " | ".join(cols) + " |",
+                  "|---|" + "---|" * len(cols)]
+        lines += [f"| {n} | " + " | ".join(f"{h[c]:.0f}" if c in h else "–" for c in cols) + " |"
+                  for n, h in heap.items()]
         lines.append("")
     train = {n: r["train_gflops"] for n, r in report["methods"].items() if r.get("train_gflops")}
     if train:
