@@ -157,17 +157,17 @@ class DF3Forecaster(nn.Module):
         kvs = list(self.context_kvs(context_tokens, num_frames, mode, states if keep_states else None))
         return kvs, states
 
-    def query_pass(self, kvs: Iterable[ContextKV], batch: int, device=None) -> torch.Tensor:
+    def query_pass(self, kvs: Iterable[ContextKV], batch: int) -> torch.Tensor:
         """The query rows: prediction queries through every terminal block, attending to [queries ; context].
 
         ``kvs`` in block order: a list, or ``context_kvs`` itself, so that each block's context runs just before
         its query rows and its keys/values are dropped after them (same result, a quarter of the memory at four
-        terminal blocks). ``device``: where the queries go (default: that of the first keys).
+        terminal blocks).
         """
         q = rope = None
         for blk, kv in zip(self.backbone.terminal_blocks, kvs, strict=True):
             if q is None:
-                q, rope = self._queries(batch, device or kv.k.device)
+                q, rope = self._queries(batch, kv.k.device)
             q = self._query_block(blk, q, rope, kv)
             del kv
         return q  # [B, N, C]
