@@ -4,6 +4,7 @@ keeps the script and refuses the job)."""
 
 from __future__ import annotations
 
+import csv
 import json
 import os
 import re
@@ -106,3 +107,18 @@ def test_float32_matmul_precision_acts_on_cuda_only():
     assert torch.get_float32_matmul_precision() == before  # a CPU trainer: left as it was
     with pytest.raises(ValueError, match="callbacks.float32_matmul_precision.precision='tf32'"):
         Float32MatmulPrecision("tf32")
+
+
+def test_requeued_run_resumes_from_its_last_checkpoint(tmp_path, data_dir):
+    """What docs/cluster.md sets on clusters that preempt with SIGTERM only: the same run started again in the
+    same run dir with ckpt_path=last resumes from its newest checkpoints/last.ckpt; the first start has none."""
+    import torch
+
+    args = ["stage=segmentation", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
+            "ckpt_path=last", "+callbacks.model_checkpoint.every_n_train_steps=1", "schedule.segmentation.val_every=5"]
+    assert train(compose_train([*args, "trainer.max_steps=2"]))["global_step"] == 2  # a fresh start
+    assert torch.load(tmp_path / "checkpoints" / "last.ckpt", weights_only=True)["global_step"] == 2
+    assert train(compose_train([*args, "trainer.max_steps=3"]))["global_step"] == 3  # went on from step 2
+    with open(tmp_path / "csv" / "metrics.csv") as f:  # the second start's log: nothing before the checkpoint
+        steps = [int(row["step"]) for row in csv.DictReader(f)]
+    assert steps and min(steps) >= 2
