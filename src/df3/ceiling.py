@@ -15,6 +15,7 @@ tells apart "the forecaster does not find the motion" from "moving patch feature
 features" (content entering the view, disocclusions, sub-patch shifts a ViT is not equivariant to).
 
     python -m df3.ceiling outputs/demo/checkpoints/forecaster.ckpt [--split val] [--json ceiling.json]
+    python -m df3.ceiling --labels 16      # the same question on the exact labels, no backbone (label_ceilings)
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from df3.data import synthetic as S
-from df3.data.cityscapes import CityscapesSequences
+from df3.data.cityscapes import LABEL_ID_TO_TRAIN_ID, CityscapesSequences
 from df3.data.datamodule import collate
 from df3.fusion.warp import warp
 from df3.lit.common import stitch
@@ -129,6 +130,33 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
     return {"horizon": horizon, "split": split, "samples": len(ds), "rows": rows, "gap_closed": spread}
 
 
+def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: int = 16, patch: int = 8,
+                   to_t: int = S.ANNOTATED_INDEX, steps: int = 1, stride: int = 3) -> dict:  # fmt: skip
+    """The same question on the exact labels, no backbone: how close do per-cell class shares of frame ``to_t``
+    come from the last context frame's, moved by the true flow at cell resolution (what the feature ceilings and
+    MACF's warp do) or at pixel resolution then pooled? Mean L1 distance of the [20, h, w] class shares (0 =
+    identical, 2 = disjoint), over the first ``snippets`` snippets of ``split``; ``steps`` context strides ahead."""
+    cam, from_t = S.Camera.of(world), to_t - steps * stride
+    dist: dict[str, list[float]] = {"copy_last": [], "warp_cells": [], "warp_pixels_then_pool": []}
+
+    def shares(label: torch.Tensor) -> torch.Tensor:  # trainIds [H, W] (255 -> 19) -> per-pixel one-hot [1, 20, H, W]
+        return F.one_hot(label.long().clamp(max=19), 20).permute(2, 0, 1)[None].float()
+
+    for index in range(snippets):
+        r = S.renderer_of(world, split, index)
+        frames = {t: r.frame(t) for t in (from_t, to_t)}
+        src, dst = (shares(torch.from_numpy(LABEL_ID_TO_TRAIN_ID[frames[t]["label"]])) for t in (from_t, to_t))
+        flow = torch.from_numpy(S.true_flow(cam, r.plan, frames[to_t], to_t, from_t))[None]  # [1, 2, H, W] px
+        target = F.avg_pool2d(dst, patch)
+        moved = {"copy_last": F.avg_pool2d(src, patch),
+                 "warp_cells": warp(F.avg_pool2d(src, patch), F.avg_pool2d(flow, patch) / patch),
+                 "warp_pixels_then_pool": F.avg_pool2d(warp(src, flow), patch)}  # fmt: skip
+        for name, cells in moved.items():
+            dist[name].append(float((cells - target).abs().sum(1).mean()))
+    return {"split": split, "snippets": snippets, "patch": patch, "from_t": from_t, "to_t": to_t,
+            "l1": {k: sum(v) / len(v) for k, v in dist.items()}}
+
+
 def format_ceilings(result: Mapping) -> str:
     rows, h = result["rows"], result["horizon"]
     spread = result.get("gap_closed", {})
@@ -156,11 +184,24 @@ def main(argv: list[str] | None = None) -> None:
     from df3.cli.runner import load_forecasting
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint", help="a forecasting checkpoint trained on the synthetic world")
+    parser.add_argument("checkpoint", nargs="?", help="a forecasting checkpoint trained on the synthetic world")
+    parser.add_argument("--labels", type=int, default=0, metavar="N",
+                        help="instead: the label ceilings (label_ceilings) of the default world on N val snippets")
     parser.add_argument("--split", default="val")
     parser.add_argument("--horizon", default="both", choices=["short", "mid", "both"])
     parser.add_argument("--json", default=None, help="write the rows here")
     args = parser.parse_args(argv)
+    if args.labels:
+        results = [label_ceilings(S.default_config(), args.split, args.labels, steps=k) for k in (1, 3)]
+        for r in results:
+            print(f"t+{(r['to_t'] - r['from_t']) // 3} ({r['from_t']} -> {r['to_t']}), {r['snippets']} {r['split']} "
+                  f"snippets, mean L1 of per-cell class shares: "
+                  + ", ".join(f"{k} {v:.3f}" for k, v in r["l1"].items()))
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+        return
+    if args.checkpoint is None:
+        parser.error("a checkpoint is needed (or --labels N)")
     module, _ = load_forecasting(args.checkpoint)
     horizons = ["short", "mid"] if args.horizon == "both" else [args.horizon]
     results = [warp_ceilings(module, h, args.split) for h in horizons]

@@ -26,6 +26,7 @@ ALLOWED_TARGETS = frozenset({
     "df3.baselines.foresight.ForesightForecaster",
     "df3.data.datamodule.DF3DataModule",
     "df3.forecaster.DF3Forecaster",
+    "df3.lit.callbacks.Float32MatmulPrecision",
     "df3.losses.FeatureLoss",
     "df3.segmenter.EoMTSegmenter",
     "df3.segmenter.MaskClassificationLoss",
