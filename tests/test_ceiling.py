@@ -50,3 +50,15 @@ def test_cell_flows_average_the_pixel_flow_in_cells():
     ego = flows["warp_ego"][0]
     # the camera drives forward: the lower left of the image moves left and down, the lower right right and down
     assert ego[0, 12, :4].mean() < 0 < ego[0, 12, -4:].mean() and ego[1, 12:14].mean() > 0
+
+
+def test_label_ceilings_compare_the_same_cells_and_grow_with_the_horizon():
+    from df3.ceiling import label_ceilings
+
+    cfg = S.SyntheticCityConfig.from_dict({"num_sequences": {"train": 0, "val": 2}})
+    short, mid = (label_ceilings(cfg, "val", snippets=2, steps=k) for k in (1, 3))
+    assert (short["from_t"], mid["from_t"]) == (16, 10)
+    for r in (short, mid):
+        assert set(r["l1"]) == {"copy_last", "warp_cells", "warp_pixels_then_pool"}
+        assert all(0 < v < 2 for v in r["l1"].values())
+    assert mid["l1"]["copy_last"] > short["l1"]["copy_last"]  # further ahead, more has changed

@@ -21,6 +21,7 @@ features" (content entering the view, disocclusions, sub-patch shifts a ViT is n
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 from collections.abc import Mapping
 from pathlib import Path
@@ -50,14 +51,20 @@ def snippet_index(cfg: S.SyntheticCityConfig) -> dict[tuple[str, str, int], tupl
     return index
 
 
+@functools.lru_cache(maxsize=128)
+def _frame_geometry(world_json: str, split: str, index: int, t: int) -> tuple[S.SnippetPlan, dict]:
+    """(plan, surface / depth / billboard maps) of one rendered frame; cached: both horizons score frame 19."""
+    renderer = S.renderer_of(S.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index)
+    return renderer.plan, renderer.frame(t)
+
+
 def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
                patch: int) -> dict[str, torch.Tensor]:  # fmt: skip
     """The flows of frame ``to_t`` since ``from_t`` that the two warp rows use, averaged over each patch cell, in
     cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}."""
-    renderer = S.renderer_of(world, split, index)
-    geometry = renderer.frame(to_t)  # the rendered frame's surface / depth / billboard maps
+    plan, geometry = _frame_geometry(json.dumps(world.to_dict(), sort_keys=True), split, index, to_t)
     cam = S.Camera.of(world)
-    return {name: F.avg_pool2d(torch.from_numpy(S.true_flow(cam, renderer.plan, geometry, to_t, from_t,
+    return {name: F.avg_pool2d(torch.from_numpy(S.true_flow(cam, plan, geometry, to_t, from_t,
                                                              ego_only=name == "warp_ego"))[None], patch) / patch
             for name in ("warp_ego", "warp_true")}  # fmt: skip
 

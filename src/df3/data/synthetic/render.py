@@ -386,8 +386,9 @@ class SnippetRenderer:
         sky = g["surface"] == SKY
         rgb[sky] = self.sky[sky]
         billboard = np.full((H, W), -1, np.int32)
+        things = billboards(plan)
         for i, (left, top, right, bottom, d) in draw_order(cam, plan, t):
-            obj, poses = billboards(plan)[i], self.sprites[i]
+            obj, poses = things[i], self.sprites[i]
             pose = poses[int(abs(obj.x[t] + obj.z[t]) / 0.4) % len(poses)]  # legs move as the person walks
             if obj.facing == "side" and obj.x[-1] < obj.x[0]:
                 pose = pose[:, ::-1]
