@@ -172,3 +172,13 @@ def test_each_world_gets_its_own_default_folder_so_another_seed_never_clashes():
     # equal configs however written share a folder; df3-synth's default root is the one df3-train reads
     assert S.world_id(world.to_dict()) == S.world_id({**world.to_dict(), "ego_speed": tuple(world.ego_speed)})
     assert synth_cli.parse([])[1]["root"] == f"data/{S.world_dir_name(world)}"
+
+
+def test_equal_configs_written_in_another_key_order_give_the_same_world():
+    """world_id ignores key order, so the plan must too (a config round-tripped through sorted JSON once drew other
+    object classes: the warp ceilings rebuilt the world that way)."""
+    cfg = S.default_config()
+    shuffled = S.SyntheticCityConfig.from_dict({**cfg.to_dict(), "class_weights": dict(sorted(cfg.class_weights.items()))})
+    assert list(shuffled.class_weights) != list(cfg.class_weights) and S.world_id(shuffled) == S.world_id(cfg)
+    a, b = S.plan_of(cfg, "val", 0), S.plan_of(shuffled, "val", 0)
+    assert [(o.kind, o.width) for o in a.objects] == [(o.kind, o.width) for o in b.objects]

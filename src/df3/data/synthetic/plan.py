@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from df3.data.synthetic.config import SyntheticCityConfig
+from df3.data.synthetic.config import OBJECT_CLASSES, SyntheticCityConfig
 
 SNIPPET_LENGTH = 30
 ANNOTATED_INDEX = 19  # the 20th frame of a snippet is annotated, as in Cityscapes
@@ -164,7 +164,7 @@ def _objects(cfg: SyntheticCityConfig, rng: np.random.Generator, camera_z: np.nd
     """Vehicles in the ego lane (about the ego's speed), oncoming, parked, or crossing at a cross street; cyclists
     near the kerbs; pedestrians walking along the sidewalks or across the road. Each is placed in view
     (object_distance ahead) at some frame; crossing traffic at the nearest cross street in that range."""
-    kinds = list(cfg.class_weights)
+    kinds = [k for k in OBJECT_CLASSES if k in cfg.class_weights]  # canonical order: equal configs, equal worlds
     weights = np.array([cfg.class_weights[k] for k in kinds], dtype=np.float64)
     count = int(rng.integers(cfg.num_objects[0], cfg.num_objects[1] + 1))
     t = np.arange(SNIPPET_LENGTH, dtype=np.float64)
