@@ -188,7 +188,7 @@ def format_ceilings(result: Mapping) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from df3.cli.runner import load_forecasting
+    from df3.lit.checkpoint import load_forecasting
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoint", nargs="?", help="a forecasting checkpoint trained on the synthetic world")

@@ -186,7 +186,7 @@ class StreamingForecaster:
     def from_checkpoint(cls, path: str | Path, **kwargs) -> StreamingForecaster:
         """From a forecasting checkpoint (df3-train's ``<run>/checkpoints/last.ckpt``) or a directory holding
         ``forecaster.ckpt`` (the demo's ``outputs/demo/checkpoints``); the frozen backbone comes from its config."""
-        from df3.cli.runner import load_forecasting
+        from df3.lit.checkpoint import load_forecasting
 
         module, _ = load_forecasting(checkpoint_file(path), horizon="short")
         return cls.from_module(module, **kwargs)

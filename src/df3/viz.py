@@ -300,8 +300,8 @@ def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: i
     From ``checkpoint_dir/forecaster.ckpt``: the first ``num_samples`` short-term validation samples (t+1) of its
     own data; curves from the demo's run dirs ``checkpoint_dir.parent / {segmentation, forecasting}``.
     """
-    from df3.cli.runner import build_datamodule, load_forecasting
-    from df3.lit.common import stitch
+    from df3.lit.checkpoint import load_forecasting
+    from df3.lit.common import build_datamodule, stitch
     from df3.stream import checkpoint_file
 
     checkpoint_dir, out_dir = Path(checkpoint_dir), Path(out_dir)
@@ -402,7 +402,8 @@ def planner_figure(checkpoint: str | Path, path: str | Path, input: str | Path |
     ``input`` defaults to the first validation snippet of the checkpoint's own synthetic world; ``colors``
     quantises the PNG (None: full colour).
     """
-    from df3.cli.runner import build_datamodule, load_forecasting
+    from df3.lit.checkpoint import load_forecasting
+    from df3.lit.common import build_datamodule
     from df3.planner import CostMapPlanner
     from df3.stream import FrameSource, StreamingForecaster, checkpoint_file
 

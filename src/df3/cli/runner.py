@@ -1,4 +1,6 @@
-"""The training and evaluation runs behind df3-train, df3-eval and df3-demo (the CLIs only compose config)."""
+"""The training and evaluation runs behind df3-train, df3-eval and df3-demo (the CLIs only compose config).
+
+``build_datamodule`` and ``load_forecasting`` live in ``df3.lit``; they are imported here for the entry points."""
 
 from __future__ import annotations
 
@@ -13,16 +15,11 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from df3.lit.common import plain
+from df3.lit.checkpoint import load_forecasting
+from df3.lit.common import build_datamodule, plain
 from df3.results import rows_table, write_results
 
 log = logging.getLogger("df3")
-
-
-def build_datamodule(cfg: Mapping, backbone, **overrides):
-    """The shared DataModule, normalising with the backbone's own pixel mean/std."""
-    return hydra.utils.instantiate(cfg["data"], mean=list(backbone.mean), std=list(backbone.std), _convert_="all",
-                                   **overrides)
 
 
 def build_trainer(cfg: Mapping, with_callbacks: bool = True, **overrides) -> L.Trainer:
@@ -93,32 +90,6 @@ def guarded(job, cfg: DictConfig):
         (out / "error.txt").write_text(traceback.format_exc())
         log.error("job %s failed (kept going; traceback in %s)", HydraConfig.get().job.num, out / "error.txt")
         return None
-
-
-HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_short", "eval_mid"]}
-
-
-def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both"):
-    """A ``ForecastingModule`` rebuilt from its checkpoint (weights_only=True; the stored config passes
-    ``df3.lit.checkpoint``'s allowlist first). ``data_overrides`` are the user's own (command line).
-
-    The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
-    the user gave; at the stored one it must already exist (``data.generate=false``)."""
-    from df3.lit.checkpoint import load_run
-    from df3.lit.forecasting import ForecastingModule
-
-    if horizon not in HORIZON_SETS:
-        raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
-    run_cfg, ckpt = load_run(checkpoint, "checkpoint")
-    if (run_cfg.get("stage") or {}).get("name") != "forecasting" or not isinstance(run_cfg.get("data"), Mapping):
-        raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
-    user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
-    run_cfg["data"] = {**run_cfg["data"], **user, "val_sets": HORIZON_SETS[horizon], "generate": "root" in user}
-    with torch.random.fork_rng(devices=[]):  # seeded as train() builds it: a random-init backbone (checkpoint
-        torch.manual_seed(int(run_cfg.get("seed", 0)))  # null) is not in the file and must come back the same
-        module = ForecastingModule(run_cfg, from_checkpoint=True)
-    module.load_state_dict(ckpt["state_dict"])
-    return module, run_cfg
 
 
 def evaluate(cfg: DictConfig | Mapping) -> dict:

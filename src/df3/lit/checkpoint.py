@@ -5,8 +5,9 @@ the user's command line. ``torch.load(weights_only=True)`` keeps pickle out; thi
 from choosing what runs: before anything of it is built, the whole tree is walked and every ``_target_`` and
 ``stage.module`` must be one of the classes df3's own ``conf/`` names. Stored configs are saved resolved, so an
 ``${...}`` left in one was not written by df3 and is refused rather than resolved against this environment.
-Where a stored config may write (a synthetic world at ``data.root``) is decided by the caller: see
-``df3.cli.runner.load_forecasting``.
+Where a stored config may write (a synthetic world at ``data.root``) is decided by the user alone: see
+``load_forecasting`` below (df3-eval, df3-predict, the stream, the figures and the warp ceilings rebuild runs
+with it).
 """
 
 from __future__ import annotations
@@ -152,3 +153,28 @@ def _inside(file: str, folder: str) -> bool:
         return file.startswith(folder.rstrip("/") + "/") and ".." not in file.split("/")
     # normalised: Lightning's own check compares un-normalised paths, so "<dirpath>/../x" would pass it
     return Path(os.path.abspath(folder)) in Path(os.path.abspath(file)).parents
+
+
+HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_short", "eval_mid"]}
+
+
+def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both"):
+    """A ``ForecastingModule`` rebuilt from its checkpoint (weights_only=True; the stored config passes
+    allowlist above first). ``data_overrides`` are the user's own (command line).
+
+    The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
+    the user gave; at the stored one it must already exist (``data.generate=false``)."""
+    from df3.lit.forecasting import ForecastingModule  # lazy: df3.lit.forecasting imports this module
+
+    if horizon not in HORIZON_SETS:
+        raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
+    run_cfg, ckpt = load_run(checkpoint, "checkpoint")
+    if (run_cfg.get("stage") or {}).get("name") != "forecasting" or not isinstance(run_cfg.get("data"), Mapping):
+        raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
+    user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
+    run_cfg["data"] = {**run_cfg["data"], **user, "val_sets": HORIZON_SETS[horizon], "generate": "root" in user}
+    with torch.random.fork_rng(devices=[]):  # seeded as train() builds it: a random-init backbone (checkpoint
+        torch.manual_seed(int(run_cfg.get("seed", 0)))  # null) is not in the file and must come back the same
+        module = ForecastingModule(run_cfg, from_checkpoint=True)
+    module.load_state_dict(ckpt["state_dict"])
+    return module, run_cfg

@@ -26,6 +26,12 @@ def plain(cfg) -> dict:
     return dict(cfg)
 
 
+def build_datamodule(cfg: Mapping, backbone, **overrides):
+    """The shared DataModule, normalising with the backbone's own pixel mean/std."""
+    return hydra.utils.instantiate(cfg["data"], mean=list(backbone.mean), std=list(backbone.std), _convert_="all",
+                                   **overrides)
+
+
 def build_backbone(cfg: Mapping) -> FrozenViT:
     return hydra.utils.instantiate(cfg["backbone"], _convert_="all")
 
