@@ -560,28 +560,6 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
 CHILD_PRELOAD = ["df3.bench", "df3.backbone", "df3.segmenter", "df3.forecaster", "df3.baselines"]
 
 
-def _glibc_live_heap():
-    """A function returning the bytes glibc's malloc has handed out and not taken back (mallinfo2: arena +
-    mmapped), or None where glibc is not the allocator."""
-    import ctypes
-
-    class Info(ctypes.Structure):
-        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                    "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallinfo2.restype = Info
-    except (OSError, AttributeError):
-        return None
-
-    def live() -> int:
-        info = libc.mallinfo2()
-        return info.uordblks + info.hblkhd
-
-    return live
-
-
 class _StageMeter(Meter):
     """Only names the stage in progress (for ``peak_heap_child``)."""
 
@@ -605,7 +583,9 @@ def peak_heap_child(cfg: Mapping, name: str) -> dict:
     freeing is not in it. None without glibc."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
-    live = _glibc_live_heap()
+    from df3.heap import glibc_live_heap  # torch-free helper; this module imports df3 lazily
+
+    live = glibc_live_heap()
     if live is None:
         return {"peak_heap_by_stage": None}
     build(cfg, [name], "meta")

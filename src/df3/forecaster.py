@@ -300,25 +300,14 @@ def _flops(fn, *args) -> int:
 def _xcorr_peak_heap_mib(grid=(48, 48), dim=768, radii=(1, 2, 4, 8)) -> float | None:
     """Peak live CPU heap (glibc mallinfo2, sampled after every op) of the cross-correlation branch, forward +
     backward, B=1, over what was live before. None where glibc is not the allocator."""
-    import ctypes
-
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from df3.fusion.xcorr import XcorrBranch
+    from df3.heap import glibc_live_heap
 
-    class Info(ctypes.Structure):
-        _fields_ = [(n, ctypes.c_size_t) for n in ("arena", "ordblks", "smblks", "hblks", "hblkhd", "usmblks",
-                                                    "fsmblks", "uordblks", "fordblks", "keepcost")]
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        libc.mallinfo2.restype = Info
-    except (OSError, AttributeError):
+    live = glibc_live_heap()
+    if live is None:
         return None
-
-    def live() -> int:
-        info = libc.mallinfo2()
-        return info.uordblks + info.hblkhd
 
     class Peak(TorchDispatchMode):
         peak = 0
@@ -332,7 +321,7 @@ def _xcorr_peak_heap_mib(grid=(48, 48), dim=768, radii=(1, 2, 4, 8)) -> float | 
     last, prev = torch.randn(1, grid[0] * grid[1], dim), torch.randn(1, grid[0] * grid[1], dim)
     before = live()
     with Peak() as probe:
-        branch(last, prev).square().mean().backward()
+        branch(last, prev)[0].square().mean().backward()  # [0]: M_xcorr
     return (probe.peak - before) / 2**20
 
 
