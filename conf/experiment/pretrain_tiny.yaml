@@ -11,7 +11,7 @@ defaults:
 
 seed: 0
 schedule:
-  pretrain: {epochs: 40, lr: 2.0e-3, val_every: 20}
+  pretrain: {epochs: 120, lr: 2.0e-3, val_every: 40}
 backbone:
   checkpoint: null
 data:

@@ -7,7 +7,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 
-FORMAT_VERSION = 2  # 2: forward-driving perspective street (1 was the side-scrolling street)
+FORMAT_VERSION = 3  # 3: street furniture a patch wide, narrower street; 2: forward-driving street; 1: side-scroller
 OBJECT_CLASSES = ("car", "truck", "bus", "person", "rider")  # "rider" = a cyclist: rider on a bicycle
 _RANGES = ("ego_speed", "vehicle_speed", "cyclist_speed", "pedestrian_speed", "num_objects", "ego_accel",
            "object_distance")

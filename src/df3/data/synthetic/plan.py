@@ -22,8 +22,8 @@ from df3.data.synthetic.config import OBJECT_CLASSES, SyntheticCityConfig
 SNIPPET_LENGTH = 30
 ANNOTATED_INDEX = 19  # the 20th frame of a snippet is annotated, as in Cityscapes
 
-ROAD, FACADE = 5.0, 7.5  # half-width of the road and lateral position of the facades, m
-EGO_LANE_X = 1.5  # the camera drives in the right lane
+ROAD, FACADE = 4.0, 8.0  # half-width of the road and lateral position of the facades, m
+EGO_LANE_X = 2.0  # the camera drives in the right lane
 CROSS_WIDTH = 10.0  # cross streets: an open gap in both facades, road across, m along the street
 STREET_Z = (-20.0, 260.0)  # the stretch of street every snippet's layout covers, m
 NEAR = 2.0  # billboards nearer than this to the camera are not drawn, m
@@ -136,19 +136,23 @@ def _street(cfg: SyntheticCityConfig, rng: np.random.Generator) -> Street:
         segments[side] = np.array([r for r in rows if r[1] > r[0]])
         v, z = [], z0 + rng.uniform(0, 20)
         while z < z1:
-            length = rng.uniform(5, 20)
+            length = rng.uniform(8, 25)
             v.append((z, z + length))
-            z += length + rng.uniform(10, 40)
+            z += length + rng.uniform(6, 25)
         verges[side] = np.array(v)
         z = z0 + rng.uniform(0, 15)
         while z < z1:  # poles with a sign or a traffic light, on the kerb side of the sidewalk
             attachment = rng.choice(["sign", "light", None], p=[0.45, 0.25, 0.3])
-            width, height = rng.uniform(0.18, 0.28), rng.uniform(4.5, 6.5)
-            statics.append(_static("pole", side * rng.uniform(6.4, 6.8), z, width, height, attachment))
+            # street furniture is chunky, as in a scale model: a sign panel or a light box spans a patch or more
+            # at the distances objects are seen (docs/data.md, "Thin structures")
+            width = {"sign": rng.uniform(1.6, 2.0), "light": rng.uniform(1.1, 1.3), None: rng.uniform(0.8, 1.0)}[
+                attachment]
+            height = rng.uniform(4.5, 6.5)
+            statics.append(_static("pole", side * rng.uniform(ROAD + 0.8, ROAD + 1.4), z, width, height, attachment))
             z += rng.uniform(12, 30)
         z = z0 + rng.uniform(0, 20)
         while z < z1:  # street trees
-            statics.append(_static("tree", side * rng.uniform(7.3, 8.0), z, rng.uniform(2.2, 3.6),
+            statics.append(_static("tree", side * rng.uniform(FACADE - 0.4, FACADE + 0.3), z, rng.uniform(2.2, 3.6),
                                    rng.uniform(4.5, 7.5)))  # fmt: skip
             z += rng.uniform(15, 45)
     return Street(segments=segments, crossings=np.array(crossings), verges=verges, statics=statics)
@@ -189,7 +193,7 @@ def _objects(cfg: SyntheticCityConfig, rng: np.random.Generator, camera_z: np.nd
                 objects.append(Billboard(kind, float(w), float(h), x_seen + vx * (t - t_seen),
                                          np.full(SNIPPET_LENGTH, z_lane), facing="side"))  # fmt: skip
                 continue
-            x0 = {"ego": EGO_LANE_X, "oncoming": -EGO_LANE_X, "parked_right": 4.1, "parked_left": -4.1}[lane]
+            x0 = {"ego": EGO_LANE_X, "oncoming": -EGO_LANE_X, "parked_right": ROAD - 0.9, "parked_left": -ROAD + 0.9}[lane]
             x0 += rng.uniform(-0.25, 0.25)
             vz = {"ego": max(0.0, mean_ego + rng.uniform(-0.25, 0.15)), "oncoming": -rng.uniform(*cfg.vehicle_speed),
                   "parked_right": 0.0, "parked_left": 0.0}[lane]  # fmt: skip
@@ -197,7 +201,7 @@ def _objects(cfg: SyntheticCityConfig, rng: np.random.Generator, camera_z: np.nd
             near = 2.0 if lane == "ego" else 1.0  # metres beyond object_distance's low end
         elif kind == "rider":
             side = 1 if rng.random() < 0.6 else -1
-            x0, vz = side * rng.uniform(2.4, 2.9), side * rng.uniform(*cfg.cyclist_speed)
+            x0, vz = side * rng.uniform(ROAD - 1.6, ROAD - 1.1), side * rng.uniform(*cfg.cyclist_speed)
             facing, near = ("rear" if side > 0 else "front"), 1.0
         else:  # person
             if rng.random() < 0.3:  # crossing the road, at a cross street's crosswalk where there is one

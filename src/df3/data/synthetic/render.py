@@ -41,6 +41,8 @@ from df3.data.synthetic.plan import (
 LABEL = LABEL_IDS  # labelIds written to disk
 TEXEL = 8  # street textures: texels per metre
 SPRITE_TEXEL = 40  # sprites: texels per metre
+VERGE = 2.4  # grass verges span ROAD + 0.25 .. ROAD + VERGE from the centre line, m
+SHAFT = 0.8  # a pole's shaft, m
 FACADE_TOP = 20.0  # facade textures span 0..20 m of height
 
 
@@ -105,7 +107,7 @@ def _ground_texture(rng: np.random.Generator, plan: SnippetPlan) -> tuple[np.nda
     for s in (-1, 1):  # grass verges between the kerb and the sidewalk
         for z0, z1 in plan.street.verges[s]:
             rows = (zs >= z0) & (zs < z1) & ~cross
-            cols = (s * xs >= ROAD + 0.25) & (s * xs < ROAD + 1.3)
+            cols = (s * xs >= ROAD + 0.25) & (s * xs < ROAD + VERGE)
             lab[np.ix_(rows, cols)] = LABEL["terrain"]
             rgb[np.ix_(rows, cols)] = _colour(rng, "green") * 1.1
     dash, period = rng.uniform(2.5, 3.5), rng.uniform(8, 10)
@@ -293,9 +295,9 @@ def _sprite_cyclist(obj: Billboard, rng: np.random.Generator) -> np.ndarray:
     bike = round(0.45 * h)
     frame = _colour(rng, "dark", "red", "blue", "grey")
     cx = w // 2
-    _draw(rgb, lab, "line", LABEL["bicycle"], (30, 30, 30), (cx, h - bike), (cx, h - 1), thickness=max(3, round(0.12 * w)))
+    _draw(rgb, lab, "line", LABEL["bicycle"], (30, 30, 30), (cx, h - bike), (cx, h - 1), thickness=max(3, round(0.3 * w)))
     _draw(rgb, lab, "line", LABEL["bicycle"], frame, (round(0.1 * w), h - bike), (round(0.9 * w), h - bike),
-          thickness=max(2, round(0.05 * h)))  # fmt: skip
+          thickness=max(2, round(0.1 * h)))  # fmt: skip
     upper = Billboard("rider", obj.width, obj.height * 0.6, obj.x, obj.z)
     body = _sprite_person(upper, rng, LABEL["rider"], 0, legs=False)
     bh = min(body.shape[0], h - bike + 4)
@@ -312,7 +314,7 @@ def _sprite_pole(obj: Billboard, rng: np.random.Generator) -> np.ndarray:
     rgb, lab = _blank(obj)
     h, w = lab.shape
     grey = _colour(rng, "grey")
-    shaft = max(2, round(0.25 * SPRITE_TEXEL))
+    shaft = min(w, round(SHAFT * SPRITE_TEXEL))
     _box(rgb, lab, LABEL["pole"], grey, w // 2 - shaft // 2, 0, w // 2 + shaft // 2, h - 1)
     if obj.attachment == "sign":
         colour = _colour(rng, "red", "blue", "yellow", "white")
