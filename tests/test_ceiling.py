@@ -42,6 +42,27 @@ def test_true_flow_moves_frame_labels_onto_a_later_frame():
     assert np.mean(moving["true"]) > 0.85 > np.mean(moving["copy"]) + 0.05, moving
 
 
+def test_exact_warp_errors_lie_where_the_content_was_not_visible():
+    """seen_before: the true flow's backward warp of the labels is right on the pixels whose content was visible
+    in the source frame; what it gets wrong is (nearly all) uncovered background or content entering the view."""
+    cfg = S.SyntheticCityConfig.from_dict(WORLD)
+    cam = S.Camera.of(cfg)
+    wrong_seen, wrong_unseen, seen_share = [], [], []
+    for index in range(3):
+        r = S.renderer_of(cfg, "train", index)
+        for t in (10, 19, 28):
+            a, b = r.frame(t - 3), r.frame(t)
+            flow = S.true_flow(cam, r.plan, b, t, t - 3)
+            seen = S.seen_before(b, a, flow, cam.hood_row)
+            src, dst = LABEL_ID_TO_TRAIN_ID[a["label"]], LABEL_ID_TO_TRAIN_ID[b["label"]]
+            wrong = (_warp_labels(src, flow) != dst) & (dst != 255)
+            wrong_seen.append(wrong[seen].mean())
+            wrong_unseen.append(wrong[~seen & (dst != 255)].mean())
+            seen_share.append(seen[dst != 255].mean())
+    assert np.mean(wrong_seen) < 0.03 < 0.5 < np.mean(wrong_unseen), (wrong_seen, wrong_unseen)
+    assert 0.6 < np.mean(seen_share) < 1.0, seen_share
+
+
 def test_cell_flows_average_the_pixel_flow_in_cells():
     cfg = S.SyntheticCityConfig.from_dict(WORLD)
     flows = cell_flows(cfg, "train", 0, 19, 16, patch=8)

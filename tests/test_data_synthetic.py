@@ -76,6 +76,7 @@ def test_default_world_statistics_are_in_the_documented_ranges():
     assert static["median"] <= 1.0 and 1.5 <= static["p90"] <= 3.0 and static["share_gt_8"] == 0
     assert objects["median"] <= 1.0 and 2.5 <= objects["p99"] <= 8 and objects["share_gt_8"] < 0.01
     assert stats["enter_or_leave_share"] < 0.15 and stats["in_view_share"] > 0.95
+    assert 0.75 < stats["visible_share"] < 0.95  # the rest was hidden behind something nearer (docs/data.md)
     sizes = stats["object_size_cells"]
     assert sizes["car"]["median_width"] >= 4
     assert sizes["person"]["median_width"] >= 1 and sizes["person"]["median_height"] >= 3

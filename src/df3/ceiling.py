@@ -14,6 +14,11 @@ much a motion-compensated copy of f_T can recover at this patch grid, which boun
 tells apart "the forecaster does not find the motion" from "moving patch features does not give the future
 features" (content entering the view, disocclusions, sub-patch shifts a ViT is not equivariant to).
 
+Every row is scored twice: on all pixels, and on the pixels whose content was visible in the last context frame
+(``seen``: in view and not hidden behind something nearer, df3.data.synthetic.seen_before). No warp of f_T can
+bring back what f_T never showed (a backward warp copies the occluder into the background it uncovers), so the
+second scoring is the one that asks "is what was in view predictable from the motion?".
+
     python -m df3.ceiling outputs/demo/checkpoints/forecaster.ckpt [--split val] [--json ceiling.json]
     python -m df3.ceiling --labels 16      # the same question on the exact labels, no backbone (label_ceilings)
 """
@@ -31,7 +36,7 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from df3.data import synthetic as S
-from df3.data.cityscapes import LABEL_ID_TO_TRAIN_ID, CityscapesSequences
+from df3.data.cityscapes import IGNORE_INDEX, LABEL_ID_TO_TRAIN_ID, CityscapesSequences
 from df3.data.datamodule import collate
 from df3.fusion.warp import warp
 from df3.lit.common import stitch
@@ -69,6 +74,15 @@ def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, 
             for name in ("warp_ego", "warp_true")}  # fmt: skip
 
 
+def seen_mask(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int) -> torch.Tensor:
+    """[H, W] bool: the pixels of frame ``to_t`` whose content was visible in frame ``from_t`` (seen_before)."""
+    key = json.dumps(world.to_dict(), sort_keys=True)
+    plan, g_to = _frame_geometry(key, split, index, to_t)
+    g_from = _frame_geometry(key, split, index, from_t)[1]
+    cam = S.Camera.of(world)
+    return torch.from_numpy(S.seen_before(g_to, g_from, S.true_flow(cam, plan, g_to, to_t, from_t), cam.hood_row))
+
+
 @torch.no_grad()
 def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size: int = 8) -> dict:
     """Rows ``{method, horizon, miou, mo_miou, feature_cos, per_class}`` for ``ROWS`` on ``split`` of the module's world.
@@ -91,7 +105,10 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
     patch, P = module.backbone.patch_size, module.backbone.num_prefix_tokens
     grid = (ds.image_size[0] // patch, ds.image_size[1] // patch)
     metrics = {m: SegmentationMetrics() for m in ROWS}
+    metrics_seen = {m: SegmentationMetrics() for m in ROWS}  # the same, on the pixels visible in f_T
     confusions: dict[str, list[torch.Tensor]] = {m: [] for m in ROWS}  # per sample, for the bootstrap
+    confusions_seen: dict[str, list[torch.Tensor]] = {m: [] for m in ROWS}
+    seen_pixels = [0, 0]  # visible in f_T, all labelled
     cosines: dict[str, list[torch.Tensor]] = {m: [] for m in ROWS[1:]}
     module.eval()
     for batch in DataLoader(ds, batch_size=batch_size, collate_fn=collate):
@@ -103,7 +120,8 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
                        "target_frame_ids": batch["target_frame_ids"][:, -1:]}
         target = module.encode_clip(last_target, "target_frames")[0][:, 0]
         last = context[:, -1]
-        flows = {"warp_ego": [], "warp_true": []}
+        flows: dict[str, list[torch.Tensor]] = {"warp_ego": [], "warp_true": []}
+        seen = []
         for b in range(last.shape[0]):
             split_index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
             offset = int(batch["annotated_frame_id"][b]) - S.ANNOTATED_INDEX  # frame number of plan index 0
@@ -111,6 +129,14 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             from_t = int(batch["context_frame_ids"][b, -1]) - offset
             for name, flow in cell_flows(world, *split_index, to_t, from_t, patch).items():
                 flows[name].append(flow)
+            seen.append(seen_mask(world, *split_index, to_t, from_t))
+        seen = torch.stack(seen).to(batch["label"].device)
+        if seen.shape != batch["label"].shape:
+            raise ValueError(f"warp ceilings score at the world's resolution (data.score_at=model); labels are "
+                             f"{tuple(batch['label'].shape[1:])}, the world's frames {tuple(seen.shape[1:])}")
+        label_seen = batch["label"].masked_fill(~seen, IGNORE_INDEX)
+        seen_pixels[0] += int((label_seen != IGNORE_INDEX).sum())
+        seen_pixels[1] += int((batch["label"] != IGNORE_INDEX).sum())
         tokens = {"oracle": target, "copy_last": last,
                   "df3": module.forecaster.rollout(context, steps)[:, -1]}
         last_map = last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2)  # [B, C, h, w]
@@ -121,20 +147,26 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             pred = stitch(module.segmenter.semantic_logits(t, module.window), layout).argmax(1)
             metrics[name].update(pred, batch["label"])
             confusions[name].append(sample_confusions(pred, batch["label"]))
+            metrics_seen[name].update(pred, label_seen)
+            confusions_seen[name].append(sample_confusions(pred, label_seen))
             if name != "oracle":
                 cosines[name].append(patch_cosine(t, target, P))
     rows = []  # the project's row format (df3.results), one per ROWS entry
     for name in ROWS:
-        m = metrics[name].compute()
+        m, ms = metrics[name].compute(), metrics_seen[name].compute()
         row = {"method": name, "horizon": horizon, "miou": float(m["miou"]), "mo_miou": float(m["mo_miou"]),
-               "per_class": {k: float(v) for k, v in m["per_class"].items() if v == v}}
+               "per_class": {k: float(v) for k, v in m["per_class"].items() if v == v},
+               "seen": {"miou": float(ms["miou"]), "mo_miou": float(ms["mo_miou"])}}
         if name in cosines:
             row["feature_cos"] = float(torch.cat(cosines[name]).mean())
         rows.append(row)
-    per_sample = {m: torch.cat(c) for m, c in confusions.items()}
-    spread = {m: {k: bootstrap_gap_closed(per_sample, m, k) for k in ("miou", "mo_miou")}
-              for m in ("warp_ego", "warp_true", "df3")}  # fmt: skip
-    return {"horizon": horizon, "split": split, "samples": len(ds), "rows": rows, "gap_closed": spread}
+    def spread(confs: Mapping[str, list[torch.Tensor]]) -> dict:
+        per_sample = {m: torch.cat(c) for m, c in confs.items()}
+        return {m: {k: bootstrap_gap_closed(per_sample, m, k) for k in ("miou", "mo_miou")}
+                for m in ("warp_ego", "warp_true", "df3")}  # fmt: skip
+
+    return {"horizon": horizon, "split": split, "samples": len(ds), "rows": rows, "gap_closed": spread(confusions),
+            "seen": {"share": seen_pixels[0] / max(seen_pixels[1], 1), "gap_closed": spread(confusions_seen)}}
 
 
 def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: int = 16, patch: int = 8,
@@ -166,12 +198,17 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
 
 def format_ceilings(result: Mapping) -> str:
     rows, h = result["rows"], result["horizon"]
-    spread = result.get("gap_closed", {})
+    seen = result.get("seen")
     lines = [f"warp ceilings, {h} horizon, {result['split']} ({result['samples']} samples; gap closed with its 95 % "
-             f"bootstrap interval over the samples)",
-             "| row | mIoU | MO-mIoU | gap closed mIoU % | gap closed MO % | feature cos |", "|---|---|---|---|---|---|"]
+             f"bootstrap interval over the samples)"]
+    if seen:
+        lines.append(f"'in view': scored only on the {100 * seen['share']:.1f} % of pixels whose content was visible "
+                     f"in the last context frame (not out of view, not hidden behind something nearer)")
+    lines += ["| row | mIoU | MO-mIoU | gap closed mIoU % | gap closed MO % |"
+              + (" in view: mIoU | MO | gap closed mIoU % | gap closed MO % |" if seen else "") + " feature cos |",
+              "|---|---|---|---|---|" + ("---|---|---|---|" if seen else "") + "---|"]
 
-    def closed(method: str, key: str) -> str:
+    def closed(spread: Mapping, method: str, key: str) -> str:
         if method in ("oracle", "copy_last"):
             return "–"
         b = spread.get(method, {}).get(key)
@@ -182,8 +219,13 @@ def format_ceilings(result: Mapping) -> str:
 
     for r in rows:
         cos = f"{r['feature_cos']:.3f}" if "feature_cos" in r else "–"
-        lines.append(f"| {r['method']} | {r['miou']:.1f} | {r['mo_miou']:.1f} | {closed(r['method'], 'miou')} | "
-                     f"{closed(r['method'], 'mo_miou')} | {cos} |")
+        cells = [r["method"], f"{r['miou']:.1f}", f"{r['mo_miou']:.1f}",
+                 closed(result.get("gap_closed", {}), r["method"], "miou"),
+                 closed(result.get("gap_closed", {}), r["method"], "mo_miou")]
+        if seen:
+            cells += [f"{r['seen']['miou']:.1f}", f"{r['seen']['mo_miou']:.1f}",
+                      closed(seen["gap_closed"], r["method"], "miou"), closed(seen["gap_closed"], r["method"], "mo_miou")]
+        lines.append("| " + " | ".join([*cells, cos]) + " |")
     return "\n".join(lines)
 
 

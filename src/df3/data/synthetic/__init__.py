@@ -23,7 +23,14 @@ from df3.data.synthetic.config import (
     world_dir_name,
     world_id,
 )
-from df3.data.synthetic.geometry import Camera, box_geometry, format_statistics, motion_statistics, true_flow
+from df3.data.synthetic.geometry import (
+    Camera,
+    box_geometry,
+    format_statistics,
+    motion_statistics,
+    seen_before,
+    true_flow,
+)
 from df3.data.synthetic.plan import (
     ANNOTATED_INDEX,
     SNIPPET_LENGTH,
@@ -39,5 +46,5 @@ __all__ = [
     "ANNOTATED_INDEX", "FORMAT_VERSION", "MARKER", "OBJECT_CLASSES", "SNIPPET_LENGTH", "Billboard", "Camera",
     "SnippetPlan", "SnippetRenderer", "SyntheticCityConfig", "all_sequences", "box_geometry", "default_config",
     "ensure_synthetic", "format_statistics", "generate", "motion_statistics", "plan_of", "render_snippet",
-    "renderer_of", "snippet_location", "true_flow", "world_dir_name", "world_id",
+    "renderer_of", "seen_before", "snippet_location", "true_flow", "world_dir_name", "world_id",
 ]  # fmt: skip

@@ -148,6 +148,26 @@ def true_flow(cam: Camera, plan: SnippetPlan, geometry: dict, to_t: int, from_t:
     return flow
 
 
+def seen_before(geometry_to: dict, geometry_from: dict, flow: np.ndarray, hood_row: int) -> np.ndarray:
+    """Which pixels of the destination frame show content that was visible in the source frame: the flow's
+    source point lies inside the source frame (above the hood) and shows the same surface there (the same
+    billboard, or the same street surface). False where the content was out of view, or hidden behind something
+    nearer (disoccluded): no warp of the source frame can bring it back.
+
+    geometry_*: surface / billboard maps ([H, W]) of the two frames; flow: [2, H, W] px (at the destination).
+    -> [H, W] bool."""
+    H, W = geometry_to["surface"].shape
+    u = (np.arange(W) + 0.5)[None, :] - flow[0]
+    v = (np.arange(H) + 0.5)[:, None] - flow[1]
+    inside = (u >= 0) & (u < W) & (v >= 0) & (v < hood_row)
+    j, i = np.clip(np.floor(u).astype(np.int64), 0, W - 1), np.clip(np.floor(v).astype(np.int64), 0, H - 1)
+
+    def identity(g):  # surface code, and which billboard for billboards
+        return g["surface"].astype(np.int64) * 100_000 + np.where(g["surface"] == BILLBOARD, g["billboard"], 0)
+
+    return inside & (identity(geometry_from)[i, j] == identity(geometry_to))
+
+
 # ---------------------------------------------------------------------------------------------------------
 # Motion statistics in patch units (what df3-synth prints)
 # ---------------------------------------------------------------------------------------------------------
@@ -173,7 +193,7 @@ def motion_statistics(cfg: SyntheticCityConfig, patch_size: int = 8, context_str
     H, W = cfg.image_size
     h, w = H // patch_size, W // patch_size
     disp = {"static": [], "objects": []}
-    in_view, seen_pixels, steps, entered_or_left = 0, 0, 0, 0
+    in_view, visible, seen_pixels, steps, entered_or_left = 0, 0, 0, 0, 0
     sizes: dict[str, list[tuple[float, float]]] = {}
     crop = (slice(None), slice(0, h * patch_size), slice(0, w * patch_size))
 
@@ -198,6 +218,7 @@ def motion_statistics(cfg: SyntheticCityConfig, patch_size: int = 8, context_str
             src_v = (np.arange(H) + 0.5)[:, None] - flow[1]
             ok = (src_u >= 0) & (src_u < W) & (src_v >= 0) & (src_v < cam.hood_row)
             in_view += int((ok & scene).sum())
+            visible += int((seen_before(g, box_geometry(cam, plan, s), flow, cam.hood_row) & scene).sum())
             seen_pixels += int(scene.sum())
             for obj in plan.objects:
                 vis = [_visible(cam, obj, k, plan.camera_z[k]) for k in (s, t)]
@@ -213,7 +234,8 @@ def motion_statistics(cfg: SyntheticCityConfig, patch_size: int = 8, context_str
     return {"patch_size": patch_size, "grid": [h, w], "context_stride": context_stride,
             "static": _summary(disp["static"]), "objects": _summary(disp["objects"]),
             "object_steps": steps, "enter_or_leave_share": entered_or_left / max(steps, 1),
-            "in_view_share": in_view / max(seen_pixels, 1), "object_size_cells": size_stats}  # fmt: skip
+            "in_view_share": in_view / max(seen_pixels, 1), "visible_share": visible / max(seen_pixels, 1),
+            "object_size_cells": size_stats}  # fmt: skip
 
 
 def _visible(cam: Camera, obj: Billboard, t: int, camera_z: float) -> bool:
@@ -244,10 +266,11 @@ def format_statistics(stats: dict) -> str:
         row("static world", stats["static"]), row("moving objects", stats["objects"]),
         f"  object steps with an object entering or leaving the view: {100 * stats['enter_or_leave_share']:.1f}% "
         f"of {stats['object_steps']}",
-        f"  share of the next context frame's scene pixels that were in view: {100 * stats['in_view_share']:.1f}%",
+        f"  share of the next context frame's scene pixels that were in view: {100 * stats['in_view_share']:.1f}%; "
+        f"visible (in view and not hidden behind something nearer): {100 * stats.get('visible_share', float('nan')):.1f}%",
         f"  median visible object size (width x height, cells): {sizes}",
     ])  # fmt: skip
 
 
-__all__ = ["Camera", "ray_cast", "box_geometry", "true_flow", "motion_statistics", "format_statistics",
+__all__ = ["Camera", "ray_cast", "box_geometry", "true_flow", "seen_before", "motion_statistics", "format_statistics",
            "draw_order", "billboards", "SNIPPET_LENGTH"]  # fmt: skip
