@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: help install test demo lint clean
+.PHONY: help install test demo tables lint clean
 
 help:  ## list targets
 	@grep -E '^[a-z]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-8s %s\n", $$1, $$2}'
@@ -22,6 +22,9 @@ test: $(STAMP)  ## run the test suite (CPU, under 10 minutes)
 
 demo: $(STAMP)  ## run the whole pipeline on the embedded default (synthetic world, shipped small ViT)
 	$(BIN)/df3-demo
+
+tables: $(STAMP)  ## the paper's Tables II and III on the embedded default (12 stage-2 runs, about 80 min on CPU)
+	BIN=$(BIN) bash experiments/tables.sh
 
 lint: $(STAMP)  ## ruff
 	$(BIN)/ruff check src tests

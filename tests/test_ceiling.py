@@ -83,3 +83,9 @@ def test_label_ceilings_compare_the_same_cells_and_grow_with_the_horizon():
         assert set(r["l1"]) == {"copy_last", "warp_cells", "warp_pixels_then_pool"}
         assert all(0 < v < 2 for v in r["l1"].values())
     assert mid["l1"]["copy_last"] > short["l1"]["copy_last"]  # further ahead, more has changed
+    for scope in ("all", "seen"):  # mIoU of the same rows: the cells' own shares bound every cell row
+        rows = short["scores"][scope]
+        assert all(rows["oracle_cells"]["miou"] >= rows[k]["miou"] for k in ("copy_last", "warp_cells"))
+    # the exact warp recovers nearly all of what was visible, far less of the whole frame
+    assert short["scores"]["seen"]["warp_pixels"]["miou"] > 85 > short["scores"]["all"]["warp_pixels"]["miou"]
+    assert 0.6 < short["visible_share"] < 1.0

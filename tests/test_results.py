@@ -15,7 +15,7 @@ def test_table2_has_a_row_per_fusion_shortcut_and_nce_weight():
     runs = [_run("warp_xcorr", 70.0, True), _run("concat", 60.0), _run("warp_xcorr", 65.0, True, nce=0.0),
             _run("concat", 50.0, False), _run("warp_xcorr", 66.0, False)]
     header, body = report_tables(runs)["table2_fusion"]
-    assert header == ["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU"]
+    assert header == ["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU", "runs", "half-range mIoU / MO"]
     assert [r[:4] for r in body] == [["concat", "yes", "0.5", 60.0], ["warp_xcorr", "yes", "0.5", 70.0],
                                      ["warp_xcorr", "yes", "0", 65.0], ["concat", "no", "0.5", 50.0],
                                      ["warp_xcorr", "no", "0.5", 66.0]]
@@ -30,3 +30,14 @@ def test_results_say_at_which_resolution_they_were_scored(tmp_path):
     rows = [{**rows[0], "label_size": [768, 1536]}]
     write_results(tmp_path / "model", rows, {"forecasting": {"data": {"score_at": "model"}}})  # a demo's configs
     assert "Scored at 768×1536: the model's input resolution" in (tmp_path / "model" / "results.md").read_text()
+
+
+def test_a_row_run_under_several_seeds_is_averaged_and_shows_its_spread():
+    runs = [_run("warp_xcorr", 70.0), _run("warp_xcorr", 66.0), _run("warp_xcorr", 68.0), _run("concat", 60.0)]
+    for r, radii in zip(runs, ([1, 2], [1, 2], [1, 2], None)):
+        if radii:
+            r["config"]["fusion"]["radii"] = radii
+    body = report_tables(runs)["table2_fusion"][1]
+    assert body[0] == ["concat", "yes", "0.5", 60.0, 30.0, 1, "–"]
+    assert body[1] == ["warp_xcorr", "yes", "0.5", 68.0, 34.0, 3, "± 2.0 / ± 1.0"]
+    assert report_tables(runs)["table3_radius"][1] == [["r={1, 2}", 68.0, 34.0, 3, "± 2.0 / ± 1.0"]]

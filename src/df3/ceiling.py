@@ -36,12 +36,24 @@ import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
 from df3.data import synthetic as S
-from df3.data.cityscapes import IGNORE_INDEX, LABEL_ID_TO_TRAIN_ID, CityscapesSequences
+from df3.data.cityscapes import (
+    CLASS_NAMES,
+    IGNORE_INDEX,
+    LABEL_ID_TO_TRAIN_ID,
+    MOVING_CLASS_IDS,
+    CityscapesSequences,
+)
 from df3.data.datamodule import collate
 from df3.fusion.warp import warp
 from df3.lit.common import stitch
 from df3.lit.forecasting import patch_cosine
-from df3.metrics import SegmentationMetrics, bootstrap_gap_closed, sample_confusions
+from df3.metrics import (
+    SegmentationMetrics,
+    bootstrap_gap_closed,
+    labels_at,
+    sample_confusions,
+    scores_from_confusion,
+)
 from df3.results import gap_closed
 
 ROWS = ("oracle", "copy_last", "warp_ego", "warp_true", "df3")
@@ -169,14 +181,27 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             "seen": {"share": seen_pixels[0] / max(seen_pixels[1], 1), "gap_closed": spread(confusions_seen)}}
 
 
+LABEL_ROWS = ("oracle_cells", "copy_last", "warp_cells", "warp_pixels_then_pool", "copy_last_pixels", "warp_pixels")
+
+
 def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: int = 16, patch: int = 8,
                    to_t: int = S.ANNOTATED_INDEX, steps: int = 1, stride: int = 3) -> dict:  # fmt: skip
-    """The same question on the exact labels, no backbone: how close do per-cell class shares of frame ``to_t``
-    come from the last context frame's, moved by the true flow at cell resolution (what the feature ceilings and
-    MACF's warp do) or at pixel resolution then pooled? Mean L1 distance of the [20, h, w] class shares (0 =
-    identical, 2 = disjoint), over the first ``snippets`` snippets of ``split``; ``steps`` context strides ahead."""
+    """The same question on the exact labels, no backbone: how close does frame ``to_t`` come from the last
+    context frame's labels, moved by the true flow at cell resolution (what the feature ceilings and MACF's warp
+    do) or at pixel resolution? Over the first ``snippets`` snippets of ``split``, ``steps`` context strides ahead:
+
+    - ``l1``: mean L1 distance of the per-cell class shares [20, h, w] to frame ``to_t``'s (0 identical, 2 disjoint);
+    - ``scores``: mIoU / MO-mIoU at the frame's resolution of each row, on all pixels and on the pixels visible in
+      the source frame (``seen``, seen_before). Cell rows are per-cell class shares upsampled like a prediction
+      (df3.metrics.labels_at): ``oracle_cells`` (frame to_t's own shares: the best any per-cell read-out can do),
+      ``copy_last``, ``warp_cells`` (shares warped by the cell-averaged flow), ``warp_pixels_then_pool``; pixel
+      rows are scored as they are: ``copy_last_pixels``, ``warp_pixels`` (the exact labels warped by the exact
+      flow, whose oracle is 100)."""
     cam, from_t = S.Camera.of(world), to_t - steps * stride
     dist: dict[str, list[float]] = {"copy_last": [], "warp_cells": [], "warp_pixels_then_pool": []}
+    K = len(CLASS_NAMES)
+    confusions = {scope: {k: torch.zeros(K, K, dtype=torch.long) for k in LABEL_ROWS} for scope in ("all", "seen")}
+    visible = [0, 0]
 
     def shares(label: torch.Tensor) -> torch.Tensor:  # trainIds [H, W] (255 -> 19) -> per-pixel one-hot [1, 20, H, W]
         return F.one_hot(label.long().clamp(max=19), 20).permute(2, 0, 1)[None].float()
@@ -184,16 +209,58 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
     for index in range(snippets):
         r = S.renderer_of(world, split, index)
         frames = {t: r.frame(t) for t in (from_t, to_t)}
+        y = torch.from_numpy(LABEL_ID_TO_TRAIN_ID[frames[to_t]["label"]]).long()  # [H, W]
         src, dst = (shares(torch.from_numpy(LABEL_ID_TO_TRAIN_ID[frames[t]["label"]])) for t in (from_t, to_t))
-        flow = torch.from_numpy(S.true_flow(cam, r.plan, frames[to_t], to_t, from_t))[None]  # [1, 2, H, W] px
+        pixel_flow = S.true_flow(cam, r.plan, frames[to_t], to_t, from_t)
+        flow = torch.from_numpy(pixel_flow)[None]  # [1, 2, H, W] px
         target = F.avg_pool2d(dst, patch)
         moved = {"copy_last": F.avg_pool2d(src, patch),
                  "warp_cells": warp(F.avg_pool2d(src, patch), F.avg_pool2d(flow, patch) / patch),
                  "warp_pixels_then_pool": F.avg_pool2d(warp(src, flow), patch)}  # fmt: skip
         for name, cells in moved.items():
             dist[name].append(float((cells - target).abs().sum(1).mean()))
+        preds = {"oracle_cells": labels_at(target[:, :K], y.shape)[0],
+                 **{k: labels_at(v[:, :K], y.shape)[0] for k, v in moved.items()},
+                 "copy_last_pixels": src[0, :K].argmax(0), "warp_pixels": warp(src, flow)[0, :K].argmax(0)}
+        seen = torch.from_numpy(S.seen_before(frames[to_t], frames[from_t], pixel_flow, cam.hood_row))
+        labelled = y != IGNORE_INDEX
+        visible[0] += int((seen & labelled).sum())
+        visible[1] += int(labelled.sum())
+        for scope, keep in (("all", labelled), ("seen", labelled & seen)):
+            for name, pred in preds.items():
+                confusions[scope][name] += torch.bincount(y[keep] * K + pred[keep], minlength=K * K).view(K, K)
+    scores = {scope: {name: {k: float(v) for k, v in scores_from_confusion(cm, CLASS_NAMES, MOVING_CLASS_IDS).items()
+                             if k in ("miou", "mo_miou")} for name, cm in rows.items()}
+              for scope, rows in confusions.items()}  # fmt: skip
     return {"split": split, "snippets": snippets, "patch": patch, "from_t": from_t, "to_t": to_t,
-            "l1": {k: sum(v) / len(v) for k, v in dist.items()}}
+            "l1": {k: sum(v) / len(v) for k, v in dist.items()}, "scores": scores,
+            "visible_share": visible[0] / max(visible[1], 1)}
+
+
+def format_label_ceilings(result: Mapping) -> str:
+    """The label ceilings as a table: mIoU / MO-mIoU and the share of the copy-last -> oracle gap each row closes
+    (cell rows against oracle_cells, pixel rows against the exact labels, 100), on all and on visible pixels."""
+    r = result
+    lines = [f"label ceilings, t+{(r['to_t'] - r['from_t']) // 3} (frame {r['from_t']} -> {r['to_t']}), {r['snippets']} "
+             f"{r['split']} snippets, {r['patch']}-px cells; 'visible': the {100 * r['visible_share']:.1f} % of "
+             f"labelled pixels whose content was visible in frame {r['from_t']}",
+             "| row | mIoU | MO-mIoU | gap closed % | visible: mIoU | MO-mIoU | gap closed % | L1 of cell shares |",
+             "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+
+    def closed(scope: str, name: str) -> str:
+        rows = r["scores"][scope]
+        top, base = ((rows["oracle_cells"], rows["copy_last"]) if "pixels" not in name or name.endswith("pool")
+                     else ({"miou": 100.0, "mo_miou": 100.0}, rows["copy_last_pixels"]))
+        if name in ("oracle_cells", "copy_last", "copy_last_pixels"):
+            return "–"
+        return " / ".join(f"{100 * (rows[name][k] - base[k]) / max(top[k] - base[k], 1e-9):.0f}" for k in ("miou", "mo_miou"))
+
+    for name in LABEL_ROWS:
+        a, v = r["scores"]["all"][name], r["scores"]["seen"][name]
+        l1 = r["l1"].get(name)
+        lines.append(f"| {name} | {a['miou']:.1f} | {a['mo_miou']:.1f} | {closed('all', name)} | {v['miou']:.1f} | "
+                     f"{v['mo_miou']:.1f} | {closed('seen', name)} | {'–' if l1 is None else f'{l1:.3f}'} |")
+    return "\n".join(lines)
 
 
 def format_ceilings(result: Mapping) -> str:
@@ -242,10 +309,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     if args.labels:
         results = [label_ceilings(S.default_config(), args.split, args.labels, steps=k) for k in (1, 3)]
-        for r in results:
-            print(f"t+{(r['to_t'] - r['from_t']) // 3} ({r['from_t']} -> {r['to_t']}), {r['snippets']} {r['split']} "
-                  f"snippets, mean L1 of per-cell class shares: "
-                  + ", ".join(f"{k} {v:.3f}" for k, v in r["l1"].items()))
+        print("\n\n".join(format_label_ceilings(r) for r in results))
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=2))
         return

@@ -112,6 +112,20 @@ def _cfg(run: Mapping, *keys, default=None):
     return node
 
 
+SPREAD_HEADER = ["runs", "half-range mIoU / MO"]
+
+
+def _over_seeds(rows: Sequence[Mapping]) -> list:
+    """[mean mIoU, mean MO-mIoU, runs, half-range] of one table row's runs (several seeds, or one run)."""
+    def mean(key):
+        values = [r[key] for r in rows if r.get(key) is not None]
+        return (sum(values) / len(values), (max(values) - min(values)) / 2) if values else (None, None)
+
+    (miou, dm), (mo, dmo) = mean("miou"), mean("mo_miou")
+    spread = "–" if len(rows) < 2 or dm is None else f"± {dm:.1f} / ± {dmo:.1f}" if dmo is not None else f"± {dm:.1f}"
+    return [miou, mo, len(rows), spread]
+
+
 def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[list]]]:
     """Tables I (main results), II (fusion ablation) and III (radius ablation) from a set of runs."""
     ok = [r for r in runs if "rows" in r]
@@ -131,26 +145,28 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
     tables["table1_main"] = (["method", "fusion", "short mIoU", "short MO-mIoU", "mid mIoU", "mid MO-mIoU",
                               "GFLOPs", "latency (ms)", "peak mem (MB)", "params"], t1)
     # Table II: fusion modes, short-term DF³; one row per (fusion, f_T shortcut, λ_nce), so that both readings of
-    # the ablation (fusion.shortcut) and the loss.lambda_nce=0 row sit in one table.
+    # the ablation (fusion.shortcut) and the loss.lambda_nce=0 row sit in one table. Runs of one row under other
+    # seeds are averaged, and the row says how many and how far apart they were (the spread a ranking must beat).
     order = ["concat", "attn", "warp", "xcorr", "warp_xcorr"]
-    t2 = {}
+    t2: dict[tuple, list[Mapping]] = {}
     for run in ok:
         name, row = _cfg(run, "fusion", "name"), _row(run, "df3", "short")
         if name and row:
             shortcut, nce = bool(_cfg(run, "fusion", "shortcut", default=True)), _cfg(run, "loss", "lambda_nce")
-            t2[(name, shortcut, nce)] = [name, "yes" if shortcut else "no", "–" if nce is None else f"{nce:g}",
-                                         row.get("miou"), row.get("mo_miou")]
+            t2.setdefault((name, shortcut, nce), []).append(row)
     rank = lambda k: (not k[1], order.index(k[0]) if k[0] in order else 99, -(k[2] or 0))  # noqa: E731
-    tables["table2_fusion"] = (["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU"],
-                               [t2[k] for k in sorted(t2, key=rank)])
+    tables["table2_fusion"] = (["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU", *SPREAD_HEADER],
+                               [[k[0], "yes" if k[1] else "no", "–" if k[2] is None else f"{k[2]:g}",
+                                 *_over_seeds(t2[k])] for k in sorted(t2, key=rank)])  # fmt: skip
     # Table III: radius sets of the cross-correlation, short-term DF³.
-    t3 = {}
+    t3: dict[tuple, list[Mapping]] = {}
     for run in ok:
         radii, row = _cfg(run, "fusion", "radii"), _row(run, "df3", "short")
         if radii is not None and row and _cfg(run, "fusion", "name") in ("xcorr", "warp_xcorr"):
-            key = tuple(radii)
-            t3[key] = ["r={" + ", ".join(map(str, key)) + "}", row.get("miou"), row.get("mo_miou")]
-    tables["table3_radius"] = (["radius set", "mIoU", "MO-mIoU"], [t3[k] for k in sorted(t3, key=lambda k: (len(k), k))])
+            t3.setdefault(tuple(radii), []).append(row)
+    tables["table3_radius"] = (["radius set", "mIoU", "MO-mIoU", *SPREAD_HEADER],
+                               [["r={" + ", ".join(map(str, k)) + "}", *_over_seeds(t3[k])]
+                                for k in sorted(t3, key=lambda k: (len(k), k))])  # fmt: skip
     return tables
 
 
