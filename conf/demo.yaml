@@ -1,13 +1,13 @@
 # df3-demo (make demo): the whole pipeline on the embedded default, on a CPU.
-# Every stage is df3-train composed with experiment=demo plus the stage overrides below; add your own to all
-# stages with 'demo.overrides=["data.synthetic.seed=3"]' (e.g. another world, faster objects).
+# Every stage is df3-train composed with experiment=demo plus the stage overrides below. This file composes the
+# same groups as df3-train (conf/train.yaml), so what you type goes to every stage as it would to df3-train:
+#   df3-demo data.synthetic.seed=3        # another world
+#   df3-demo fusion=xcorr                 # another fusion
+# (demo.* keys configure the demo itself; 'demo.overrides=[...]' is the same as typing them.)
 defaults:
+  - train
   - _self_
-  - paths: default
-  - hydra: default
 
-stage:
-  name: demo
 demo:
   output_dir: outputs/demo
   pretrain: false           # true: retrain the small backbone from scratch first (experiment=pretrain_tiny), then stage 1

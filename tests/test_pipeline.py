@@ -268,8 +268,8 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
     """df3-demo end to end on a much smaller preset: both stages, the rows, floors, efficiency and figures."""
     small = [*TINY, "backbone.model_kwargs.depth=4", f"paths.data_dir={data_dir}", "schedule.segmentation.epochs=1", "schedule.forecasting.epochs=1",
              "schedule.segmentation.val_every=1", "schedule.forecasting.val_every=1"]
-    overrides = "demo.overrides=[" + ",".join(f'"{o}"' for o in small) + "]"
-    out = run_cli("df3-demo", overrides, "demo.output_dir=demo", "demo.segmenter_ckpt=null", cwd=tmp_path).stdout
+    # typed as df3-train overrides on df3-demo's own command line: they reach every stage
+    out = run_cli("df3-demo", *small, "demo.output_dir=demo", "demo.segmenter_ckpt=null", cwd=tmp_path).stdout
     assert "floors:" in out and "Oracle" in out
     demo = tmp_path / "demo"
     results = json.loads((demo / "results.json").read_text())
@@ -277,7 +277,7 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
         (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
     assert {c["floor"].split(" ")[0] for c in results["floors"]} == {"finishes", "oracle", "copy-last", "warp_true",
                                                                     "DF³"}
-    assert len(results["floors"]) == 11 and "torch threads" in out and "rollout supervision" in results["extensions"]
+    assert len(results["floors"]) == 13 and "torch threads" in out and "rollout supervision" in results["extensions"]
     assert results["efficiency"]["df3"]["gflops"] > results["efficiency"]["copy_last"]["gflops"] > 0
     # the headroom rows: f_T warped by the world's true motion, read out by the same segmenter
     assert [c["horizon"] for c in results["warp_ceilings"]] == ["short", "mid"]

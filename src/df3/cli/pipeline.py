@@ -74,7 +74,7 @@ def run_demo(cfg: DictConfig) -> dict:
     out = Path(d.output_dir).resolve()
     ckpt_dir = out / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
-    common = list(d.overrides)
+    common = [*d.overrides, *_user_overrides()]
     configs = {}
 
     if d.pretrain:
@@ -128,6 +128,17 @@ def run_demo(cfg: DictConfig) -> dict:
     if d.strict and not all(c["met"] for c in checks):
         sys.exit(1)
     return {"rows": rows, "floors": checks}
+
+
+def _user_overrides() -> list[str]:
+    """The df3-train overrides typed on df3-demo's command line (everything but demo.* and hydra.*): they go to
+    every stage, after the stage's own, as they would to df3-train."""
+    from hydra.core.hydra_config import HydraConfig
+
+    if not HydraConfig.initialized():  # run_demo called from Python
+        return []
+    own = ("demo.", "hydra.", "hydra/")
+    return [o for o in HydraConfig.get().overrides.task if not o.lstrip("+~").startswith(own)]
 
 
 def _extensions(run_cfg: Mapping) -> str:
