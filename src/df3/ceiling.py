@@ -84,7 +84,8 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
     world = S.SyntheticCityConfig.from_dict(cfg["synthetic"])
     snippets = snippet_index(world)
     ds = CityscapesSequences(cfg["root"], split, "eval", horizon=horizon, image_size=cfg["image_size"],
-                             num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False)
+                             num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False,
+                             actions=bool(cfg.get("actions")))
     if tuple(ds.image_size) != tuple(world.image_size):
         raise ValueError(f"warp ceilings need data.image_size == data.synthetic.image_size (the trajectories are in "
                          f"the written frames' pixels); got {ds.image_size} and {world.image_size}")
@@ -98,7 +99,6 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
         context, layout = module.encode_clip(batch, "frames")  # [B', T, N, C]
         if layout.num_windows != 1:
             raise ValueError("warp ceilings are computed on whole frames (one window)")
-        steps = batch["target_frames"].shape[1]
         last_target = {**batch, "target_frames": batch["target_frames"][:, -1:],
                        "target_frame_ids": batch["target_frame_ids"][:, -1:]}
         target = module.encode_clip(last_target, "target_frames")[0][:, 0]
@@ -111,8 +111,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             from_t = int(batch["context_frame_ids"][b, -1]) - offset
             for name, flow in cell_flows(world, *split_index, to_t, from_t, patch).items():
                 flows[name].append(flow)
-        tokens = {"oracle": target, "copy_last": last,
-                  "df3": module.forecaster.rollout(context, steps)[:, -1]}
+        tokens = {"oracle": target, "copy_last": last, "df3": module.rollout_batch(batch, context, 1)[:, -1]}
         last_map = last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2)  # [B, C, h, w]
         for name, flow in flows.items():
             moved = warp(last_map, torch.cat(flow).to(last_map))

@@ -9,6 +9,15 @@ to the last block's output space, while the target is the un-normalised residual
 Also here: the autoregressive ``rollout``, every-step supervision in one pass (``forward_all``) and the streaming
 path (``StreamingContext``, ``stream_push``, ``forecast_stream``). ``python -m df3.forecaster --report`` prints the
 numbers quoted in docs/forecaster.md.
+
+Action conditioning (``model.action``, df3's extension; docs/actions.md): ``off`` is the paper's observation-only
+model, exactly; ``queries`` adds an embedding of the step's action (displacement m, heading change rad:
+df3.data.vehicle) to every prediction query before the terminal blocks; ``fusion`` FiLM-modulates the fusion's
+flow branch and gate with it (df3.fusion.base). Either way the action enters after the context pass, so K
+candidate actions share one context pass (``rollout_candidates``, ``forecast_candidates``), and a new action model
+starts as the observation-only one (the embedding's last layer is zero). Every entry point takes one action per
+forecast step: ``forward(context, action [B, A])``, ``rollout(context, steps, actions [B, steps, A])``,
+``forward_all(frames, actions [B, T, A])``, ``forecast_stream(state, action [B, A])``.
 """
 
 from __future__ import annotations
@@ -21,9 +30,22 @@ from torch import nn
 
 from df3.attention import ContextKV, context_block, context_kv, query_block
 from df3.backbone import FrozenViT, param_count
+from df3.data.vehicle import ACTION_DIM, ACTION_NAMES
 from df3.fusion import build_fusion
+from df3.fusion.layers import ActionEmbedding
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
+ACTION_PLACEMENTS = ("off", "queries", "fusion")  # model.action: where the action of a forecast step enters
+
+
+def action_placement(value) -> str:
+    """``model.action`` as a name; YAML 1.1 reads a bare ``off`` as False, so False and None mean ``off``."""
+    name = "off" if value is None or value is False else str(value)
+    if name not in ACTION_PLACEMENTS:
+        raise ValueError(f"model.action={value!r}; expected one of {ACTION_PLACEMENTS} (off: observation only, the "
+                         "paper; queries: an action embedding on the prediction queries; fusion: FiLM of the "
+                         "fusion's flow branch and gate)")
+    return name
 
 
 @dataclass
@@ -78,12 +100,18 @@ class DF3Forecaster(nn.Module):
         compile: ``torch.compile`` the terminal-block passes (each block's context rows and query rows):
             False (default), True (torch.compile's defaults) or a dict of torch.compile keyword arguments,
             e.g. ``{mode: max-autotune}``. The same results; what it gains is measured on a GPU only.
+        action: where the action of each forecast step enters: ``off`` (default: observation only, the paper's
+            model and its state dict exactly), ``queries`` or ``fusion`` (module doc; ``ACTION_PLACEMENTS``).
+        action_scale: what one unit of each action component is for the embedding (metres, radians).
+        action_hidden_dim: width of the action embedding's hidden layer.
     """
 
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
                  fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02,
-                 compile: bool | Mapping = False):
+                 compile: bool | Mapping = False, action: str = "off", action_scale: tuple[float, ...] = (2.0, 0.1),
+                 action_hidden_dim: int = 64):
         super().__init__()
+        self.action = action_placement(action)
         if context_attention not in CONTEXT_ATTENTION:
             raise ValueError(f"model.context_attention={context_attention!r}; expected one of {CONTEXT_ATTENTION}")
         if num_context < 2:
@@ -99,7 +127,11 @@ class DF3Forecaster(nn.Module):
         self.prediction_queries = nn.Parameter(torch.empty(self.num_tokens, dim))
         nn.init.trunc_normal_(self.prediction_queries, std=query_init_std, a=-2 * query_init_std,
                               b=2 * query_init_std)
-        self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context)
+        action_dim = ACTION_DIM if self.action == "fusion" else 0
+        self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context, action_dim,
+                                   action_scale)
+        if self.action == "queries":  # built after everything else: the other parameters draw as with action=off
+            self.action_embedding = ActionEmbedding(ACTION_DIM, int(action_hidden_dim), dim, action_scale)
         self.compile_options = compile_options(compile, "model.compile")
         wrap = (lambda fn: fn) if self.compile_options is None else (
             lambda fn: torch.compile(fn, **self.compile_options))
@@ -116,6 +148,25 @@ class DF3Forecaster(nn.Module):
             raise ValueError(f"{what}: N={shape[-2]} tokens, but the forecaster works at image_size="
                              f"{self.image_size} (grid {self.grid}, {self.num_prefix} prefix) = {self.num_tokens}")
 
+    @property
+    def conditioned(self) -> bool:
+        """Whether this forecaster takes an action per forecast step (``model.action`` != off)."""
+        return self.action != "off"
+
+    def _check_action(self, action: torch.Tensor | None, shape: tuple[int, ...], what: str) -> None:
+        """``action`` must be given (of ``shape`` + [A]) exactly when the forecaster is conditioned."""
+        if not self.conditioned:
+            if action is not None:
+                raise ValueError(f"{what}: got actions, but this forecaster has model.action=off (observation only)")
+            return
+        if action is None:
+            raise ValueError(f"{what}: model.action={self.action} needs the action of every forecast step "
+                             f"({'x'.join(map(str, shape))} x {ACTION_DIM}: {', '.join(ACTION_NAMES)}); training and "
+                             "evaluation read them from the vehicle files with data.actions=true")
+        if tuple(action.shape) != (*shape, ACTION_DIM):
+            raise ValueError(f"{what}: actions of shape {tuple(action.shape)}, expected {(*shape, ACTION_DIM)} "
+                             f"({', '.join(ACTION_NAMES)} per step)")
+
     def _check_context(self, context: torch.Tensor, num_frames: int | None = None) -> None:
         self._check_tokens(context, "context", 4)
         T = self.num_context if num_frames is None else num_frames
@@ -124,10 +175,13 @@ class DF3Forecaster(nn.Module):
                              f"{self.num_context}{' plus the target' if num_frames is not None else ''})")
 
     # --- the structured pass ------------------------------------------------------------------------------
-    def _queries(self, batch: int, device) -> tuple[torch.Tensor, object]:
-        """Prediction queries [B, N, C] with their cell's position (abs. embedding or RoPE), prefix none."""
+    def _queries(self, batch: int, device, action: torch.Tensor | None = None) -> tuple[torch.Tensor, object]:
+        """Prediction queries [B, N, C] with their cell's position (abs. embedding or RoPE), prefix none; with
+        model.action=queries plus the embedding of the step's action [B, A], the same for every query."""
         pos = self.backbone.positions(self.grid, device=device)
         q = self.backbone.add_positions(self.prediction_queries.expand(batch, -1, -1), pos, self.grid)
+        if action is not None and self.action == "queries":
+            q = q + self.action_embedding(action)[:, None]
         return q, self.backbone.rope(pos, self.grid)
 
     def context_kvs(self, context_tokens: torch.Tensor, num_frames: int, mode: str,
@@ -160,61 +214,115 @@ class DF3Forecaster(nn.Module):
         kvs = list(self.context_kvs(context_tokens, num_frames, mode, states if keep_states else None))
         return kvs, states
 
-    def query_pass(self, kvs: Iterable[ContextKV], batch: int) -> torch.Tensor:
+    def query_pass(self, kvs: Iterable[ContextKV], batch: int, action: torch.Tensor | None = None) -> torch.Tensor:
         """The query rows: prediction queries through every terminal block, attending to [queries ; context].
 
         ``kvs`` in block order: a list, or ``context_kvs`` itself, so that each block's context runs just before
         its query rows and its keys/values are dropped after them (same result, a quarter of the memory at four
-        terminal blocks).
+        terminal blocks). ``action`` [B, A]: the step's action (read by model.action=queries).
         """
         q = rope = None
         for blk, kv in zip(self.backbone.terminal_blocks, kvs, strict=True):
             if q is None:
-                q, rope = self._queries(batch, kv.k.device)
+                q, rope = self._queries(batch, kv.k.device, action)
             q = self._query_block(blk, q, rope, kv)
             del kv
         return q  # [B, N, C]
 
-    def structured_pass(self, context: torch.Tensor, keep_context_states: bool = False):
+    def structured_pass(self, context: torch.Tensor, keep_context_states: bool = False,
+                        action: torch.Tensor | None = None):
         """Terminal-block outputs of the queries [B, N, C] (and the context states after every block, if asked)."""
-        # context: [B, T, N, C]
+        # context: [B, T, N, C]; action: [B, A] or None
         self._check_context(context)
         states = [] if keep_context_states else None
         kvs = self.context_kvs(context.flatten(1, 2), context.shape[1], self.context_attention, states)
-        return self.query_pass(kvs, context.shape[0]), states
+        return self.query_pass(kvs, context.shape[0], action), states
 
-    def _readout(self, q: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
-        # q: [B, N, C] query outputs; context: [B, T, N, C] -> forecast L1 tokens [B, N, C]
+    def _readout(self, q: torch.Tensor, context: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        # q: [B, N, C] query outputs; context: [B, T, N, C]; action: [B, A] or None -> forecast L1 tokens [B, N, C]
         P = self.num_prefix
-        patch, prefix = self.fusion(q[:, P:], q[:, :P], context)
+        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action == "fusion" else None)
         return torch.cat([prefix, patch], 1)
 
     # --- forecasting -------------------------------------------------------------------------------------
-    def forward(self, context: torch.Tensor) -> torch.Tensor:
-        """Forecast frame T+1. context: [B, T, N, C] L1 tokens -> forecast [B, N, C], same layout."""
-        q, _ = self.structured_pass(context)
-        return self._readout(q, context)
+    def forward(self, context: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+        """Forecast frame T+1. context: [B, T, N, C] L1 tokens (action: [B, A], the step's, when conditioned)
+        -> forecast [B, N, C], same layout."""
+        self._check_action(action, tuple(context.shape[:1]), "forward(context, action)")
+        q, _ = self.structured_pass(context, action=action)
+        return self._readout(q, context, action)
 
-    def rollout(self, context: torch.Tensor, steps: int) -> torch.Tensor:
+    def rollout(self, context: torch.Tensor, steps: int, actions: torch.Tensor | None = None) -> torch.Tensor:
         """Autoregressive forecasts: append each forecast, drop the oldest frame. -> [B, steps, N, C].
 
-        Runs on the streaming path, so in frame mode each step adds only one frame's context pass.
+        Runs on the streaming path, so in frame mode each step adds only one frame's context pass. ``actions``
+        [B, steps, A] (when conditioned): step k's forecast takes ``actions[:, k]``.
         """
         # context: [B, T, N, C]
         self._check_context(context)
         if steps < 1:
             raise ValueError(f"rollout steps={steps}: expected >= 1")
+        self._check_action(actions, (context.shape[0], steps), "rollout(context, steps, actions)")
         state = self.init_stream()
         for t in range(context.shape[1]):
             self.stream_push(state, context[:, t])
         forecasts = []
         for step in range(steps):
-            forecasts.append(self.forecast_stream(state))
+            forecasts.append(self.forecast_stream(state, None if actions is None else actions[:, step]))
             if step < steps - 1:
                 self.stream_push(state, forecasts[-1])
         return torch.stack(forecasts, 1)
 
-    def forward_all(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def rollout_candidates(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Imagine before acting: rollouts of K candidate action sequences from one context.
+
+        context: [B, T, N, C]; actions: [B, K, steps, A] -> [B, K, steps, N, C], equal to K ``rollout`` calls
+        (``forecast_candidates`` on this context's stream).
+        """
+        self._check_context(context)
+        state = self.init_stream()
+        for t in range(context.shape[1]):
+            self.stream_push(state, context[:, t])
+        return self.forecast_candidates(state, actions)
+
+    def forecast_candidates(self, state: StreamingContext, actions: torch.Tensor) -> torch.Tensor:
+        """K candidate action sequences from the stream's last T frames -> [B, K, steps, N, C].
+
+        The context pass of the first step is the stream's, done once and shared by the K candidates (in frame
+        mode it is the cached per-frame keys/values); the K query passes, fusions and read-outs run as one batch
+        of B * K. Later steps append each candidate's own forecast, so from step 2 on every candidate adds its own
+        context pass (one frame's in frame mode). actions: [B, K, steps, A].
+        """
+        if not self.conditioned:
+            raise ValueError("forecast_candidates: this forecaster has model.action=off; candidate actions need an "
+                             "action-conditioned model (model.action=queries or fusion)")
+        if not state.ready:
+            raise ValueError(f"forecast_candidates: the stream holds {len(state.frames)} frame(s), the forecaster "
+                             f"needs model.num_context={self.num_context}")
+        context = state.context()  # [B, T, N, C]
+        B = context.shape[0]
+        if actions.dim() != 4:
+            raise ValueError(f"forecast_candidates: actions of shape {tuple(actions.shape)}, expected "
+                             f"[B={B}, K, steps, {ACTION_DIM}]")
+        K, steps = actions.shape[1:3]
+        self._check_action(actions, (B, K, steps), "forecast_candidates(state, actions)")
+        flat = actions.flatten(0, 1)  # [B*K, steps, A], candidate-minor like repeat_interleave
+        if self.context_attention == "frame":
+            kvs = [ContextKV.cat([frame[i] for frame in state.kv]) for i in range(len(state.kv[0]))]
+        else:
+            kvs = list(self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention))
+        rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731  [B, ...] -> [B*K, ...]
+        q = self.query_pass([ContextKV(rep(kv.k), rep(kv.v)) for kv in kvs], B * K, flat[:, 0])
+        forecasts = [self._readout(q, rep(context), flat[:, 0])]
+        if steps > 1:
+            branch = StreamingContext(self.num_context, self.context_attention, [rep(f) for f in state.frames],
+                                      [[ContextKV(rep(kv.k), rep(kv.v)) for kv in frame] for frame in state.kv])
+            for step in range(1, steps):
+                self.stream_push(branch, forecasts[-1])
+                forecasts.append(self.forecast_stream(branch, flat[:, step]))
+        return torch.stack(forecasts, 1).unflatten(0, (B, K))
+
+    def forward_all(self, frames: torch.Tensor, actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Every-step supervision (the paper's E_t over t = 1..T) in one context pass.
 
         frames: [B, T+1, N, C] = the T context frames then the target. Returns ``(forecasts, targets)``, both
@@ -223,18 +331,22 @@ class DF3Forecaster(nn.Module):
         (at t = 0 the two latest frames coincide: no motion). Context rows attend per frame (frame mode) or
         frame-causally (joint and causal mode: frame j sees frames <= j, so that no step sees the future). In frame
         and causal mode the last step equals ``forward``; in joint mode it differs, because ``forward``'s context
-        attends across all T frames: a joint model trains on a context it is not evaluated on.
+        attends across all T frames: a joint model trains on a context it is not evaluated on. ``actions``
+        [B, T, A] (when conditioned): step t's, frame t to frame t + 1.
         """
         self._check_context(frames, self.num_context + 1)
         B, T = frames.shape[0], self.num_context
+        self._check_action(actions, (B, T), "forward_all(frames, actions)")
         context, N = frames[:, :T], frames.shape[2]
         mode = "frame" if self.context_attention == "frame" else "causal"
         kvs, _ = self.context_pass(context.flatten(1, 2), T, mode)
         q = torch.stack([self.query_pass([ContextKV(kv.k[:, :, :(t + 1) * N], kv.v[:, :, :(t + 1) * N])
-                                          for kv in kvs], B) for t in range(T)], 1)  # [B, T, N, C]
+                                          for kv in kvs], B, None if actions is None else actions[:, t])
+                         for t in range(T)], 1)  # [B, T, N, C]
         steps = torch.arange(T, device=frames.device)
         window = (steps[:, None] + steps[None, :] - (T - 1)).clamp(min=0)  # [T steps, T frames]
-        forecasts = self._readout(q.flatten(0, 1), context[:, window].flatten(0, 1)).unflatten(0, (B, T))
+        forecasts = self._readout(q.flatten(0, 1), context[:, window].flatten(0, 1),
+                                  None if actions is None else actions.flatten(0, 1)).unflatten(0, (B, T))
         return forecasts, frames[:, 1:]
 
     # --- streaming ---------------------------------------------------------------------------------------
@@ -258,17 +370,19 @@ class DF3Forecaster(nn.Module):
             state.kv = [*state.kv, kvs][-self.num_context:]
         return state
 
-    def forecast_stream(self, state: StreamingContext) -> torch.Tensor:
-        """Forecast the frame after the stream's last T frames -> [B, N, C]; equals ``forward(state.context())``."""
+    def forecast_stream(self, state: StreamingContext, action: torch.Tensor | None = None) -> torch.Tensor:
+        """Forecast the frame after the stream's last T frames -> [B, N, C]; equals ``forward(state.context())``
+        (``action`` [B, A]: the step's, when conditioned)."""
         if not state.ready:
             raise ValueError(f"forecast_stream: the stream holds {len(state.frames)} frame(s), the forecaster "
                              f"needs model.num_context={self.num_context}")
         context = state.context()
+        self._check_action(action, tuple(context.shape[:1]), "forecast_stream(state, action)")
         if self.context_attention == "frame":
             kvs = [ContextKV.cat([frame[i] for frame in state.kv]) for i in range(len(state.kv[0]))]
         else:
             kvs = self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention)
-        return self._readout(self.query_pass(kvs, context.shape[0]), context)
+        return self._readout(self.query_pass(kvs, context.shape[0], action), context, action)
 
     # --- parameters --------------------------------------------------------------------------------------
     def trainable_parameters(self) -> list[nn.Parameter]:
@@ -280,7 +394,7 @@ class DF3Forecaster(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"grid={self.grid}, num_context={self.num_context}, context_attention={self.context_attention}, "
-                f"fusion={self.fusion.name}, trainable={self.num_trainable_parameters()}, "
+                f"fusion={self.fusion.name}, action={self.action}, trainable={self.num_trainable_parameters()}, "
                 f"backbone={param_count(self.backbone)}")
 
 

@@ -318,7 +318,7 @@ def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: i
     with torch.no_grad():
         context, layout = module.encode_clip(batch, "frames")  # [B*nw, T, N, C]
         target = module.encode_clip(batch, "target_frames")[0][:, -1]  # [B*nw, N, C]
-        forecast = module.forecaster.rollout(context, batch["target_frames"].shape[1])[:, -1]
+        forecast = module.rollout_batch(batch, context, layout.num_windows)[:, -1]
 
         def segment(tokens):
             return stitch(module.segmenter.semantic_logits(tokens, module.window), layout).argmax(1)

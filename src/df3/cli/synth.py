@@ -3,6 +3,8 @@
     df3-synth [root=data/synthetic_city-<id>] [seed=0] [num_sequences.train=48] [label_all_frames=true] ...
     df3-synth stats_only=true [patch_size=8] [context_stride=3]   # the motion statistics alone, from the plans
     df3-synth bench=true            # also print dataloader samples/s for forecasting batches
+    df3-synth counterfactual=true   # also the counterfactual set: every val snippet driven as logged, braking to a
+                                    # stop and at twice the speed after its context (<root>/counterfactual/)
 
 Every run prints the world's statistics in patch units (patch_size: the backbone's patch, 8 for the shipped
 small ViT; 16 on the paper's DINOv3 at 768x768 windows): per-cell displacement per context step of the static
@@ -27,10 +29,11 @@ from df3.data.synthetic import (
     generate,
     motion_statistics,
     world_dir_name,
+    write_counterfactuals,
 )
 
 DATA_DIR = "data"  # the default root is data/<world_dir_name(config)>, where df3-train's data=synthetic looks
-CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride"}
+CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride", "counterfactual"}
 
 
 def _yaml_defaults() -> dict:
@@ -49,7 +52,8 @@ def parse(argv: Sequence[str]) -> tuple[SyntheticCityConfig, dict]:
     if bad:
         raise SystemExit(f"df3-synth: arguments must be key=value, got {bad}; see `df3-synth --help`")
     overrides = OmegaConf.from_dotlist(list(argv))
-    options = {"root": None, "bench": False, "stats_only": False, "patch_size": 8, "context_stride": 3}
+    options = {"root": None, "bench": False, "stats_only": False, "patch_size": 8, "context_stride": 3,
+               "counterfactual": False}
     for key in CLI_KEYS & set(overrides):
         options[key] = overrides.pop(key)
     merged = OmegaConf.merge(OmegaConf.create(_yaml_defaults()), overrides)
@@ -68,6 +72,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     cfg, options = parse(argv)
     if not options["stats_only"]:
         root = generate(cfg, options["root"], verbose=True)
+        if options["counterfactual"]:
+            write_counterfactuals(cfg, root, stride=int(options["context_stride"]), verbose=True)
     print(format_statistics(motion_statistics(cfg, int(options["patch_size"]), int(options["context_stride"]))))
     if options["stats_only"]:
         return

@@ -5,12 +5,14 @@ Layout (real Cityscapes, and the synthetic world written by `df3.data.synthetic`
     {root}/leftImg8bit_sequence/{split}/{city}/{city}_{seq:06d}_{frame:06d}_leftImg8bit.png
     {root}/gtFine/{split}/{city}/{city}_{seq:06d}_{frame:06d}_gtFine_labelIds.png   (or _labelTrainIds)
     {root}/gtFine_sequence/{split}/...                                               (optional, every frame)
+    {root}/vehicle_sequence/{split}/{city}/{city}_{seq:06d}_{frame:06d}_vehicle.json (read with actions=True)
 
 Each annotated frame `a` in gtFine defines one snippet, frames a-19 .. a+10, with absolute frame numbers,
 so long continuous runs (several annotated frames under one sequence number) index like any other city.
 `gtFine_sequence` is not part of real Cityscapes: the synthetic world writes labels of every frame there
 when asked to (`label_all_frames`), so that forecasting-mode targets that are not the annotated frame can
-carry labels without being mistaken for annotated frames.
+carry labels without being mistaken for annotated frames. With ``actions=True`` every forecasting and eval item
+also carries the ego's action of each step (df3.data.vehicle: displacement and heading change per step).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ import torch
 from torch.utils.data import Dataset
 
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD, ClipTransform
+from df3.data.vehicle import FPS, VEHICLE_DIR, read_vehicle, spanned_frames, step_actions, vehicle_name
 
 log = logging.getLogger(__name__)
 
@@ -234,7 +237,10 @@ class CityscapesSequences(Dataset):
     `label` [H, W] int64 (trainIds of `target_frame_ids[-1]`; all IGNORE_INDEX when `has_label` is False; with
     `native_label` at the label file's own resolution, e.g. 1024x2048, instead of `image_size`),
     `has_label`, `context_frame_ids` [T], `target_frame_ids` [K], `annotated_frame_id`, `stride`,
-    `city`, `sequence`.
+    `city`, `sequence`; with `actions` (forecasting and eval modes) `actions` [T - 1 + K, 2] float32: step j goes
+    from frame j to frame j + 1 of context + targets (T - 1 context steps, then the K forecast steps), as
+    (displacement m, heading change rad) over the frames it spans (df3.data.vehicle.aggregate); a horizontal flip
+    negates the heading change.
     """
 
     def __init__(
@@ -256,6 +262,7 @@ class CityscapesSequences(Dataset):
         label_frames: str = "annotated",
         num_targets: int = 1,
         native_label: bool = False,
+        actions: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -297,6 +304,7 @@ class CityscapesSequences(Dataset):
             raise ValueError(f"native_label=True with augment=True ({split!r} split, mode {mode!r}): labels kept at "
                              "their own resolution cannot follow a random crop; expected augment=False")
         self.transform = ClipTransform(self.image_size, mean, std, self.augment, crop_scale, flip_prob)
+        self.actions = bool(actions) and mode != "segmentation"  # one frame: no step, no action
 
         snippets = index_snippets(self.root, split)
         frames_dir = self.root / "leftImg8bit_sequence" / split
@@ -305,25 +313,40 @@ class CityscapesSequences(Dataset):
             c: set(os.listdir(frames_dir / c)) if (frames_dir / c).is_dir() else set() for c in cities
         }
         self._sequence_labels = _scan_labels(self.root / "gtFine_sequence" / split)
+        vehicle_dir = self.root / VEHICLE_DIR / split
+        self._vehicles = {c: set(os.listdir(vehicle_dir / c)) if (vehicle_dir / c).is_dir() else set()
+                          for c in cities} if self.actions else {}
         self._annotated_labels = {(s.city, s.sequence, s.annotated): s.label_path for s in snippets}
         self.snippets: list[Snippet] = []
         self.num_skipped = 0
         for snippet in snippets:
             absent = [f for f in self._required_frames(snippet) if frame_name(snippet.city, snippet.sequence, f)
                       not in self._available[snippet.city]]  # fmt: skip
-            if not absent:
+            no_vehicle = [f for f in self._action_frames(snippet) if vehicle_name(snippet.city, snippet.sequence, f)
+                          not in self._vehicles[snippet.city]] if self.actions else []  # fmt: skip
+            if not absent and not no_vehicle:
                 self.snippets.append(snippet)
                 continue
-            first = frames_dir / snippet.city / frame_name(snippet.city, snippet.sequence, absent[0])
-            if missing == "strict":
+            if missing == "strict" and absent:
+                first = frames_dir / snippet.city / frame_name(snippet.city, snippet.sequence, absent[0])
                 raise DatasetError(
                     f"snippet {snippet.city}_{snippet.sequence} (annotated frame {snippet.annotated:06d}) lacks "
                     f"{len(absent)} frame(s) needed by mode {mode!r}, first {first}; pass missing='skip' to "
                     f"skip such snippets"
                 )
+            if missing == "strict":
+                first = vehicle_dir / snippet.city / vehicle_name(snippet.city, snippet.sequence, no_vehicle[0])
+                raise DatasetError(
+                    f"data.actions=true, but snippet {snippet.city}_{snippet.sequence} (annotated frame "
+                    f"{snippet.annotated:06d}) lacks {len(no_vehicle)} vehicle file(s) of the frames its steps "
+                    f"span, first {first}: Cityscapes ships them as {VEHICLE_DIR}/ (the vehicle_sequence package); "
+                    f"a synthetic world written before df3 wrote them gets them from `df3-synth root={self.root}`. "
+                    f"Or set data.actions=false (an observation-only model), or missing='skip'"
+                )
             self.num_skipped += 1
         if self.num_skipped:
-            msg = (f"skipped {self.num_skipped} of {len(snippets)} snippets in {frames_dir} with missing frames "
+            what = "missing frames or vehicle files" if self.actions else "missing frames"
+            msg = (f"skipped {self.num_skipped} of {len(snippets)} snippets in {frames_dir} with {what} "
                    f"(missing='skip')")  # fmt: skip
             log.warning(msg)
             warnings.warn(msg, stacklevel=2)
@@ -339,6 +362,20 @@ class CityscapesSequences(Dataset):
             snippet.annotated, self.horizon, self.eval_stride, self.num_context
         )
         return context + targets
+
+    def _action_frames(self, snippet: Snippet) -> range:
+        """The frames whose vehicle files the items of ``snippet`` may read (``spanned_frames`` of their steps)."""
+        if self.mode == "forecasting":
+            return spanned_frames(list(snippet.frame_ids))
+        context, targets = protocol_frame_ids(snippet.annotated, self.horizon, self.eval_stride, self.num_context)
+        return spanned_frames(context + targets)
+
+    def read_actions(self, snippet: Snippet, frame_ids: list[int]) -> torch.Tensor:
+        """[len(frame_ids) - 1, 2] actions of the steps between ``frame_ids`` (df3.data.vehicle.step_actions)."""
+        folder = self.root / VEHICLE_DIR / self.split / snippet.city
+        odometry = {f: read_vehicle(folder / vehicle_name(snippet.city, snippet.sequence, f))
+                    for f in spanned_frames(frame_ids)}
+        return step_actions(odometry, frame_ids, FPS)
 
     def __len__(self) -> int:
         return len(self.snippets)
@@ -393,7 +430,8 @@ class CityscapesSequences(Dataset):
                     f"label map {label_path} is {label.shape[1]}x{label.shape[0]} (WxH) but its frame "
                     f"{self._frame_path(snippet, target_ids[-1])} is {frame_hw[1]}x{frame_hw[0]}"
                 )
-        frames, label_t = self.transform(images, None if self.native_label else label, rng)
+        params = self.transform.params(images[0].shape[:2], rng)
+        frames, label_t = self.transform.apply(images, None if self.native_label else label, params)
         if self.native_label:  # no augmentation: the file's label as it is
             label_t = None if label is None else torch.from_numpy(label).long()
         if label_t is None:
@@ -412,6 +450,11 @@ class CityscapesSequences(Dataset):
         }
         if self.mode != "segmentation":
             item["target_frames"] = frames[len(context_ids) :]
+        if self.actions:
+            actions = self.read_actions(snippet, context_ids + target_ids)
+            if params.flip:  # the mirrored clip turns the other way
+                actions[:, 1] = -actions[:, 1]
+            item["actions"] = actions
         return item
 
     def __repr__(self) -> str:

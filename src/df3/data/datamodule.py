@@ -69,7 +69,8 @@ class DF3DataModule(L.LightningDataModule):
     validation sets score at, `native` (labels as on disk, the logits upsampled to them: Cityscapes' 1024x2048, as
     DINO-Foresight scores) or `model` (labels resized to `image_size` with nearest neighbour: the fast path).
     Training labels are always at `image_size`. `generate=False`: the synthetic world must already be at `root`
-    (a root read from a checkpoint is never written to).
+    (a root read from a checkpoint is never written to). `actions`: forecasting and eval items carry the ego's
+    action of every step, read from Cityscapes' ``vehicle_sequence/`` (df3.data.vehicle; ``model.action``).
     """
 
     def __init__(
@@ -99,6 +100,7 @@ class DF3DataModule(L.LightningDataModule):
         num_targets: int = 1,
         score_at: str = "model",
         generate: bool = True,
+        actions: bool = False,
     ) -> None:
         super().__init__()
         if source not in SOURCES:
@@ -134,6 +136,7 @@ class DF3DataModule(L.LightningDataModule):
             "train_strides": tuple(int(s) for s in train_strides),
             "eval_stride": int(eval_stride),
             "missing": missing,
+            "actions": bool(actions),
         }
         self.augment = augment
         self.label_frames = label_frames  # train split, segmentation mode: "any" labelled frame per draw
@@ -158,7 +161,8 @@ class DF3DataModule(L.LightningDataModule):
                 f"data.root={str(self.root)!r} holds no synthetic world ({MARKER} missing), and df3 does not write "
                 "data at a root read from a checkpoint (data.generate=false): pass data.root=<dir> on the command "
                 "line (the world is generated there if missing)")
-        ensure_synthetic(self.root, self.synthetic, verbose=verbose)  # with the marker: checks, writes nothing
+        # with the marker: checks (and, when df3 may write here, adds vehicle_sequence/ to a world that lacks it)
+        ensure_synthetic(self.root, self.synthetic, verbose=verbose, write=self.generate)
 
     def setup(self, stage: str | None = None) -> None:
         if self.source == "synthetic":  # cheap when the marker matches; raises on a different world

@@ -126,7 +126,12 @@ class ClipTransform:
         self, images: Sequence[np.ndarray], label: np.ndarray | None, rng: np.random.Generator
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         # images: T x [H, W, 3] uint8, label: [H, W] uint8 -> frames [T, 3, h, w] float32, label [h, w] int64
-        params = self.params(images[0].shape[:2], rng)
+        return self.apply(images, label, self.params(images[0].shape[:2], rng))
+
+    def apply(
+        self, images: Sequence[np.ndarray], label: np.ndarray | None, params: ClipParams
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``__call__`` with the clip's parameters drawn already (a reader that must know whether it flipped)."""
         frames = normalize(
             [apply_to_image(im, params, self.image_size) for im in images], self.mean, self.std
         )

@@ -32,17 +32,28 @@ def _plain(cfg) -> dict:
     return dict(cfg)
 
 
+BUILDER_KEYS = ("self", "dim", "grid", "num_prefix", "num_context", "action_dim", "action_scale")  # not config
+
+
 def build_fusion(cfg: Mapping | None, dim: int, grid: tuple[int, int], num_prefix: int,
-                 num_context: int = 4) -> ContextFusion:
-    """Build a fusion from ``{"name": ..., **hyper-parameters}`` (a dict or a DictConfig; None = warp_xcorr)."""
+                 num_context: int = 4, action_dim: int = 0, action_scale=(2.0, 0.1)) -> ContextFusion:
+    """Build a fusion from ``{"name": ..., **hyper-parameters}`` (a dict or a DictConfig; None = warp_xcorr).
+
+    ``action_dim`` > 0 (the forecaster's ``model.action=fusion``): the variant conditions on the action of the step
+    it forecasts; only variants with a flow branch can (``supports_action``)."""
     cfg = _plain(DEFAULT_FUSION if cfg is None else cfg)
     name = cfg.pop("name", None)
     if name not in FUSIONS:
         raise ValueError(f"fusion.name={name!r} is not a fusion; expected one of {fusion_names()}")
     cls = FUSIONS[name]
-    params = [p for p in inspect.signature(cls.__init__).parameters
-              if p not in ("self", "dim", "grid", "num_prefix", "num_context")]
+    params = [p for p in inspect.signature(cls.__init__).parameters if p not in BUILDER_KEYS]
     unknown = sorted(set(cfg) - set(params))
     if unknown:
         raise ValueError(f"fusion={name}: unknown key(s) {unknown}; {name} takes {params}")
+    if action_dim:
+        if not cls.supports_action:
+            able = sorted(n for n, c in FUSIONS.items() if c.supports_action)
+            raise ValueError(f"model.action=fusion conditions a fusion's flow branch and gate, but fusion={name} has no "
+                             f"flow branch; use fusion={' or fusion='.join(able)}, or model.action=queries")
+        cfg.update(action_dim=int(action_dim), action_scale=tuple(float(s) for s in action_scale))
     return cls(dim, tuple(grid), num_prefix, num_context, **cfg)

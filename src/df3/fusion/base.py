@@ -11,6 +11,13 @@ and is initialised so that an untrained forecaster returns that proposal, i.e. c
 ``shortcut=False`` (``fusion.shortcut=false``) builds a variant as the paper's equations state it, for Table II:
 patch = q + residual, with no f_T - q term and no identity path around an MLP; the residual's last layer still
 starts at zero, so an untrained forecaster returns the queries' own outputs q, not copy-last.
+
+Action conditioning (``model.action=fusion``, df3's extension; the paper names it as future work): a variant with a
+flow branch (``supports_action``) takes the action of the step it forecasts, ``forward(..., action [B, A])``, and
+FiLM-modulates the flow MLP's hidden layer and the gate's logits with it (``ActionFiLM``, zero at init, built
+last so that every other parameter is drawn as in the observation-only variant). The flow of ego motion is, to
+first order, the camera's displacement times a per-cell field that depends on the scene's depth: the FiLM's
+gamma times the hidden layer is that product, learned.
 """
 
 from __future__ import annotations
@@ -46,6 +53,7 @@ class ContextFusion(nn.Module):
     """
 
     name: str = "base"
+    supports_action: bool = False  # model.action=fusion: the variant conditions its flow branch and gate
 
     def __init__(self, dim: int, grid: tuple[int, int], num_prefix: int, num_context: int,
                  hidden_dim: int | None = None, shortcut: bool = True):
@@ -57,10 +65,18 @@ class ContextFusion(nn.Module):
         self.hidden_dim = int(hidden_dim) if hidden_dim else max(1, dim // 2)
         self.prefix = PrefixExtrapolator(dim, self.hidden_dim)
 
-    def forward(self, q_patch: torch.Tensor, q_prefix: torch.Tensor, context: torch.Tensor):
-        # q_patch: [B, hw, C]; q_prefix: [B, P, C]; context: [B, T, N, C] -> patch [B, hw, C], prefix [B, P, C]
+    def forward(self, q_patch: torch.Tensor, q_prefix: torch.Tensor, context: torch.Tensor,
+                action: torch.Tensor | None = None):
+        # q_patch: [B, hw, C]; q_prefix: [B, P, C]; context: [B, T, N, C]; action: [B, A] or None
+        # -> patch [B, hw, C], prefix [B, P, C]
         P = self.num_prefix
-        patch = self.fuse_patch(q_patch, context)
+        if action is None:
+            patch = self.fuse_patch(q_patch, context)
+        elif getattr(self, "action", None) is None:
+            raise ValueError(f"fusion {self.name!r} was built without action conditioning (model.action=fusion "
+                             "builds it), but forward got an action")
+        else:
+            patch = self.fuse_patch(q_patch, context, film=self.action(action))
         prefix = self.prefix(q_prefix, context[:, -1, :P], context[:, -2, :P])
         return patch, prefix
 

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from df3.fusion.base import ContextFusion, register_fusion
-from df3.fusion.layers import MLP, Gate, to_map, to_tokens
+from df3.fusion.layers import MLP, ActionFiLM, Gate, to_map, to_tokens
 
 
 def _normalise(coord: torch.Tensor, size: int) -> torch.Tensor:
@@ -52,17 +52,27 @@ class WarpBranch(nn.Module):
             with torch.no_grad():
                 self.prior.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
 
-    def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
-        # q_patch: [B, hw, C], motion: [B, hw, 2R] or None -> flow [B, hw, 2] = (dx, dy) in patches
+    def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None, film=None) -> torch.Tensor:
+        # q_patch: [B, hw, C], motion: [B, hw, 2R] or None, film: MLP_flow's (gamma, beta) [B, 1, hidden] or None
+        # -> flow [B, hw, 2] = (dx, dy) in patches
         if self.prior is None:
-            return self.mlp_flow(q_patch)
-        return self.prior(motion) + self.mlp_flow(q_patch, motion)
+            return self.mlp_flow(q_patch, film=film)
+        return self.prior(motion) + self.mlp_flow(q_patch, motion, film=film)
 
-    def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None,
+                film=None) -> torch.Tensor:
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]
-        warped = to_tokens(warp(to_map(last, self.grid), to_map(self.flow(q_patch, motion), self.grid)))
+        flow = self.flow(q_patch, motion, film)
+        warped = to_tokens(warp(to_map(last, self.grid), to_map(flow, self.grid)))
         offset = warped - q_patch
         return offset + self.mlp_warp(offset) if self.shortcut else self.mlp_warp(offset)
+
+
+def action_film(fusion: ContextFusion, action_dim: int, action_scale) -> ActionFiLM | None:
+    """The FiLM of a warp fusion's flow MLP (hidden layer) and gate (logits), or None without actions."""
+    if not action_dim:
+        return None
+    return ActionFiLM(action_dim, fusion.hidden_dim, {"flow": fusion.hidden_dim, "gate": fusion.dim}, action_scale)
 
 
 @register_fusion("warp")
@@ -70,15 +80,19 @@ class WarpFusion(ContextFusion):
     """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x) (``shortcut=False``:
     mlp(x), and MLP_warp without its identity path)."""
 
+    supports_action = True
+
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0,
-                 shortcut: bool = True):
+                 shortcut: bool = True, action_dim: int = 0, action_scale=(2.0, 0.1)):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.warp = WarpBranch(dim, self.grid, self.hidden_dim, shortcut=self.shortcut)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim], self.hidden_dim, dim, zero_init=True)
+        self.action = action_film(self, action_dim, action_scale)
 
-    def fuse_patch(self, q_patch, context):
-        # q_patch: [B, hw, C]; context: [B, T, N, C] -> [B, hw, C]
-        m_warp = self.warp(q_patch, self.patches(context)[:, -1])
+    def fuse_patch(self, q_patch, context, film=None):
+        # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None -> [B, hw, C]
+        film = film or {}
+        m_warp = self.warp(q_patch, self.patches(context)[:, -1], film=film.get("flow"))
         fused = m_warp + self.mlp_fuse(m_warp) if self.shortcut else self.mlp_fuse(m_warp)
-        return q_patch + self.gate(q_patch) * fused
+        return q_patch + self.gate(q_patch, film.get("gate")) * fused

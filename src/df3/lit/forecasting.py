@@ -2,7 +2,8 @@
 
 Validation scores the paper's rows on the same samples in one pass: oracle (task queries on the true
 target features), copy-last (on the last context frame) and DF³ (on the forecast; t+3 autoregressively),
-all read out by one frozen stage-1 segmenter.
+all read out by one frozen stage-1 segmenter. An action-conditioned forecaster (``model.action`` != off) takes
+the batch's ``actions`` (``data.actions=true``), one per forecast step, in training and validation alike.
 """
 
 from __future__ import annotations
@@ -79,6 +80,9 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
         self.init_stage(cfg)
         self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
                                                   fusion=cfg["fusion"], _convert_="all")
+        if self.forecaster.conditioned and not cfg["data"].get("actions"):
+            raise ValueError(f"model.action={self.forecaster.action} forecasts from the ego's action of every step, "
+                             "read from the vehicle files: set data.actions=true")
         self.loss = hydra.utils.instantiate(cfg["loss"], num_prefix_tokens=self.backbone.num_prefix_tokens)
         self.segmenter = None
         if cfg["stage"].get("segmenter_cfg"):  # frozen: it reads oracle, copy-last and DF³ alike
@@ -118,16 +122,37 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
             return flat.unflatten(0, windows.shape[:2]), layout
         return self.backbone.encode_context(windows), layout
 
+    def batch_actions(self, batch: Mapping, num_windows: int) -> torch.Tensor | None:
+        """The batch's actions, one row per window like ``encode_clip``: [B', T - 1 + K, A] (step j: frame j to
+        j + 1 of context + targets), or None for an observation-only forecaster (which ignores them)."""
+        if not self.forecaster.conditioned:
+            return None
+        if "actions" not in batch:
+            raise ValueError(f"model.action={self.forecaster.action} needs the ego's action of every forecast step, "
+                             "but the batch has no 'actions': set data.actions=true (the reader then reads "
+                             "vehicle_sequence/)")
+        return batch["actions"].repeat_interleave(num_windows, 0)
+
+    def rollout_batch(self, batch: Mapping, context: torch.Tensor, num_windows: int) -> torch.Tensor:
+        """The forecasts of every target step of ``batch`` from its encoded context [B', T, N, C], autoregressively,
+        with the batch's actions when the forecaster is conditioned -> [B', K, N, C]."""
+        steps = batch["target_frames"].shape[1]
+        actions = self.batch_actions(batch, num_windows)
+        return self.forecaster.rollout(context, steps, None if actions is None else actions[:, -steps:])
+
     # --- training ----------------------------------------------------------------------------------------
     def training_step(self, batch, batch_idx):
-        context, _ = self.encode_clip(batch, "frames")  # [B', T, N, C]
+        context, layout = self.encode_clip(batch, "frames")  # [B', T, N, C]
         target, _ = self.encode_clip(batch, "target_frames")  # [B', K, N, C]
+        actions = self.batch_actions(batch, layout.num_windows)  # [B', T - 1 + K, A] or None
+        T, K = context.shape[1], target.shape[1]
         if self.loss.supervise == "all":
-            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1))
+            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
+                                                     None if actions is None else actions[:, :T])
         elif self.loss.supervise == "rollout":
-            pred, true = self.forecaster.rollout(context, target.shape[1]), target
+            pred, true = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:]), target
         else:
-            pred, true = self.forecaster(context), target[:, 0]
+            pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1]), target[:, 0]
         losses = self.loss(pred, true)
         if self.loss.lambda_task:
             losses["task"] = self.task_distillation(pred, true)
@@ -151,10 +176,9 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         horizon = self.horizons[dataloader_idx]
         context, layout = self.encode_clip(batch, "frames")  # [B', T, N, C]
-        steps = batch["target_frames"].shape[1]
         target = self.encode_clip({**batch, "target_frames": batch["target_frames"][:, -1:],
                                    "target_frame_ids": batch["target_frame_ids"][:, -1:]}, "target_frames")[0][:, 0]
-        forecast = self.forecaster.rollout(context, steps)[:, -1]  # the scored frame (t+1 or t+3)
+        forecast = self.rollout_batch(batch, context, layout.num_windows)[:, -1]  # the scored frame (t+1 or t+3)
         tokens = {"oracle": target, "copy_last": context[:, -1], "df3": forecast}
         npt = self.backbone.num_prefix_tokens
         bsz = batch["frames"].shape[0]

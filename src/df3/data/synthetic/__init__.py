@@ -12,7 +12,9 @@ paper's 48x48-patch windows (docs/data.md; ``df3-synth`` prints the statistics).
 - ``config``: SyntheticCityConfig (everything that decides the bytes) and the world's folder name;
 - ``plan``: street layout, ego path and object trajectories in metres (cheap; separate random streams);
 - ``geometry``: camera, ray casting, billboards, the true flow between two frames, motion statistics;
-- ``render``: textures, sprites, frames; ``write``: the Cityscapes-layout tree, atomic and deterministic.
+- ``render``: textures, sprites, frames; ``write``: the Cityscapes-layout tree (with the camera's odometry as
+  Cityscapes' vehicle files), atomic and deterministic;
+- ``counterfactual``: the val snippets driven another way after their context (stop, twice the speed).
 """
 
 from df3.data.synthetic.config import (
@@ -22,6 +24,13 @@ from df3.data.synthetic.config import (
     default_config,
     world_dir_name,
     world_id,
+)
+from df3.data.synthetic.counterfactual import (
+    ALTERNATIVES,
+    alternative_speed,
+    counterfactual_root,
+    divergence_frame,
+    write_counterfactuals,
 )
 from df3.data.synthetic.geometry import Camera, box_geometry, format_statistics, motion_statistics, true_flow
 from df3.data.synthetic.plan import (
@@ -36,6 +45,7 @@ from df3.data.synthetic.render import SnippetRenderer, render_snippet, renderer_
 from df3.data.synthetic.write import MARKER, ensure_synthetic, generate, snippet_location
 
 __all__ = [
+    "ALTERNATIVES", "alternative_speed", "counterfactual_root", "divergence_frame", "write_counterfactuals",
     "ANNOTATED_INDEX", "FORMAT_VERSION", "MARKER", "OBJECT_CLASSES", "SNIPPET_LENGTH", "Billboard", "Camera",
     "SnippetPlan", "SnippetRenderer", "SyntheticCityConfig", "all_sequences", "box_geometry", "default_config",
     "ensure_synthetic", "format_statistics", "generate", "motion_statistics", "plan_of", "render_snippet",

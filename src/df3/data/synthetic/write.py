@@ -1,6 +1,12 @@
 """Writing a world in the Cityscapes layout, safely: the tree is built in ``<root>.tmp-<pid>`` with its
 completion marker ``df3_synthetic.json`` and renamed into place; PNGs with a fixed compression level, so equal
-configs give identical bytes."""
+configs give identical bytes.
+
+The camera's odometry is written as Cityscapes writes its vehicle's, one ``vehicle_sequence/.../*_vehicle.json``
+per frame (df3.data.vehicle): ``speed`` in m/s at the world's 17 fps (``ego_speed`` [m/frame] x 17: the camera's
+motion from this frame to the next), ``yawRate`` 0 (the street is straight, the camera never turns), the GPS and
+temperature keys constant. A finished world of the same format written before df3 wrote these files gets them
+added by ``generate`` (one more folder, renamed into place)."""
 
 from __future__ import annotations
 
@@ -17,12 +23,15 @@ import numpy as np
 from df3.data.cityscapes import DatasetError, frame_name, label_name
 from df3.data.synthetic.config import FORMAT_VERSION, SyntheticCityConfig
 from df3.data.synthetic.geometry import motion_statistics
-from df3.data.synthetic.plan import ANNOTATED_INDEX, SNIPPET_LENGTH, all_sequences
+from df3.data.synthetic.plan import ANNOTATED_INDEX, SNIPPET_LENGTH, all_sequences, plan_of
 from df3.data.synthetic.render import render_snippet
+from df3.data.vehicle import FPS, VEHICLE_DIR, vehicle_name, vehicle_record
 
 log = logging.getLogger(__name__)
 
 MARKER = "df3_synthetic.json"
+# the vehicle keys that do not describe the camera's motion: constant (a straight street, no GPS, a mild day)
+VEHICLE_CONSTANTS = {"gpsHeading": 0.0, "gpsLatitude": 0.0, "gpsLongitude": 0.0, "outsideTemperature": 15.0}
 
 
 def snippet_location(cfg: SyntheticCityConfig, split: str, index: int) -> tuple[str, str, int]:
@@ -42,13 +51,29 @@ def _write_png(path: Path, image: np.ndarray, level: int) -> None:
     path.write_bytes(data.tobytes())
 
 
-def _write_snippet(cfg: SyntheticCityConfig, split: str, index: int, root: Path) -> None:
+def write_vehicles(cfg: SyntheticCityConfig, split: str, index: int, root: Path,
+                   ego_speed: np.ndarray | None = None) -> None:
+    """The 30 ``*_vehicle.json`` files of one snippet under ``root/vehicle_sequence/{split}/{city}/``: the logged
+    drive, or the drive of ``ego_speed`` ([30] m/frame, a counterfactual)."""
+    city, seq, start = snippet_location(cfg, split, index)
+    folder = root / VEHICLE_DIR / split / city
+    folder.mkdir(parents=True, exist_ok=True)
+    speed = plan_of(cfg, split, index, ego_speed).ego_speed  # [30] m/frame
+    for t in range(SNIPPET_LENGTH):
+        (folder / vehicle_name(city, seq, start + t)).write_text(vehicle_record(speed[t] * FPS, 0.0,
+                                                                               VEHICLE_CONSTANTS))
+
+
+def write_snippet(cfg: SyntheticCityConfig, split: str, index: int, root: Path,
+                  ego_speed: np.ndarray | None = None) -> None:
+    """One snippet's frames, labels and vehicle files under ``root`` in the Cityscapes layout; ``ego_speed``
+    ([30] m/frame) drives it another way among the same objects (df3.data.synthetic.counterfactual)."""
     city, seq, start = snippet_location(cfg, split, index)
     frames_dir = root / "leftImg8bit_sequence" / split / city
     labels_dir, all_labels_dir = root / "gtFine" / split / city, root / "gtFine_sequence" / split / city
     for d in (frames_dir, labels_dir) + ((all_labels_dir,) if cfg.label_all_frames else ()):
         d.mkdir(parents=True, exist_ok=True)
-    for t, (rgb, lab) in enumerate(render_snippet(cfg, split, index)):
+    for t, (rgb, lab) in enumerate(render_snippet(cfg, split, index, ego_speed)):
         frame = start + t
         _write_png(frames_dir / frame_name(city, seq, frame), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                    cfg.png_compression)  # fmt: skip
@@ -56,6 +81,29 @@ def _write_snippet(cfg: SyntheticCityConfig, split: str, index: int, root: Path)
             _write_png(labels_dir / label_name(city, seq, frame), lab, cfg.png_compression)
         if cfg.label_all_frames:
             _write_png(all_labels_dir / label_name(city, seq, frame), lab, cfg.png_compression)
+    write_vehicles(cfg, split, index, root, ego_speed)
+
+
+def _add_vehicles(cfg: SyntheticCityConfig, root: Path, verbose: bool) -> None:
+    """Give a finished world written before df3 wrote odometry its ``vehicle_sequence/``, atomically: built in
+    ``vehicle_sequence.tmp-<pid>`` and renamed into place (the same bytes a fresh world holds)."""
+    _clean_leftovers(root / VEHICLE_DIR)
+    tmp = root / f"{VEHICLE_DIR}.tmp-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        for split, index in all_sequences(cfg):
+            write_vehicles(cfg, split, index, tmp)
+        (tmp / VEHICLE_DIR).mkdir(exist_ok=True)  # a world without snippets still gets the folder
+        try:
+            os.replace(tmp / VEHICLE_DIR, root / VEHICLE_DIR)
+        except OSError:
+            if not (root / VEHICLE_DIR).is_dir():  # another process finished first
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    if verbose:
+        print(f"added {VEHICLE_DIR}/ (the camera's odometry) to {root}")
 
 
 def _read_marker(root: Path) -> dict | None:
@@ -117,7 +165,9 @@ def generate(cfg: SyntheticCityConfig | Mapping | None, root: str | Path, verbos
     cfg = SyntheticCityConfig.from_dict(cfg)
     root = Path(root).expanduser().absolute()
     if _check_existing(root, cfg):
-        if verbose:
+        if not (root / VEHICLE_DIR).is_dir():
+            _add_vehicles(cfg, root, verbose)
+        elif verbose:
             print(f"{root} already holds this synthetic world ({MARKER} matches); nothing to do")
         return root
     root.parent.mkdir(parents=True, exist_ok=True)
@@ -131,8 +181,9 @@ def generate(cfg: SyntheticCityConfig | Mapping | None, root: str | Path, verbos
     cv2.setNumThreads(0)
     try:
         counts = {}
+        (tmp / VEHICLE_DIR).mkdir()
         for split, index in all_sequences(cfg):
-            _write_snippet(cfg, split, index, tmp)
+            write_snippet(cfg, split, index, tmp)
             counts[split] = counts.get(split, 0) + 1
         stats = motion_statistics(cfg)
         marker = {"format": FORMAT_VERSION, "config": cfg.to_dict(), "sequences": counts, "motion": stats}
@@ -156,7 +207,13 @@ def generate(cfg: SyntheticCityConfig | Mapping | None, root: str | Path, verbos
 
 
 def ensure_synthetic(
-    root: str | Path, cfg: SyntheticCityConfig | Mapping | None = None, verbose: bool = False
+    root: str | Path, cfg: SyntheticCityConfig | Mapping | None = None, verbose: bool = False, write: bool = True
 ) -> Path:
-    """Generate the world at `root` unless that exact world is already there (used by prepare_data)."""
-    return generate(cfg, root, verbose=verbose)
+    """Generate the world at `root` unless that exact world is already there (used by prepare_data).
+    ``write=False``: only check that `root` holds it (raises otherwise); nothing is written."""
+    if write:
+        return generate(cfg, root, verbose=verbose)
+    root = Path(root).expanduser().absolute()
+    if not _check_existing(root, SyntheticCityConfig.from_dict(cfg)):
+        raise DatasetError(f"{root} holds no synthetic world ({MARKER} missing), and writing was not allowed")
+    return root
