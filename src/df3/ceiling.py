@@ -26,6 +26,7 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
@@ -52,17 +53,21 @@ def snippet_index(cfg: S.SyntheticCityConfig) -> dict[tuple[str, str, int], tupl
 
 
 @functools.lru_cache(maxsize=128)
-def _frame_geometry(world_json: str, split: str, index: int, t: int) -> tuple[S.SnippetPlan, dict]:
+def _frame_geometry(world_json: str, split: str, index: int, t: int,
+                    ego_speed: tuple[float, ...] | None = None) -> tuple[S.SnippetPlan, dict]:
     """(plan, surface / depth / billboard maps) of one rendered frame; cached: both horizons score frame 19."""
-    renderer = S.renderer_of(S.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index)
+    speed = None if ego_speed is None else np.array(ego_speed)
+    renderer = S.renderer_of(S.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index, speed)
     return renderer.plan, renderer.frame(t)
 
 
 def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
-               patch: int) -> dict[str, torch.Tensor]:  # fmt: skip
+               patch: int, ego_speed: np.ndarray | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
     """The flows of frame ``to_t`` since ``from_t`` that the two warp rows use, averaged over each patch cell, in
-    cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}."""
-    plan, geometry = _frame_geometry(json.dumps(world.to_dict(), sort_keys=True), split, index, to_t)
+    cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}. ``ego_speed`` ([30] m/frame): the camera driven
+    that way instead of as logged (a counterfactual drive: warp_ego is then f_T moved by the commanded motion)."""
+    speed = None if ego_speed is None else tuple(float(v) for v in ego_speed)
+    plan, geometry = _frame_geometry(json.dumps(world.to_dict(), sort_keys=True), split, index, to_t, speed)
     cam = S.Camera.of(world)
     return {name: F.avg_pool2d(torch.from_numpy(S.true_flow(cam, plan, geometry, to_t, from_t,
                                                              ego_only=name == "warp_ego"))[None], patch) / patch

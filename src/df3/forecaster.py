@@ -403,7 +403,8 @@ class DF3Forecaster(nn.Module):
 # --------------------------------------------------------------------------------------------------------
 
 
-def _flops(fn, *args) -> int:
+def flops_of(fn, *args) -> int:
+    """FLOPs of ``fn(*args)`` as torch's FlopCounterMode counts them (2 per multiply-add)."""
     from torch.utils.flop_counter import FlopCounterMode
 
     with FlopCounterMode(display=False) as counter:
@@ -460,15 +461,15 @@ def report(repeats: int = 20, threads: int | None = None) -> dict:
         out["vitb_backbone"] = param_count(bb)
         out["vitb_queries"] = fc.prediction_queries.numel()
         out["vitb_fusion"] = param_count(fc.fusion, trainable_only=True)
-        out["vitb_gflops_forward"] = _flops(fc, ctx) / 1e9
-        out["vitb_gflops_forward_all"] = _flops(fc.forward_all, torch.empty(1, fc.num_context + 1, *ctx.shape[2:])) / 1e9
-        out["vitb_gflops_encode"] = _flops(bb.encode, torch.empty(1, 3, 768, 768)) / 1e9
+        out["vitb_gflops_forward"] = flops_of(fc, ctx) / 1e9
+        out["vitb_gflops_forward_all"] = flops_of(fc.forward_all, torch.empty(1, fc.num_context + 1, *ctx.shape[2:])) / 1e9
+        out["vitb_gflops_encode"] = flops_of(bb.encode, torch.empty(1, 3, 768, 768)) / 1e9
         fc_frame = DF3Forecaster(bb, (768, 768), fusion=fusion, **{**model, "context_attention": "frame"})
-        out["vitb_gflops_forward_frame"] = _flops(fc_frame, ctx) / 1e9
+        out["vitb_gflops_forward_frame"] = flops_of(fc_frame, ctx) / 1e9
         state = fc_frame.init_stream()
         for t in range(fc_frame.num_context - 1):
             fc_frame.stream_push(state, ctx[:, t])
-        out["vitb_gflops_stream_step_frame"] = _flops(
+        out["vitb_gflops_stream_step_frame"] = flops_of(
             lambda: fc_frame.forecast_stream(fc_frame.stream_push(state, ctx[:, -1]))) / 1e9
     if threads:
         torch.set_num_threads(threads)
@@ -485,7 +486,7 @@ def report(repeats: int = 20, threads: int | None = None) -> dict:
             if i >= 3:
                 times.append(time.perf_counter() - t0)
     out["tiny_forward_ms_median"] = 1e3 * statistics.median(times)
-    out["tiny_gflops_forward"] = _flops(fc, ctx) / 1e9
+    out["tiny_gflops_forward"] = flops_of(fc, ctx) / 1e9
     out["xcorr_peak_mib"] = _xcorr_peak_heap_mib()
     out["xcorr_unfold_mib"] = sum((2 * r + 1) ** 2 for r in (1, 2, 4, 8)) * 48 * 48 * 768 * 4 / 2**20
     out["tiny_trainable"] = fc.num_trainable_parameters()

@@ -153,3 +153,28 @@ def bootstrap_gap_closed(confusions: Mapping[str, torch.Tensor], method: str, me
     q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
     low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)
     return {"value": closed(None), "low": low, "high": high, "draws": int(values.numel()), "level": level}
+
+
+def bootstrap_difference(confusions: Mapping[str, torch.Tensor], method: str, baseline: str, metric: str,
+                         draws: int = 1000, seed: int = 0, level: float = 0.95) -> dict:  # fmt: skip
+    """``metric(method) - metric(baseline)`` in points on the same samples, with its paired bootstrap interval.
+
+    confusions: {method: [S, K, K], baseline: [S, K, K]} per-sample confusion matrices of the same S samples;
+    each draw resamples the samples with replacement, the same draw for both. -> {"value", "low", "high",
+    "draws", "level"}: an interval that excludes 0 says which one is better beyond the sampling spread.
+    """
+    if metric not in ("miou", "mo_miou"):
+        raise ValueError(f"bootstrap_difference: metric={metric!r}; expected 'miou' or 'mo_miou'")
+
+    def diff(index: torch.Tensor | None) -> float:
+        a, b = ((confusions[m] if index is None else confusions[m][index]).sum(0) for m in (method, baseline))
+        return float(scores_from_confusion(a, CLASS_NAMES, MOVING_CLASS_IDS)[metric]
+                     - scores_from_confusion(b, CLASS_NAMES, MOVING_CLASS_IDS)[metric])
+
+    S = confusions[method].shape[0]
+    g = torch.Generator().manual_seed(seed)
+    values = torch.tensor([diff(torch.randint(S, (S,), generator=g)) for _ in range(draws)])
+    values = values[~values.isnan()]
+    q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
+    low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)
+    return {"value": diff(None), "low": low, "high": high, "draws": int(values.numel()), "level": level}

@@ -12,6 +12,12 @@ cars will be, rather than where they are.
     result = stream.push(frame)
     result.hooks["cost_map"]   # {0: [8, 16], 1: [8, 16], 3: [8, 16]} (only 0 while warming up)
 
+Imagine before acting (an action-conditioned forecaster, docs/actions.md): push K candidate actions with a frame,
+``stream.push(frame, action, candidates=[K, steps, 2])``; the stream forecasts all K from one shared context pass
+(``DF3Forecaster.forecast_candidates``), and the hook prices each candidate's forecasts, one batch of K maps:
+
+    result.hooks["cost_map"]["candidates"]   # {"costs": {1: [K, 8, 16], 3: [K, 8, 16]}, "score": [K], "best": k}
+
 ``python -m df3.planner --checkpoint outputs/demo/checkpoints --out docs/figures/planner_cost_maps.png`` streams a
 synthetic snippet through it and draws the figure in docs/deployment.md.
 """
@@ -41,7 +47,8 @@ class CostMapPlanner:
         reduce: how a cell pools its pixels' costs: ``mean`` or ``max``.
 
     Called with a ``StreamResult``, it returns ``{0: now, h: forecast at t+h for each horizon}`` (only ``0``
-    while the stream warms up) and keeps it in ``last``.
+    while the stream warms up) and keeps it in ``last``; a result with imagined candidates adds
+    ``"candidates": score_candidates(result)``.
     """
 
     name = "cost_map"
@@ -70,13 +77,23 @@ class CostMapPlanner:
         return self.class_cost.to(class_map.device)[ids]
 
     def cost_map(self, class_map: torch.Tensor) -> torch.Tensor:
-        """[H, W] trainIds -> [rows, cols] cost of each image cell."""
-        cost = self.pixel_cost(class_map)[None, None]  # [1, 1, H, W]
-        return REDUCTIONS[self.reduce](cost, self.grid)[0, 0]
+        """[H, W] trainIds -> [rows, cols] cost of each image cell; [K, H, W] -> [K, rows, cols] (one batch)."""
+        cost = self.pixel_cost(class_map)
+        pooled = REDUCTIONS[self.reduce](cost.reshape(-1, 1, *cost.shape[-2:]), self.grid)  # [K, 1, rows, cols]
+        return pooled.reshape(*cost.shape[:-2], *self.grid)
 
-    def __call__(self, result) -> dict[int, torch.Tensor]:
+    def score_candidates(self, result) -> dict:
+        """Price K imagined candidate actions: their cost maps per horizon {h: [K, rows, cols]}, a score per
+        candidate [K] (the mean cell cost over the cells and horizons: lower is better) and the best one."""
+        costs = {h: self.cost_map(m) for h, m in result.imagined_segmentations.items()}
+        score = torch.stack([c.flatten(1).mean(1) for c in costs.values()]).mean(0)
+        return {"costs": costs, "score": score, "best": int(score.argmin())}
+
+    def __call__(self, result) -> dict:
         maps = {0: result.segmentation, **result.forecast_segmentations}
         self.last = {h: self.cost_map(m) for h, m in maps.items()}
+        if getattr(result, "imagined_segmentations", None):
+            return {**self.last, "candidates": self.score_candidates(result)}
         return self.last
 
 

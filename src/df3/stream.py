@@ -6,6 +6,12 @@ terminal-block keys/values of each frame are cached too). t+1 is ``forecast_stre
 a copy of the stream's context, exactly as ``DF3Forecaster.rollout`` does, so the stream itself only ever holds
 true frames. Until T frames have arrived there is no forecast: a result says it is warming up instead.
 
+An action-conditioned forecaster (``model.action`` != off) takes, with each frame, the ego's commanded action of
+the forecast steps ahead (``push(frame, action=...)``: displacement m and heading change rad per step,
+df3.data.vehicle), and can imagine K candidate actions from the same context (``push(..., candidates=...)``,
+``imagine``): one shared context pass, then the K query passes, fusions and read-outs as one batch; a planner
+hook scores them (``df3.planner.CostMapPlanner``).
+
 Also here: the frame sources ``df3-predict`` reads (a video file or a folder of frames).
 """
 
@@ -25,6 +31,7 @@ import numpy as np
 import torch
 
 from df3.data.transforms import apply_to_image, full_frame, normalize
+from df3.data.vehicle import ACTION_DIM, ACTION_NAMES
 from df3.data.windows import WindowLayout, split_windows, stitch_windows
 
 SIZE_CHANGE_POLICIES = ("resize", "reject")
@@ -53,8 +60,11 @@ class StreamResult:
     Class maps are [H, W] int64 trainIds at the input frame's resolution, on the CPU; features are L1 tokens
     [nw, N, C] (one row per window of the frame), on the stream's device. ``forecasts`` and
     ``forecast_segmentations`` map a horizon (1 = t+1, 3 = t+3) to its forecast; both are empty while warming up.
-    ``timings`` are milliseconds: preprocess, encode, forecast, segmentation, hooks, total.
-    ``hooks`` maps each planner hook's name to what it returned for this result.
+    ``timings`` are milliseconds: preprocess, encode, forecast (imagining candidates included), segmentation,
+    hooks, total. ``hooks`` maps each planner hook's name to what it returned for this result.
+    ``actions`` [steps, A]: the actions the forecasts were made with (conditioned forecasters); ``candidates``
+    [K, steps, A] and ``imagined`` / ``imagined_segmentations`` (horizon -> [K, nw, N, C] / [K, H, W]): the
+    candidate actions pushed with this frame and their forecasts (empty while warming up or without candidates).
     """
 
     frame_index: int
@@ -67,6 +77,10 @@ class StreamResult:
     forecast_segmentations: dict[int, torch.Tensor] = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     hooks: dict[str, Any] = field(default_factory=dict)
+    actions: torch.Tensor | None = None
+    candidates: torch.Tensor | None = None
+    imagined: dict[int, torch.Tensor] = field(default_factory=dict)
+    imagined_segmentations: dict[int, torch.Tensor] = field(default_factory=dict)
 
 
 PlannerHook = Callable[[StreamResult], Any]
@@ -248,23 +262,56 @@ class StreamingForecaster:
             return nullcontext()
         return torch.autocast(self.device.type, dtype=self.autocast_dtype)
 
-    def forecast(self) -> dict[int, torch.Tensor]:
+    def step_actions(self, action: torch.Tensor | np.ndarray | Sequence | None, what: str = "action",
+                     candidates: bool = False) -> torch.Tensor | None:
+        """One action per forecast step up to the largest horizon, on the device: [A] (held for every step) or
+        [steps, A] -> [steps, A]; with ``candidates`` [K, A] or [K, steps, A] -> [K, steps, A]. None stays None."""
+        if action is None:
+            return None
+        if not self.forecaster.conditioned:
+            raise ValueError(f"push({what}=...): this forecaster has model.action=off (observation only); it takes no "
+                             "actions")
+        a = torch.as_tensor(np.asarray(action, dtype=np.float32) if not isinstance(action, torch.Tensor) else action)
+        a = a.float().to(self.device)
+        steps, dims = self.horizons[-1], (1 if candidates else 0)
+        if a.dim() == dims + 1:
+            a = a.unsqueeze(-2).expand(*a.shape[:-1], steps, a.shape[-1])
+        want = ("K, " if candidates else "") + f"{steps}, {ACTION_DIM}"
+        if a.dim() != dims + 2 or tuple(a.shape[-2:]) != (steps, ACTION_DIM):
+            raise ValueError(f"push({what}=...) of shape {tuple(a.shape)}; expected [{want}] (one action per forecast "
+                             f"step up to t+{steps}: {', '.join(ACTION_NAMES)}) or one action held for every step")
+        return a
+
+    def forecast(self, actions: torch.Tensor | None = None) -> dict[int, torch.Tensor]:
         """Forecast L1 tokens [nw, N, C] per horizon from the stream's last T frames; {} while warming up.
 
         Later horizons roll out on a copy of the stream (forecasts appended, oldest frames dropped), so the
-        stream keeps only true frames.
+        stream keeps only true frames. ``actions`` [steps, A] (``step_actions``): the step's action, the same for
+        every window of the frame.
         """
         if not self.state.ready:
             return {}
         state = dataclasses.replace(self.state, frames=list(self.state.frames), kv=list(self.state.kv))
+        nw = self.state.frames[-1].shape[0]
         out = {}
         for step in range(1, self.horizons[-1] + 1):
-            tokens = self.forecaster.forecast_stream(state)
+            action = None if actions is None else actions[step - 1].expand(nw, -1)
+            tokens = self.forecaster.forecast_stream(state, action)
             if step in self.horizons:
                 out[step] = tokens
             if step < self.horizons[-1]:
                 self.forecaster.stream_push(state, tokens)
         return out
+
+    def imagine(self, candidates: torch.Tensor) -> dict[int, torch.Tensor]:
+        """Forecasts under K candidate action sequences from the stream's context: horizon -> [K, nw, N, C]
+        ({} while warming up). candidates: [K, steps, A] (``step_actions(..., candidates=True)``). One context pass
+        (the stream's) serves every candidate: ``DF3Forecaster.forecast_candidates``."""
+        if not self.state.ready:
+            return {}
+        nw = self.state.frames[-1].shape[0]
+        tokens = self.forecaster.forecast_candidates(self.state, candidates.expand(nw, *candidates.shape))
+        return {h: tokens[:, :, h - 1].transpose(0, 1) for h in self.horizons}  # [nw, K, ...] -> [K, nw, N, C]
 
     def segment(self, token_sets: Sequence[torch.Tensor], size: tuple[int, int]) -> list[torch.Tensor]:
         """Class maps [H, W] (int64, CPU) at ``size`` of each L1 token set [nw, N, C], in one segmenter batch.
@@ -280,9 +327,19 @@ class StreamingForecaster:
             maps = np.stack([cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_NEAREST) for m in maps])
         return [torch.from_numpy(m).long() for m in maps]
 
-    def push(self, frame: np.ndarray | torch.Tensor) -> StreamResult:
-        """Add one RGB frame; return its segmentation and, once T frames are in, the forecasts (``StreamResult``)."""
+    def push(self, frame: np.ndarray | torch.Tensor, action=None, candidates=None) -> StreamResult:
+        """Add one RGB frame; return its segmentation and, once T frames are in, the forecasts (``StreamResult``).
+
+        action (conditioned forecasters, required): the ego's commanded action of the steps ahead, [A] or
+        [steps, A] (``step_actions``). candidates: K candidate actions to imagine as well, [K, A] or [K, steps, A].
+        """
         t0 = self._sync()
+        if self.forecaster.conditioned and action is None:
+            raise ValueError(f"push(frame, action=...): this forecaster has model.action={self.forecaster.action}; "
+                             f"give the ego's action of the next steps ({', '.join(ACTION_NAMES)}), e.g. df3-predict "
+                             "actions=<folder of *_vehicle.json | CSV with speed, yawRate>")
+        actions = self.step_actions(action)
+        candidates = self.step_actions(candidates, "candidates", candidates=True)
         image = self._check_size(as_rgb_uint8(frame))
         size = (int(image.shape[0]), int(image.shape[1]))
         windows = self.preprocess(image)  # [nw, 3, h, w]
@@ -291,10 +348,15 @@ class StreamingForecaster:
             tokens = self.backbone.encode(windows)  # [nw, N, C]: the frame's true L1 features, encoded once
             t2 = self._sync()
             self.forecaster.stream_push(self.state, tokens)
-            forecasts = self.forecast()
+            forecasts = self.forecast(actions)
+            imagined = {} if candidates is None else self.imagine(candidates)
             t3 = self._sync()
-            maps = self.segment([tokens, *forecasts.values()], size)
+            sets = [tokens, *forecasts.values(), *(k for h in imagined.values() for k in h)]
+            maps = self.segment(sets, size)
         t4 = self._sync()
+        K = 0 if candidates is None else candidates.shape[0]
+        rest = maps[1 + len(forecasts):]
+        imagined_maps = {h: torch.stack(rest[i * K:(i + 1) * K]) for i, h in enumerate(imagined)}
         have, T = len(self.state.frames), self.num_context
         ready = bool(forecasts)
         message = (f"forecasting {', '.join(f't+{h}' for h in self.horizons)}" if ready
@@ -302,6 +364,7 @@ class StreamingForecaster:
         result = StreamResult(
             frame_index=self.frame_index, ready=ready, message=message, input_size=size, segmentation=maps[0],
             features=tokens, forecasts=forecasts, forecast_segmentations=dict(zip(forecasts, maps[1:])),
+            actions=actions, candidates=candidates, imagined=imagined, imagined_segmentations=imagined_maps,
         )  # fmt: skip
         for hook in self.hooks:
             result.hooks[hook_name(hook)] = hook(result)
@@ -311,15 +374,17 @@ class StreamingForecaster:
         self.frame_index += 1
         return result
 
-    def run(self, frames: Iterable[np.ndarray | torch.Tensor]) -> Iterator[StreamResult]:
-        """``push`` every frame of an iterable, yielding each result."""
+    def run(self, frames: Iterable[np.ndarray | torch.Tensor], actions: Iterable | None = None) -> Iterator[StreamResult]:
+        """``push`` every frame of an iterable (with its action, from an iterable of them), yielding each result."""
+        actions = iter(actions) if actions is not None else None
         for frame in frames:
-            yield self.push(frame)
+            yield self.push(frame, None if actions is None else next(actions))
 
     def describe(self) -> dict:
         return {"image_size": list(self.image_size), "window": list(self.window), "stride": list(self.stride),
                 "num_windows": self.layout.num_windows, "num_context": self.num_context,
                 "horizons": list(self.horizons), "context_attention": self.forecaster.context_attention,
+                "action": self.forecaster.action,
                 "device": str(self.device), "dtype": str(self.autocast_dtype or "float32").removeprefix("torch.")}
 
 

@@ -2,6 +2,11 @@
 
 Writes ``prediction.mp4`` (current segmentation | forecast t+1 | forecast t+3, as overlays on the current frame),
 optionally one PNG per frame, and ``stream.json`` (per-frame readiness and latency, with a median/p90 summary).
+
+An action-conditioned checkpoint (``model.action`` != off) needs ``actions=<folder of *_vehicle.json | CSV>``: one
+odometry row per input frame (speed m/s, yawRate rad/s); the forecast step after frame i takes row i times
+``action_dt`` (seconds between two input frames; default 1 / fps), rows past the end hold the last one
+(df3.data.vehicle.stream_actions).
 """
 
 from __future__ import annotations
@@ -44,6 +49,7 @@ def predict(cfg: DictConfig | dict) -> dict:
     """Run the stream over ``cfg.input``; return what stream.json holds."""
     import cv2
 
+    from df3.data.vehicle import stream_actions
     from df3.lit.common import plain
     from df3.stream import FrameSource, StreamingForecaster, latency_summary
     from df3.viz import stream_frame
@@ -53,23 +59,32 @@ def predict(cfg: DictConfig | dict) -> dict:
     if not checkpoint:
         raise ValueError("df3-predict: give checkpoint_dir=<dir with forecaster.ckpt> or checkpoint=<.ckpt>")
     source = FrameSource(cfg["input"], cfg.get("max_frames"))  # a bad input fails before the model loads
+    odometry, action_dt = _odometry(cfg, source)
     stream = StreamingForecaster.from_checkpoint(checkpoint, horizons=cfg.get("horizons", (1, 3)),
                                                  device=cfg.get("device", "cpu"), dtype=cfg.get("dtype"),
                                                  on_size_change=cfg.get("on_size_change", "resize"))
+    if stream.forecaster.conditioned and odometry is None:
+        raise ValueError(f"df3-predict: {checkpoint} is action-conditioned (model.action={stream.forecaster.action}); "
+                         "give actions=<folder of *_vehicle.json files | CSV with columns speed, yawRate>")
+    if odometry is not None and not stream.forecaster.conditioned:
+        raise ValueError(f"df3-predict: actions={cfg['actions']!r} given, but {checkpoint} is observation-only "
+                         "(model.action=off); drop actions=")
     out = Path(cfg["output"]).expanduser()
     out.mkdir(parents=True, exist_ok=True)
     if cfg.get("png"):
         (out / "frames").mkdir(exist_ok=True)
     fps = float(cfg.get("fps") or source.fps or 10.0)
     report = {"input": str(source.path), "checkpoint": str(checkpoint), "output": str(out), "fps": fps,
-              "stream": stream.describe(), "video": None, "input_size": None, "error": None}
+              "stream": stream.describe(), "video": None, "input_size": None, "error": None,
+              "actions": cfg.get("actions"), "action_dt": action_dt}
     records: list[dict] = []
     writer = None
     try:
         with _progress(cfg.get("progress", True)) as bar:
             task = bar.add_task("frames", total=source.count, status="")
-            for image in source:
-                result = stream.push(image)
+            for i, image in enumerate(source):
+                action = None if odometry is None else stream_actions(odometry, i, stream.horizons[-1], action_dt)
+                result = stream.push(image, action)
                 canvas = cv2.cvtColor(stream_frame(image, result, cfg.get("alpha", 0.5), cfg.get("tile_width"),
                                                    stream.horizons), cv2.COLOR_RGB2BGR)
                 if cfg.get("video", True):
@@ -97,6 +112,26 @@ def predict(cfg: DictConfig | dict) -> dict:
              s["frames"], s["warmup_frames"], s["over"], s.get("total_ms_median", float("nan")),
              s.get("total_ms_p90", float("nan")), out)
     return report
+
+
+def _odometry(cfg: dict, source) -> tuple[object, float | None]:
+    """(odometry [F, 2] of ``cfg.actions`` or None, seconds per input frame) with their checks."""
+    from df3.data.vehicle import OdometryError, read_odometry
+
+    if not cfg.get("actions"):
+        return None, None
+    odometry = read_odometry(cfg["actions"])
+    if source.count is not None and len(odometry) < source.count:
+        raise OdometryError(f"actions={cfg['actions']!r} holds {len(odometry)} row(s), but input={str(source.path)!r} "
+                            f"has {source.count} frame(s): expected one odometry row per frame")
+    dt = cfg.get("action_dt")
+    if dt is None:
+        fps = cfg.get("fps") or source.fps
+        if not fps:
+            raise ValueError(f"df3-predict: input={str(source.path)!r} has no frame rate; give action_dt=<seconds "
+                             "between two input frames> (or fps=) to turn speed and yawRate into actions")
+        dt = 1.0 / float(fps)
+    return odometry, float(dt)
 
 
 @hydra.main(config_path=conf_dir(), config_name="predict", version_base="1.3")

@@ -1,0 +1,77 @@
+"""python -m df3.cli.actions: train observation-only and action-conditioned DF³ on the embedded default and
+measure them (df3.actions; docs/actions.md). Overrides are Hydra's, e.g.
+
+    python -m df3.cli.actions                                     # the measurement docs/actions.md quotes
+    python -m df3.cli.actions 'actions.overrides=[trainer.max_steps=2]' actions.output_dir=/tmp/a   # a smoke run
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig
+
+from df3.config import conf_dir
+
+log = logging.getLogger("df3.actions")
+
+
+def run_actions(cfg: DictConfig) -> dict:
+    from df3.actions import format_measurement, measure, write_measurement
+    from df3.cli.pipeline import _stage
+    from df3.data import synthetic as S
+    from df3.lit.checkpoint import load_forecasting
+
+    t0 = time.time()
+    a = cfg.actions
+    out = Path(a.output_dir).resolve()
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    placements = [str(p) for p in a.placements]
+    if len(set(placements)) != len(placements):
+        raise ValueError(f"actions.placements={placements}: each placement once")
+    modules = {}
+    for placement in placements:
+        saved = out / "checkpoints" / f"forecaster_{placement}.ckpt"
+        if a.get("reuse") and saved.is_file():  # measure again without training again
+            log.info("model.action=%s: reusing %s (actions.reuse=true)", placement, saved)
+            modules[placement] = load_forecasting(saved)[0]
+            continue
+        res = _stage(f"forecasting_{placement}", [*a.forecasting, f"model.action={placement}", *a.overrides,
+                                                  f"stage.segmenter_ckpt={a.segmenter_ckpt}"], out)
+        shutil.copyfile(res["checkpoint"], out / "checkpoints" / f"forecaster_{placement}.ckpt")
+        modules[placement] = res["module"]
+    data = modules[placements[0]].cfg["data"]
+    if a.alternatives:
+        S.write_counterfactuals(data["synthetic"], data["root"], horizons=list(a.horizons),
+                                alternatives=list(dict.fromkeys(["logged", *a.alternatives])),
+                                stride=int(data["eval_stride"]), num_context=int(data["num_context"]), verbose=True)
+    result = measure(modules, "off" if "off" in modules else None, list(a.horizons), list(a.alternatives),
+                     int(a.bootstrap_draws), int(a.batch_size), bool(a.flops))
+    minutes = (time.time() - t0) / 60
+    result.update(minutes=round(minutes, 2), torch_threads=torch.get_num_threads(), placements=placements,
+                  command="python -m df3.cli.actions " + " ".join(_overrides()))
+    header = (f"# action-conditioned DF³ (python -m df3.cli.actions)\n\nworld {data['root']}; placements "
+              f"{placements}; {minutes:.1f} min, {result['torch_threads']} torch threads")
+    write_measurement(result, out, header)
+    print(header + "\n\n" + format_measurement(result), flush=True)
+    return result
+
+
+def _overrides() -> list[str]:
+    from hydra.core.hydra_config import HydraConfig
+
+    return list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+
+
+@hydra.main(config_path=conf_dir(), config_name="actions", version_base="1.3")
+def main(cfg: DictConfig) -> None:
+    run_actions(cfg)
+
+
+if __name__ == "__main__":
+    main()
