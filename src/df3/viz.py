@@ -420,9 +420,21 @@ def planner_figure(checkpoint: str | Path, path: str | Path, input: str | Path |
         first_seq = files[0].name.split("_")[-3]
         files = [f for f in files if f.name.split("_")[-3] == first_seq][-num_frames:]
         frames = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
+        if stream.forecaster.conditioned:  # the logged drive of those frames (docs/actions.md)
+            from df3.data.vehicle import FPS, VEHICLE_DIR, read_vehicle, stream_actions
+
+            root = Path(run_cfg["data"]["root"]) / VEHICLE_DIR / run_cfg["data"]["val_split"] / city.name
+            odometry = np.array([read_vehicle(root / f.name.replace("_leftImg8bit.png", "_vehicle.json"))
+                                 for f in files])
+            actions = [stream_actions(odometry, i, stream.horizons[-1], 1 / FPS) for i in range(len(frames))]
     else:
         frames = list(FrameSource(input, max_frames=num_frames))
-    results = [stream.push(f) for f in frames]
+    if not stream.forecaster.conditioned:
+        actions = [None] * len(frames)
+    elif input is not None:
+        raise ValueError("planner_figure: an action-conditioned checkpoint streams its own world's snippet (with the "
+                         "logged actions); pass no input")
+    results = [stream.push(f, a) for f, a in zip(frames, actions)]
     H = stream.horizons[-1]
     shown = [i for i, r in enumerate(results) if r.ready and i + H < len(results)]
     if not shown:
