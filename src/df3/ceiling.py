@@ -31,6 +31,7 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
@@ -69,17 +70,21 @@ def snippet_index(cfg: S.SyntheticCityConfig) -> dict[tuple[str, str, int], tupl
 
 
 @functools.lru_cache(maxsize=128)
-def _frame_geometry(world_json: str, split: str, index: int, t: int) -> tuple[S.SnippetPlan, dict]:
+def _frame_geometry(world_json: str, split: str, index: int, t: int,
+                    ego_speed: tuple[float, ...] | None = None) -> tuple[S.SnippetPlan, dict]:
     """(plan, surface / depth / billboard maps) of one rendered frame; cached: both horizons score frame 19."""
-    renderer = S.renderer_of(S.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index)
+    speed = None if ego_speed is None else np.array(ego_speed)
+    renderer = S.renderer_of(S.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index, speed)
     return renderer.plan, renderer.frame(t)
 
 
 def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
-               patch: int) -> dict[str, torch.Tensor]:  # fmt: skip
+               patch: int, ego_speed: np.ndarray | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
     """The flows of frame ``to_t`` since ``from_t`` that the two warp rows use, averaged over each patch cell, in
-    cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}."""
-    plan, geometry = _frame_geometry(json.dumps(world.to_dict(), sort_keys=True), split, index, to_t)
+    cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}. ``ego_speed`` ([30] m/frame): the camera driven
+    that way instead of as logged (a counterfactual drive: warp_ego is then f_T moved by the commanded motion)."""
+    speed = None if ego_speed is None else tuple(float(v) for v in ego_speed)
+    plan, geometry = _frame_geometry(json.dumps(world.to_dict(), sort_keys=True), split, index, to_t, speed)
     cam = S.Camera.of(world)
     return {name: F.avg_pool2d(torch.from_numpy(S.true_flow(cam, plan, geometry, to_t, from_t,
                                                              ego_only=name == "warp_ego"))[None], patch) / patch
@@ -110,7 +115,8 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
     world = S.SyntheticCityConfig.from_dict(cfg["synthetic"])
     snippets = snippet_index(world)
     ds = CityscapesSequences(cfg["root"], split, "eval", horizon=horizon, image_size=cfg["image_size"],
-                             num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False)
+                             num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False,
+                             actions=bool(cfg.get("actions")))
     if tuple(ds.image_size) != tuple(world.image_size):
         raise ValueError(f"warp ceilings need data.image_size == data.synthetic.image_size (the trajectories are in "
                          f"the written frames' pixels); got {ds.image_size} and {world.image_size}")
@@ -127,7 +133,6 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
         context, layout = module.encode_clip(batch, "frames")  # [B', T, N, C]
         if layout.num_windows != 1:
             raise ValueError("warp ceilings are computed on whole frames (one window)")
-        steps = batch["target_frames"].shape[1]
         last_target = {**batch, "target_frames": batch["target_frames"][:, -1:],
                        "target_frame_ids": batch["target_frame_ids"][:, -1:]}
         target = module.encode_clip(last_target, "target_frames")[0][:, 0]
@@ -149,8 +154,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
         label_seen = batch["label"].masked_fill(~seen, IGNORE_INDEX)
         seen_pixels[0] += int((label_seen != IGNORE_INDEX).sum())
         seen_pixels[1] += int((batch["label"] != IGNORE_INDEX).sum())
-        tokens = {"oracle": target, "copy_last": last,
-                  "df3": module.forecaster.rollout(context, steps)[:, -1]}
+        tokens = {"oracle": target, "copy_last": last, "df3": module.rollout_batch(batch, context, 1)[:, -1]}
         last_map = last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2)  # [B, C, h, w]
         for name, flow in flows.items():
             moved = warp(last_map, torch.cat(flow).to(last_map))
