@@ -14,7 +14,7 @@ defaults:
 
 seed: 0
 schedule:
-  segmentation: {epochs: 50, lr: 1.0e-3, val_every: 50}
+  segmentation: {epochs: 90, lr: 1.0e-3, val_every: 90}
   forecasting: {epochs: 20, lr: 1.0e-3, val_every: 20}
 model:
   context_attention: frame

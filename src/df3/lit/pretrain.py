@@ -117,6 +117,13 @@ def export_backbone(vit: nn.Module, path: str | Path, cfg: Mapping, dtype: torch
     """
     from safetensors.torch import save_file
 
+    def _world_format(data: Mapping) -> int | None:  # the generator format of the world it was trained on
+        if data.get("source") != "synthetic":
+            return None
+        from df3.data.synthetic import FORMAT_VERSION
+
+        return FORMAT_VERSION
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     state = {k: v.detach().to(dtype).contiguous() for k, v in vit.state_dict().items()}
@@ -131,6 +138,7 @@ def export_backbone(vit: nn.Module, path: str | Path, cfg: Mapping, dtype: torch
         "objective": cfg["stage"]["objective"],
         "seed": cfg["seed"],
         "data": {k: cfg["data"].get(k) for k in ("source", "image_size", "synthetic")},
+        "world_format": _world_format(cfg["data"]),
         "trainer": {k: cfg["trainer"].get(k) for k in ("max_epochs", "max_steps")},
         "stage": {k: v for k, v in cfg["stage"].items() if k != "export"},
         "command": command_line(),
