@@ -89,3 +89,5 @@ def test_label_ceilings_compare_the_same_cells_and_grow_with_the_horizon():
     # the exact warp recovers nearly all of what was visible, far less of the whole frame
     assert short["scores"]["seen"]["warp_pixels"]["miou"] > 85 > short["scores"]["all"]["warp_pixels"]["miou"]
     assert 0.6 < short["visible_share"] < 1.0
+    errors = short["pixel_errors"]  # the exact warp fixes pixels copy-last gets wrong; what is left was hidden
+    assert errors["warp_pixels"] < errors["copy_last"] and errors["warp_pixels_at_unseen"] > 0.8

@@ -206,6 +206,7 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
     K = len(CLASS_NAMES)
     confusions = {scope: {k: torch.zeros(K, K, dtype=torch.long) for k in LABEL_ROWS} for scope in ("all", "seen")}
     visible = [0, 0]
+    wrong = {"copy_last_pixels": 0, "warp_pixels": 0, "warp_pixels_unseen": 0}  # pixel errors, counted
 
     def shares(label: torch.Tensor) -> torch.Tensor:  # trainIds [H, W] (255 -> 19) -> per-pixel one-hot [1, 20, H, W]
         return F.one_hot(label.long().clamp(max=19), 20).permute(2, 0, 1)[None].float()
@@ -230,6 +231,9 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
         labelled = y != IGNORE_INDEX
         visible[0] += int((seen & labelled).sum())
         visible[1] += int(labelled.sum())
+        for name in ("copy_last_pixels", "warp_pixels"):
+            wrong[name] += int(((preds[name] != y) & labelled).sum())
+        wrong["warp_pixels_unseen"] += int(((preds["warp_pixels"] != y) & labelled & ~seen).sum())
         for scope, keep in (("all", labelled), ("seen", labelled & seen)):
             for name, pred in preds.items():
                 confusions[scope][name] += torch.bincount(y[keep] * K + pred[keep], minlength=K * K).view(K, K)
@@ -238,7 +242,10 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
               for scope, rows in confusions.items()}  # fmt: skip
     return {"split": split, "snippets": snippets, "patch": patch, "from_t": from_t, "to_t": to_t,
             "l1": {k: sum(v) / len(v) for k, v in dist.items()}, "scores": scores,
-            "visible_share": visible[0] / max(visible[1], 1)}
+            "visible_share": visible[0] / max(visible[1], 1),
+            "pixel_errors": {"copy_last": wrong["copy_last_pixels"] / max(visible[1], 1),
+                             "warp_pixels": wrong["warp_pixels"] / max(visible[1], 1),
+                             "warp_pixels_at_unseen": wrong["warp_pixels_unseen"] / max(wrong["warp_pixels"], 1)}}
 
 
 def format_label_ceilings(result: Mapping) -> str:
@@ -248,6 +255,9 @@ def format_label_ceilings(result: Mapping) -> str:
     lines = [f"label ceilings, t+{(r['to_t'] - r['from_t']) // 3} (frame {r['from_t']} -> {r['to_t']}), {r['snippets']} "
              f"{r['split']} snippets, {r['patch']}-px cells; 'visible': the {100 * r['visible_share']:.1f} % of "
              f"labelled pixels whose content was visible in frame {r['from_t']}",
+             f"pixels labelled wrong: copy-last {100 * r['pixel_errors']['copy_last']:.1f} %, the exact warp "
+             f"{100 * r['pixel_errors']['warp_pixels']:.1f} %, {100 * r['pixel_errors']['warp_pixels_at_unseen']:.0f} % of "
+             f"the exact warp's errors at pixels not visible in frame {r['from_t']}",
              "| row | mIoU | MO-mIoU | gap closed % | visible: mIoU | MO-mIoU | gap closed % | L1 of cell shares |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
 
