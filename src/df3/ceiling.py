@@ -237,9 +237,12 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
         for scope, keep in (("all", labelled), ("seen", labelled & seen)):
             for name, pred in preds.items():
                 confusions[scope][name] += torch.bincount(y[keep] * K + pred[keep], minlength=K * K).view(K, K)
-    scores = {scope: {name: {k: float(v) for k, v in scores_from_confusion(cm, CLASS_NAMES, MOVING_CLASS_IDS).items()
-                             if k in ("miou", "mo_miou")} for name, cm in rows.items()}
-              for scope, rows in confusions.items()}  # fmt: skip
+    def summary(cm: torch.Tensor) -> dict:
+        sc = scores_from_confusion(cm, CLASS_NAMES, MOVING_CLASS_IDS)
+        return {"miou": float(sc["miou"]), "mo_miou": float(sc["mo_miou"]),
+                "per_class": {k: float(v) for k, v in sc["per_class"].items() if v == v}}
+
+    scores = {scope: {name: summary(cm) for name, cm in rows.items()} for scope, rows in confusions.items()}
     return {"split": split, "snippets": snippets, "patch": patch, "from_t": from_t, "to_t": to_t,
             "l1": {k: sum(v) / len(v) for k, v in dist.items()}, "scores": scores,
             "visible_share": visible[0] / max(visible[1], 1),
@@ -274,6 +277,8 @@ def format_label_ceilings(result: Mapping) -> str:
         l1 = r["l1"].get(name)
         lines.append(f"| {name} | {a['miou']:.1f} | {a['mo_miou']:.1f} | {closed('all', name)} | {v['miou']:.1f} | "
                      f"{v['mo_miou']:.1f} | {closed('seen', name)} | {'–' if l1 is None else f'{l1:.3f}'} |")
+    per_class = r["scores"]["all"]["oracle_cells"]["per_class"]
+    lines.append("oracle_cells IoU per class (all pixels): " + ", ".join(f"{k} {v:.0f}" for k, v in per_class.items()))
     return "\n".join(lines)
 
 
