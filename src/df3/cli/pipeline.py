@@ -51,16 +51,14 @@ def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: 
     for c in ceilings:
         if c["horizon"] != "short":
             continue
-        for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):
-            low = floors["warp_true_gap_closed"]
-            add(f"warp_true closes >= {low}% of the t+1 gap in {name}", gap_closed(c["rows"], "short", metric, "warp_true"),
-                lambda v, low=low: v >= low)
+        low = floors["warp_true_gap_closed"]
+        scopes = [("", c["rows"])]
         if "seen" in c:  # the same on the pixels visible in f_T: what a warp can bring back (df3.ceiling)
-            in_view = [{**r, **r["seen"]} for r in c["rows"]]
+            scopes.append((", on the pixels visible in f_T", [{**r, **r["seen"]} for r in c["rows"]]))
+        for scope, ceiling_rows in scopes:
             for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):
-                low = floors["warp_true_gap_closed"]
-                add(f"warp_true closes >= {low}% of the t+1 gap in {name}, on the pixels in view in f_T",
-                    gap_closed(in_view, "short", metric, "warp_true"), lambda v, low=low: v >= low)
+                add(f"warp_true closes >= {low}% of the t+1 gap in {name}{scope}",
+                    gap_closed(ceiling_rows, "short", metric, "warp_true"), lambda v, low=low: v >= low)
     for horizon, low in floors["df3_gap_closed"].items():
         for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):
             add(f"DF³ closes >= {low}% of the t+{HORIZONS[horizon]} gap in {name}", gap_closed(rows, horizon, metric),
