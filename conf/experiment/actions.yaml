@@ -1,5 +1,5 @@
 # @package _global_
-# Action-conditioned stage 2 on the embedded default (docs/actions.md): the demo's recipe (experiment=demo: shipped
+# Action-conditioned stage 2 on the embedded default (docs/actions.md): model.action=queries (below) and the demo's recipe (experiment=demo: shipped
 # small ViT, 3-step rollout supervision, frame-local context attention) with the ego's action of every step read
 # from the world's vehicle files. Pick the placement with model.action=off|queries|fusion, e.g.
 #   df3-train experiment=actions stage=forecasting model.action=fusion stage.segmenter_ckpt=<stage-1 .ckpt>
@@ -9,3 +9,5 @@ defaults:
 
 data:
   actions: true
+model:
+  action: queries         # the better of the two placements measured on the embedded default (docs/actions.md, Results)
