@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # make tables: the paper's Tables II and III on the embedded default, from Hydra multiruns and df3-report.
 # Stage 2 as df3-demo trains it (experiment=demo: the synthetic world, the shipped small ViT and shipped stage 1),
-# scored at t+1 on the demo's 48 val snippets. 12 jobs of about 6-7 minutes each on a 2-core CPU:
+# scored at t+1 on the demo's 48 val snippets. 13 jobs of about 6 minutes each on a 2-core CPU:
 #   table2/  the five fusions (f_T shortcut, the default)                              5 jobs
+#   nce/     the DF³ row with loss.lambda_nce=0 (df3's InfoNCE reading switched off)    1 job
 #   seeds/   the DF³ row (warp_xcorr, r = {1, 2, 4, 8}) again under seeds 1 and 2      2 jobs (spread of a row)
 #   table3/  warp_xcorr with the radius sets scaled to the 16-cell window              5 jobs
 # Output: outputs/tables/report.md (+ CSVs). Extra arguments go to every job (e.g. trainer=debug for a dry run).
