@@ -8,12 +8,14 @@ import torch
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
-import df3.config  # noqa: F401  (registers the ${df3_world:...} resolver the yaml uses)
+from df3.config import (
+    CONF_DIR,  # (importing df3.config registers the ${df3_world:...} resolver the yaml uses)
+)
 from df3.data.cityscapes import NUM_CLASSES
 from df3.data.datamodule import DF3DataModule
 from df3.data.synthetic import MARKER, world_dir_name
 
-CONF = Path(__file__).resolve().parents[1] / "conf" / "data"
+CONF = CONF_DIR / "data"
 TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 128], "label_all_frames": True}
 
 

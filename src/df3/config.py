@@ -8,8 +8,7 @@ from omegaconf import DictConfig, OmegaConf
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 ASSETS_DIR = PACKAGE_DIR / "assets"
-REPO_DIR = PACKAGE_DIR.parents[1]
-CONF_DIR = REPO_DIR / "conf"
+CONF_DIR = PACKAGE_DIR / "conf"  # inside the package, so that a wheel carries it; the repository's conf/ links here
 
 
 def asset_path(name: str) -> str:
@@ -33,8 +32,8 @@ def register_resolvers() -> None:
 
 def conf_dir() -> str:
     if not CONF_DIR.is_dir():
-        raise FileNotFoundError(f"df3's Hydra configs were expected at {CONF_DIR}; install df3 from a clone "
-                                "of the repository with `make install` (pip install -e .)")
+        raise FileNotFoundError(f"df3's Hydra configs were expected at {CONF_DIR} (package data df3/conf); "
+                                "this df3 install is incomplete: reinstall it (`make install`, or `pip install .`)")
     return str(CONF_DIR)
 
 

@@ -11,17 +11,17 @@ small ViT; 16 on the paper's DINOv3 at 768x768 windows): per-cell displacement p
 world and of moving objects, entries and exits, how much of the next frame was in view, object sizes in cells.
 
 Overrides are `key=value` on top of the `synthetic` node of conf/data/synthetic.yaml (or the dataclass
-defaults of df3.data.synthetic.SyntheticCityConfig when conf/ is absent).
+defaults of df3.data.synthetic.SyntheticCityConfig when that file is absent).
 """
 
 from __future__ import annotations
 
 import sys
 from collections.abc import Sequence
-from pathlib import Path
 
 from omegaconf import OmegaConf
 
+from df3.config import CONF_DIR
 from df3.data.synthetic import (
     SyntheticCityConfig,
     default_config,
@@ -37,8 +37,8 @@ CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride", "coun
 
 
 def _yaml_defaults() -> dict:
-    """The `synthetic` node of conf/data/synthetic.yaml when the repo's conf/ is there, else the dataclass."""
-    path = Path(__file__).resolve().parents[3] / "conf" / "data" / "synthetic.yaml"
+    """The `synthetic` node of df3's conf/data/synthetic.yaml (package data), else the dataclass."""
+    path = CONF_DIR / "data" / "synthetic.yaml"
     if path.is_file():
         node = OmegaConf.load(path).get("synthetic")
         if node is not None:
