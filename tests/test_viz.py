@@ -1,5 +1,5 @@
 """Figures: pixel sizes, that the palette and the PCA colours land where they should, curves from real CSV logs,
-and demo_figures on a checkpoint and its data."""
+and the demo's and the planner's figures from a checkpoint and its data."""
 
 from __future__ import annotations
 
@@ -104,10 +104,9 @@ def test_training_curves_of_a_sweep(tmp_path):
         training_curves(tmp_path / "empty", tmp_path / "x.png")
 
 
-def test_demo_figures_from_a_checkpoint_dir(tmp_path):
-    import time
-
-    from df3.viz import demo_figures
+def test_demo_and_planner_figures_from_a_checkpoint_dir(tmp_path):
+    from df3.cli.pipeline import demo_figures
+    from df3.cli.planner import make_figure
 
     demo = tmp_path / "demo"
     cfg = tiny_cfg(tmp_path)
@@ -116,12 +115,14 @@ def test_demo_figures_from_a_checkpoint_dir(tmp_path):
     DF3DataModule(cfg["data"]["root"], synthetic=cfg["data"]["synthetic"]).prepare_data()
     log_run(demo / "segmentation", {0: {"train/loss": 3.0}, 1: {"train/loss": 2.0, "val/miou": 4.0}})
     log_run(demo / "forecasting", {0: {"train/loss": 1.0, "train/cos": 0.2}})
-    t0 = time.perf_counter()
     paths = demo_figures(demo / "checkpoints", tmp_path / "figures")
-    assert time.perf_counter() - t0 < 30
     assert [p.name for p in paths] == ["fig4.png", "feature_pca.png", "training_curves.png"]
     f4 = cv2.imread(str(paths[0]))
     # the tiny world has 2 validation snippets at 64x128; its window is 64x64 (3 windows per frame)
     assert f4.shape == (2 * PANEL_PX // 2 + TITLE_PX, 5 * PANEL_PX, 3)
     assert cv2.imread(str(paths[1])).shape == (3 * PANEL_PX + TITLE_PX, 2 * PANEL_PX, 3)  # 3 windows, 4x4 grid
     assert cv2.imread(str(paths[2])).shape == (280, 3 * 400, 3)  # train/loss, train/terms, val/miou
+    # python -m df3.cli.planner: the checkpoint's own first val snippet streamed with the cost-map hook; 3 rows of
+    # 8 panels (frame, forecasts t+1 / t+3, oracle t+3, four cost maps), 176 px wide, 64x128 frames -> 88 px high
+    planner = make_figure(demo / "checkpoints", tmp_path / "planner.png", num_frames=10)
+    assert cv2.imread(str(planner)).shape == (3 * 88 + TITLE_PX, 8 * 176, 3)

@@ -18,15 +18,13 @@ Imagine before acting (an action-conditioned forecaster, docs/actions.md): push 
 
     result.hooks["cost_map"]["candidates"]   # {"costs": {1: [K, 8, 16], 3: [K, 8, 16]}, "score": [K], "best": k}
 
-``python -m df3.planner --checkpoint outputs/demo/checkpoints --out docs/figures/planner_cost_maps.png`` streams a
-synthetic snippet through it and draws the figure in docs/deployment.md.
+``python -m df3.cli.planner --checkpoint outputs/demo/checkpoints --out docs/figures/planner_cost_maps.png``
+streams a synthetic snippet through it and draws the figure in docs/deployment.md.
 """
 
 from __future__ import annotations
 
-import argparse
 from collections.abc import Sequence
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -109,24 +107,3 @@ def _class_ids(classes: Sequence[str | int]) -> tuple[int, ...]:
         else:
             raise ValueError(f"class id {c}; expected 0..{NUM_CLASSES - 1}")
     return tuple(ids)
-
-
-def main(argv: list[str] | None = None) -> None:
-    from df3.viz import planner_figure
-
-    parser = argparse.ArgumentParser(prog="python -m df3.planner", description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", required=True, help="a forecasting .ckpt or a dir with forecaster.ckpt")
-    parser.add_argument("--input", default=None, help="video or frame folder (default: the checkpoint's synthetic "
-                                                      "world, first val snippet)")
-    parser.add_argument("--out", default="docs/figures/planner_cost_maps.png")
-    parser.add_argument("--frames", type=int, default=12, help="frames to stream")
-    parser.add_argument("--rows", type=int, default=3, help="ready frames shown, evenly spaced")
-    parser.add_argument("--grid", type=int, nargs=2, default=(8, 16))
-    args = parser.parse_args(argv)
-    path = planner_figure(args.checkpoint, args.out, input=args.input, num_frames=args.frames, rows=args.rows,
-                          grid=tuple(args.grid))
-    print(f"wrote {path} ({Path(path).stat().st_size / 1024:.0f} KB)")
-
-
-if __name__ == "__main__":
-    main()

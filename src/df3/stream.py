@@ -200,7 +200,7 @@ class StreamingForecaster:
     def from_checkpoint(cls, path: str | Path, **kwargs) -> StreamingForecaster:
         """From a forecasting checkpoint (df3-train's ``<run>/checkpoints/last.ckpt``) or a directory holding
         ``forecaster.ckpt`` (the demo's ``outputs/demo/checkpoints``); the frozen backbone comes from its config."""
-        from df3.lit.checkpoint import load_forecasting
+        from df3.lit.checkpoint import checkpoint_file, load_forecasting
 
         module, _ = load_forecasting(checkpoint_file(path), horizon="short")
         return cls.from_module(module, **kwargs)
@@ -386,20 +386,6 @@ class StreamingForecaster:
                 "horizons": list(self.horizons), "context_attention": self.forecaster.context_attention,
                 "action": self.forecaster.action,
                 "device": str(self.device), "dtype": str(self.autocast_dtype or "float32").removeprefix("torch.")}
-
-
-def checkpoint_file(path: str | Path) -> Path:
-    """A forecasting checkpoint file, or ``forecaster.ckpt`` inside a checkpoint directory."""
-    path = Path(path).expanduser()
-    if path.is_dir():
-        if (path / "forecaster.ckpt").is_file():
-            return path / "forecaster.ckpt"
-        raise FileNotFoundError(f"checkpoint_dir={str(path)!r} holds no forecaster.ckpt (the demo writes "
-                                "outputs/demo/checkpoints/forecaster.ckpt; for a df3-train run pass "
-                                "checkpoint=<run>/checkpoints/last.ckpt)")
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint={str(path)!r} does not exist")
-    return path
 
 
 def latency_summary(results: Sequence[Mapping]) -> dict:

@@ -290,54 +290,6 @@ def training_curves(run_or_sweep_dir: str | Path | Sequence[str | Path], path: s
 
 
 # --------------------------------------------------------------------------------------------------------
-# what the demo calls
-# --------------------------------------------------------------------------------------------------------
-
-
-def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: int = 3) -> list[Path]:
-    """fig4.png, feature_pca.png and training_curves.png for the demo's checkpoints.
-
-    From ``checkpoint_dir/forecaster.ckpt``: the first ``num_samples`` short-term validation samples (t+1) of its
-    own data; curves from the demo's run dirs ``checkpoint_dir.parent / {segmentation, forecasting}``.
-    """
-    from df3.lit.checkpoint import load_forecasting
-    from df3.lit.common import build_datamodule, stitch
-    from df3.stream import checkpoint_file
-
-    checkpoint_dir, out_dir = Path(checkpoint_dir), Path(out_dir)
-    overrides = {"num_workers": 0, "max_val_samples": num_samples, "val_batch_size": num_samples,
-                 "score_at": "model"}  # the ground-truth panel at the maps' size
-    module, run_cfg = load_forecasting(checkpoint_file(checkpoint_dir), data_overrides=overrides, horizon="short")
-    if module.segmenter is None:
-        raise ValueError(f"{checkpoint_dir}: the forecaster was trained without a stage-1 segmenter; fig4 needs one")
-    module.eval()
-    dm = build_datamodule(run_cfg, module.backbone)
-    dm.prepare_data()
-    dm.setup("validate")
-    batch = next(iter(dm.val_dataloader()[0]))
-    with torch.no_grad():
-        context, layout = module.encode_clip(batch, "frames")  # [B*nw, T, N, C]
-        target = module.encode_clip(batch, "target_frames")[0][:, -1]  # [B*nw, N, C]
-        forecast = module.rollout_batch(batch, context, layout.num_windows)[:, -1]
-
-        def segment(tokens):
-            return stitch(module.segmenter.semantic_logits(tokens, module.window), layout).argmax(1)
-
-        maps = {"oracle": segment(target), "copy_last": segment(context[:, -1]), "df3": segment(forecast)}
-    mean, std = module.backbone.mean, module.backbone.std
-    samples = [{"context": to_image(batch["frames"][b, -1], mean, std), "ground_truth": batch["label"][b],
-                **{k: v[b] for k, v in maps.items()}} for b in range(batch["frames"].shape[0])]
-    paths = [fig4(samples, out_dir / "fig4.png")]
-    rows = min(3, target.shape[0])
-    paths.append(feature_pca(target[:rows], forecast[:rows], module.forecaster.grid, out_dir / "feature_pca.png"))
-    runs = [checkpoint_dir.parent / name for name in ("segmentation", "forecasting")]
-    runs = [r for r in runs if (r / "csv" / "metrics.csv").is_file()]
-    if runs:
-        paths.append(training_curves(runs, out_dir / "training_curves.png"))
-    return paths
-
-
-# --------------------------------------------------------------------------------------------------------
 # streaming: df3-predict's tiles and the planner figure
 # --------------------------------------------------------------------------------------------------------
 
@@ -392,62 +344,29 @@ def cost_panel(ax, cost, title: str | None = None):
         ax.set_title(title, fontsize=8, pad=2)
 
 
-def planner_figure(checkpoint: str | Path, path: str | Path, input: str | Path | None = None, num_frames: int = 12,
-                   rows: int = 3, grid: Sequence[int] = (8, 16), panel_px: int = 176,
-                   colors: int | None = 128) -> Path:
-    """docs/deployment.md's figure: a snippet streamed through a checkpoint with ``CostMapPlanner`` attached.
+def planner_figure(frames: Sequence[np.ndarray], results: Sequence, path: str | Path, horizon: int = 3,
+                   rows: int = 3, panel_px: int = 176, colors: int | None = 128) -> Path:
+    """docs/deployment.md's figure: frames streamed through a forecaster with ``CostMapPlanner`` attached.
 
-    One row per shown frame t: the frame with its segmentation, DF³'s forecast segmentations at t+1 and t+3,
-    the true frame t+3's own segmentation (oracle), then the cost maps of t, t+1, t+3 and the oracle t+3.
-    ``input`` defaults to the first validation snippet of the checkpoint's own synthetic world; ``colors``
-    quantises the PNG (None: full colour).
+    ``frames`` [F] RGB uint8 [H, W, 3] and the stream's ``results`` [F] (``StreamingForecaster.push``, horizons
+    1 and H = ``horizon``, a ``cost_map`` hook). One row per shown frame t: the frame with its segmentation, DF³'s forecast
+    segmentations at t+1 and t+H, the true frame t+H's own segmentation (oracle), then the cost maps of t, t+1,
+    t+H and the oracle t+H. ``colors`` quantises the PNG (None: full colour). ``python -m df3.cli.planner`` makes
+    it from a checkpoint.
     """
-    from df3.lit.checkpoint import load_forecasting
-    from df3.lit.common import build_datamodule
-    from df3.planner import CostMapPlanner
-    from df3.stream import FrameSource, StreamingForecaster, checkpoint_file
-
-    module, run_cfg = load_forecasting(checkpoint_file(checkpoint), data_overrides={"num_workers": 0},
-                                       horizon="short")
-    planner = CostMapPlanner(grid)
-    stream = StreamingForecaster.from_module(module, horizons=(1, 3), hooks=[planner])
-    if input is None:
-        dm = build_datamodule(run_cfg, module.backbone)
-        dm.prepare_data()
-        folder = Path(run_cfg["data"]["root"]) / "leftImg8bit_sequence" / run_cfg["data"]["val_split"]
-        city = sorted(p for p in folder.iterdir() if p.is_dir())[0]
-        files = sorted(city.glob("*_leftImg8bit.png"))
-        first_seq = files[0].name.split("_")[-3]
-        files = [f for f in files if f.name.split("_")[-3] == first_seq][-num_frames:]
-        frames = [cv2.cvtColor(cv2.imread(str(f)), cv2.COLOR_BGR2RGB) for f in files]
-        if stream.forecaster.conditioned:  # the logged drive of those frames (docs/actions.md)
-            from df3.data.vehicle import FPS, VEHICLE_DIR, read_vehicle, stream_actions
-
-            root = Path(run_cfg["data"]["root"]) / VEHICLE_DIR / run_cfg["data"]["val_split"] / city.name
-            odometry = np.array([read_vehicle(root / f.name.replace("_leftImg8bit.png", "_vehicle.json"))
-                                 for f in files])
-            actions = [stream_actions(odometry, i, stream.horizons[-1], 1 / FPS) for i in range(len(frames))]
-    else:
-        frames = list(FrameSource(input, max_frames=num_frames))
-    if not stream.forecaster.conditioned:
-        actions = [None] * len(frames)
-    elif input is not None:
-        raise ValueError("planner_figure: an action-conditioned checkpoint streams its own world's snippet (with the "
-                         "logged actions); pass no input")
-    results = [stream.push(f, a) for f, a in zip(frames, actions)]
-    H = stream.horizons[-1]
+    H = horizon
     shown = [i for i, r in enumerate(results) if r.ready and i + H < len(results)]
     if not shown:
         raise ValueError(f"planner_figure: {len(frames)} frames leave no ready frame t with a true t+{H}; "
-                         f"stream at least num_context + {H} = {stream.num_context + H} frames")
+                         f"stream at least num_context + {H} frames")
     shown = [shown[round(k)] for k in np.linspace(0, len(shown) - 1, min(rows, len(shown)))]
     hw = frames[0].shape[:2]
     ph = _panel_height(hw, panel_px)
     cols = 8
     fig = _new_figure(cols * panel_px, len(shown) * ph + TITLE_PX)
     axes = _panel_grid(fig, len(shown), cols, (panel_px, ph), TITLE_PX)
-    titles = ["t: frame + segmentation", "DF³ forecast t+1", "DF³ forecast t+3", "true t+3 (oracle)",
-              "cost t", "cost t+1 (DF³)", "cost t+3 (DF³)", "cost t+3 (oracle)"]
+    titles = ["t: frame + segmentation", "DF³ forecast t+1", f"DF³ forecast t+{H}", f"true t+{H} (oracle)",
+              "cost t", "cost t+1 (DF³)", f"cost t+{H} (DF³)", f"cost t+{H} (oracle)"]
     for r, i in enumerate(shown):
         res, future = results[i], results[i + H]
         img = frames[i]

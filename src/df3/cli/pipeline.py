@@ -16,11 +16,52 @@ from omegaconf import DictConfig, OmegaConf
 from df3.ceiling import format_ceilings, warp_ceilings
 from df3.cli.runner import train
 from df3.data.cityscapes import HORIZONS
-from df3.lit.checkpoint import load_run
+from df3.lit.checkpoint import checkpoint_file, load_forecasting, load_run
+from df3.lit.common import build_datamodule, stitch
 from df3.results import gap_closed, rows_table, write_results
-from df3.viz import demo_figures
+from df3.viz import feature_pca, fig4, to_image, training_curves
 
 log = logging.getLogger("df3.demo")
+
+
+
+def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: int = 3) -> list[Path]:
+    """fig4.png, feature_pca.png and training_curves.png for the demo's checkpoints.
+
+    From ``checkpoint_dir/forecaster.ckpt``: the first ``num_samples`` short-term validation samples (t+1) of its
+    own data; curves from the demo's run dirs ``checkpoint_dir.parent / {segmentation, forecasting}``.
+    """
+    checkpoint_dir, out_dir = Path(checkpoint_dir), Path(out_dir)
+    overrides = {"num_workers": 0, "max_val_samples": num_samples, "val_batch_size": num_samples,
+                 "score_at": "model"}  # the ground-truth panel at the maps' size
+    module, run_cfg = load_forecasting(checkpoint_file(checkpoint_dir), data_overrides=overrides, horizon="short")
+    if module.segmenter is None:
+        raise ValueError(f"{checkpoint_dir}: the forecaster was trained without a stage-1 segmenter; fig4 needs one")
+    module.eval()
+    dm = build_datamodule(run_cfg, module.backbone)
+    dm.prepare_data()
+    dm.setup("validate")
+    batch = next(iter(dm.val_dataloader()[0]))
+    with torch.no_grad():
+        context, layout = module.encode_clip(batch, "frames")  # [B*nw, T, N, C]
+        target = module.encode_clip(batch, "target_frames")[0][:, -1]  # [B*nw, N, C]
+        forecast = module.rollout_batch(batch, context, layout.num_windows)[:, -1]
+
+        def segment(tokens):
+            return stitch(module.segmenter.semantic_logits(tokens, module.window), layout).argmax(1)
+
+        maps = {"oracle": segment(target), "copy_last": segment(context[:, -1]), "df3": segment(forecast)}
+    mean, std = module.backbone.mean, module.backbone.std
+    samples = [{"context": to_image(batch["frames"][b, -1], mean, std), "ground_truth": batch["label"][b],
+                **{k: v[b] for k, v in maps.items()}} for b in range(batch["frames"].shape[0])]
+    paths = [fig4(samples, out_dir / "fig4.png")]
+    rows = min(3, target.shape[0])
+    paths.append(feature_pca(target[:rows], forecast[:rows], module.forecaster.grid, out_dir / "feature_pca.png"))
+    runs = [checkpoint_dir.parent / name for name in ("segmentation", "forecasting")]
+    runs = [r for r in runs if (r / "csv" / "metrics.csv").is_file()]
+    if runs:
+        paths.append(training_curves(runs, out_dir / "training_curves.png"))
+    return paths
 
 
 def _stage(name: str, overrides: Sequence[str], out: Path) -> dict:

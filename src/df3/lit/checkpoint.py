@@ -178,3 +178,17 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
         module = ForecastingModule(run_cfg, from_checkpoint=True)
     module.load_state_dict(ckpt["state_dict"])
     return module, run_cfg
+
+
+def checkpoint_file(path: str | Path) -> Path:
+    """A forecasting checkpoint file, or ``forecaster.ckpt`` inside a checkpoint directory."""
+    path = Path(path).expanduser()
+    if path.is_dir():
+        if (path / "forecaster.ckpt").is_file():
+            return path / "forecaster.ckpt"
+        raise FileNotFoundError(f"checkpoint_dir={str(path)!r} holds no forecaster.ckpt (the demo writes "
+                                "outputs/demo/checkpoints/forecaster.ckpt; for a df3-train run pass "
+                                "checkpoint=<run>/checkpoints/last.ckpt)")
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint={str(path)!r} does not exist")
+    return path
