@@ -516,7 +516,7 @@ def test_the_measurement_runs_on_a_tiny_world(tmp_path):
     """df3.actions.measure on untrained modules: the tables' rows, the comparisons and the candidate GFLOPs exist
     (the numbers of docs/actions.md come from python -m df3.cli.actions on the embedded default)."""
     from df3.actions import LOGGED, format_measurement, measure, write_measurement
-    from df3.lit.common import plain
+    from df3.config import plain
     from df3.lit.forecasting import ForecastingModule
     from test_pipeline import TINY, compose_train
 

@@ -171,3 +171,26 @@ def test_every_backbone_config_instantiates_on_meta():
             bb = hydra.utils.instantiate(cfg)
         assert bb.terminal_blocks and bb.embed_dim > 0, path.name
         assert len(bb.mean) == 3 and len(bb.std) == 3
+
+
+def test_block_adapters_are_chosen_by_class_not_by_name():
+    """A subclass of a supported block walks like its parent; a foreign class that merely shares a supported
+    block's name gets the clear TypeError, naming its module and class."""
+    from timm.models.vision_transformer import Block as TimmBlock
+
+    from df3.attention import block_ops
+
+    class SubBlock(TimmBlock):
+        pass
+
+    sub = SubBlock(dim=16, num_heads=2)
+    sub.load_state_dict(TimmBlock(dim=16, num_heads=2).state_dict())
+    x = torch.randn(1, 5, 16)
+    with torch.no_grad():
+        assert torch.allclose(block_forward(sub, x), sub(x), atol=1e-6)
+
+    Block = type("Block", (torch.nn.Module,), {})  # the name timm's ViT block has, but not timm's class
+    with pytest.raises(TypeError, match=r"cannot walk a block of type .*Block; supported: timm"):
+        block_ops(Block())
+    with pytest.raises(TypeError, match="cannot walk a block of type torch.nn.modules.linear.Linear"):
+        block_ops(torch.nn.Linear(2, 2))

@@ -15,8 +15,8 @@ import pytest
 import torch
 
 from conftest import mixing
+from df3.config import plain
 from df3.data.cityscapes import CLASS_NAMES
-from df3.lit.common import plain
 from df3.planner import CostMapPlanner
 from df3.stream import FrameReadError, FrameSizeError, FrameSource, StreamingForecaster, latency_summary
 from test_pipeline import TINY, compose_train

@@ -31,9 +31,9 @@ from df3.data import synthetic as S
 from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS, CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.synthetic.counterfactual import COUNTERFACTUAL_DIR, COUNTERFACTUAL_MARKER
+from df3.data.windows import clip_windows, stitch_windows
 from df3.forecaster import flops_of
 from df3.fusion.warp import warp
-from df3.lit.common import clip_windows, stitch
 from df3.metrics import bootstrap_difference, bootstrap_gap_closed, sample_confusions, scores_from_confusion
 
 BASE_ROWS = ("oracle", "copy_last", "warp_ego")
@@ -107,7 +107,7 @@ def score_set(modules: Mapping, dataset: CityscapesSequences, world: S.Synthetic
                                                              1)[:, -1]
         layout = clip_windows(batch["frames"][:, :1], ref.window, ref.stride)[1]
         for name, t in tokens.items():
-            pred = stitch(ref.segmenter.semantic_logits(t, ref.window), layout).argmax(1)
+            pred = stitch_windows(ref.segmenter.semantic_logits(t, ref.window), layout).argmax(1)
             rows.setdefault(name, []).append(sample_confusions(pred, batch["label"]))
     return {name: torch.cat(c) for name, c in rows.items()}
 

@@ -14,6 +14,7 @@ prefix tokens and prefix queries carry ``sin = 0, cos = 1``, the exact identity 
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import torch
@@ -193,16 +194,33 @@ class HFDinov3Ops(BlockOps):
         return self.block.layer_scale2(x)
 
 
+HF_DINOV3_MODULE = "transformers.models.dinov3_vit.modeling_dinov3_vit"
+
+
+def _adapters() -> list[tuple[type, type[BlockOps]]]:
+    """(block class, ops adapter) pairs; the transformers class only once transformers has built one (importing
+    transformers just to find out that a block is not one of its own would cost seconds)."""
+    from timm.models.eva import EvaBlock
+    from timm.models.vision_transformer import Block
+
+    pairs: list[tuple[type, type[BlockOps]]] = [(EvaBlock, TimmEvaOps), (Block, TimmViTOps)]
+    hf = sys.modules.get(HF_DINOV3_MODULE)
+    if hf is not None:
+        pairs.append((hf.DINOv3ViTLayer, HFDinov3Ops))
+    return pairs
+
+
 def block_ops(block: nn.Module) -> BlockOps:
-    """The ops adapter for a block, by its class (one registry, no name checks elsewhere)."""
-    name = type(block).__name__
-    ops = {"EvaBlock": TimmEvaOps, "Block": TimmViTOps, "DINOv3ViTLayer": HFDinov3Ops}.get(name)
-    if ops is None:
-        raise TypeError(
-            f"df3 cannot walk a block of type {name!r}; supported: timm EvaBlock (DINOv3), timm Block "
-            "(DINOv2 / ViT), transformers DINOv3ViTLayer."
-        )
-    return ops(block)
+    """The ops adapter for a block, by its class (``isinstance``: subclasses of a supported block are supported;
+    one registry, no name checks elsewhere)."""
+    for cls, ops in _adapters():
+        if isinstance(block, cls):
+            return ops(block)
+    raise TypeError(
+        f"df3 cannot walk a block of type {type(block).__module__}.{type(block).__qualname__}; supported: "
+        "timm.models.eva.EvaBlock (DINOv3), timm.models.vision_transformer.Block (DINOv2 / ViT), "
+        f"{HF_DINOV3_MODULE}.DINOv3ViTLayer (transformers DINOv3)."
+    )
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -23,9 +23,7 @@ import torch
 from torch import nn
 
 from df3.attention import Rope, block_forward, token_rope
-
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
+from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 
 class CheckpointMismatchError(RuntimeError):

@@ -32,6 +32,9 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from df3.data.windows import clip_windows, stitch_windows
+from df3.device import resolve_device
+
 MEASURES = ("flops", "params", "latency", "memory", "memory_stages", "train_flops")
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
           "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
@@ -95,25 +98,6 @@ class Meter:
         for part, flops in inside.items():
             self._add(part, flops)
         self._add(stage, counter.get_total_flops() - sum(inside.values()))
-
-
-def clip_windows(frames: torch.Tensor, window: tuple[int, int]):
-    """Every frame of a clip cut into the same windows, each window its own clip (``df3.data.windows``).
-
-    frames: [B, T, 3, H, W] -> [B * nw, T, 3, h, w] and the layout to stitch [B * nw, K, h, w] outputs back.
-    """
-    from df3.data.windows import WindowLayout, split_windows
-
-    B, T = frames.shape[:2]
-    win, layout = split_windows(frames.flatten(0, 1), window)
-    win = win.unflatten(0, (B, T, layout.num_windows)).transpose(1, 2).flatten(0, 1)
-    return win, WindowLayout(B, layout.size, layout.window, layout.origins)
-
-
-def _stitch(logits, layout):
-    from df3.data.windows import stitch_windows
-
-    return stitch_windows(logits, layout)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -201,7 +185,7 @@ class DF3Pipeline(_Segmented):
         context = self._encode_context(win, meter)  # [B*nw, T, N, C]
         with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
             forecast = self.forecaster(context)
-        return _stitch(self._task(forecast, meter), layout)
+        return stitch_windows(self._task(forecast, meter), layout)
 
 
 class DF3StreamingPipeline(DF3Pipeline):
@@ -235,7 +219,7 @@ class DF3StreamingPipeline(DF3Pipeline):
             self.forecaster.stream_push(self.stream, tokens)
         with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
             forecast = self.forecaster.forecast_stream(self.stream)
-        return _stitch(self._task(forecast, meter), layout)
+        return stitch_windows(self._task(forecast, meter), layout)
 
 
 class CopyLastPipeline(_Segmented):
@@ -253,7 +237,7 @@ class CopyLastPipeline(_Segmented):
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"][:, -1:], self.window)
         context = self._encode_context(win, meter)  # [B*nw, 1, N, C]
-        return _stitch(self._task(self.forecaster(context), meter), layout)
+        return stitch_windows(self._task(self.forecaster(context), meter), layout)
 
 
 class ForesightPipeline(Pipeline):
@@ -288,7 +272,7 @@ class ForesightPipeline(Pipeline):
             pred = self.forecaster(feats)
         with meter("dpt_head"):
             logits = self.head(pred, self.grid, self.window)
-        return _stitch(logits, layout)
+        return stitch_windows(logits, layout)
 
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"], self.window)
@@ -631,12 +615,6 @@ def measure_cpu_memory(cfg: Mapping, names: Iterable[str], jobs: int = 1) -> tup
 # --------------------------------------------------------------------------------------------------------
 # The benchmark
 # --------------------------------------------------------------------------------------------------------
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(name)
 
 
 def describe_device(device: torch.device) -> str:

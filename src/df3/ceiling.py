@@ -45,8 +45,8 @@ from df3.data.cityscapes import (
     CityscapesSequences,
 )
 from df3.data.datamodule import collate
+from df3.data.windows import stitch_windows
 from df3.fusion.warp import warp
-from df3.lit.common import stitch
 from df3.lit.forecasting import patch_cosine
 from df3.metrics import (
     SegmentationMetrics,
@@ -79,25 +79,23 @@ def _frame_geometry(world_json: str, split: str, index: int, t: int,
 
 
 def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
-               patch: int, ego_speed: np.ndarray | None = None) -> dict[str, torch.Tensor]:  # fmt: skip
+               patch: int, ego_speed: np.ndarray | None = None, seen: bool = False) -> dict[str, torch.Tensor]:  # fmt: skip
     """The flows of frame ``to_t`` since ``from_t`` that the two warp rows use, averaged over each patch cell, in
-    cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}. ``ego_speed`` ([30] m/frame): the camera driven
-    that way instead of as logged (a counterfactual drive: warp_ego is then f_T moved by the commanded motion)."""
+    cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}; with ``seen``, also "seen": [H, W] bool, the pixels
+    of frame ``to_t`` whose content was visible in frame ``from_t`` (seen_before, from the same true flow).
+    ``ego_speed`` ([30] m/frame): the camera driven that way instead of as logged (a counterfactual drive:
+    warp_ego is then f_T moved by the commanded motion)."""
     speed = None if ego_speed is None else tuple(float(v) for v in ego_speed)
-    plan, geometry = _frame_geometry(json.dumps(world.to_dict(), sort_keys=True), split, index, to_t, speed)
-    cam = S.Camera.of(world)
-    return {name: F.avg_pool2d(torch.from_numpy(S.true_flow(cam, plan, geometry, to_t, from_t,
-                                                             ego_only=name == "warp_ego"))[None], patch) / patch
-            for name in ("warp_ego", "warp_true")}  # fmt: skip
-
-
-def seen_mask(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int) -> torch.Tensor:
-    """[H, W] bool: the pixels of frame ``to_t`` whose content was visible in frame ``from_t`` (seen_before)."""
     key = json.dumps(world.to_dict(), sort_keys=True)
-    plan, g_to = _frame_geometry(key, split, index, to_t)
-    g_from = _frame_geometry(key, split, index, from_t)[1]
+    plan, geometry = _frame_geometry(key, split, index, to_t, speed)
     cam = S.Camera.of(world)
-    return torch.from_numpy(S.seen_before(g_to, g_from, S.true_flow(cam, plan, g_to, to_t, from_t), cam.hood_row))
+    pixel = {name: S.true_flow(cam, plan, geometry, to_t, from_t, ego_only=name == "warp_ego")
+             for name in ("warp_ego", "warp_true")}  # [2, H, W] pixels each
+    out = {name: F.avg_pool2d(torch.from_numpy(f)[None], patch) / patch for name, f in pixel.items()}
+    if seen:
+        g_from = _frame_geometry(key, split, index, from_t, speed)[1]
+        out["seen"] = torch.from_numpy(S.seen_before(geometry, g_from, pixel["warp_true"], cam.hood_row))
+    return out
 
 
 @torch.no_grad()
@@ -144,9 +142,10 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             offset = int(batch["annotated_frame_id"][b]) - S.ANNOTATED_INDEX  # frame number of plan index 0
             to_t = int(batch["target_frame_ids"][b, -1]) - offset
             from_t = int(batch["context_frame_ids"][b, -1]) - offset
-            for name, flow in cell_flows(world, *split_index, to_t, from_t, patch).items():
+            cells = cell_flows(world, *split_index, to_t, from_t, patch, seen=True)
+            seen.append(cells.pop("seen"))
+            for name, flow in cells.items():
                 flows[name].append(flow)
-            seen.append(seen_mask(world, *split_index, to_t, from_t))
         seen = torch.stack(seen).to(batch["label"].device)
         if seen.shape != batch["label"].shape:
             raise ValueError(f"warp ceilings score at the world's resolution (data.score_at=model); labels are "
@@ -160,7 +159,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             moved = warp(last_map, torch.cat(flow).to(last_map))
             tokens[name] = torch.cat([last[:, :P], moved.flatten(2).transpose(1, 2)], 1)
         for name, t in tokens.items():
-            pred = stitch(module.segmenter.semantic_logits(t, module.window), layout).argmax(1)
+            pred = stitch_windows(module.segmenter.semantic_logits(t, module.window), layout).argmax(1)
             metrics[name].update(pred, batch["label"])
             confusions[name].append(sample_confusions(pred, batch["label"]))
             metrics_seen[name].update(pred, label_seen)

@@ -11,6 +11,13 @@ ASSETS_DIR = PACKAGE_DIR / "assets"
 CONF_DIR = PACKAGE_DIR / "conf"  # inside the package, so that a wheel carries it; the repository's conf/ links here
 
 
+def plain(cfg) -> dict:
+    """A resolved, plain-python copy of a config (what a checkpoint stores): a DictConfig resolved, a mapping copied."""
+    if isinstance(cfg, DictConfig):
+        return OmegaConf.to_container(cfg, resolve=True)
+    return dict(cfg)
+
+
 def asset_path(name: str) -> str:
     """Absolute path of a file shipped in ``src/df3/assets`` (``${df3_asset:file}`` in YAML)."""
     return str(ASSETS_DIR / name)

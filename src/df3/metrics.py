@@ -128,31 +128,43 @@ def sample_confusions(preds: torch.Tensor, target: torch.Tensor, num_classes: in
     return torch.bincount(idx, minlength=B * num_classes**2).reshape(B, num_classes, num_classes)
 
 
+def _paired_bootstrap(statistic, S: int, draws: int, seed: int, level: float) -> dict:
+    """``statistic(index)`` on all S samples (index None) and on ``draws`` resamples of them with replacement (one
+    index [S] per draw, shared by every row the statistic compares) -> {"value", "low", "high", "draws", "level"}."""
+    g = torch.Generator().manual_seed(seed)
+    values = torch.tensor([statistic(torch.randint(S, (S,), generator=g)) for _ in range(draws)])
+    values = values[~values.isnan()]
+    q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
+    low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)
+    return {"value": statistic(None), "low": low, "high": high, "draws": int(values.numel()), "level": level}
+
+
+def _metric(confusions: Mapping[str, torch.Tensor], name: str, index: torch.Tensor | None, metric: str) -> float:
+    """``metric`` of row ``name`` from its per-sample confusions [S, K, K], summed over ``index`` (None: all)."""
+    c = confusions[name] if index is None else confusions[name][index]
+    return float(scores_from_confusion(c.sum(0), CLASS_NAMES, MOVING_CLASS_IDS)[metric])
+
+
+def _check_metric(metric: str, caller: str) -> None:
+    if metric not in ("miou", "mo_miou"):
+        raise ValueError(f"{caller}: metric={metric!r}; expected 'miou' or 'mo_miou'")
+
+
 def bootstrap_gap_closed(confusions: Mapping[str, torch.Tensor], method: str, metric: str, draws: int = 1000,
                          seed: int = 0, level: float = 0.95) -> dict:  # fmt: skip
     """How much of the copy-last -> oracle gap ``method`` closes, and its bootstrap interval over the samples.
 
     confusions: {"oracle", "copy_last", method: [S, K, K]} per-sample confusion matrices of the same S samples.
     Each draw resamples the S samples with replacement (the same draw for the three rows) and recomputes the
-    metric from the summed matrices. -> {"value", "low", "high", "draws"} in percent of the gap.
+    metric from the summed matrices. -> {"value", "low", "high", "draws", "level"} in percent of the gap.
     """
-    if metric not in ("miou", "mo_miou"):
-        raise ValueError(f"bootstrap_gap_closed: metric={metric!r}; expected 'miou' or 'mo_miou'")
-    key = metric
+    _check_metric(metric, "bootstrap_gap_closed")
 
     def closed(index: torch.Tensor | None) -> float:
-        s = {m: (c if index is None else c[index]).sum(0) for m, c in confusions.items()}
-        o, c, d = (float(scores_from_confusion(s[m], CLASS_NAMES, MOVING_CLASS_IDS)[key])
-                   for m in ("oracle", "copy_last", method))  # fmt: skip
+        o, c, d = (_metric(confusions, m, index, metric) for m in ("oracle", "copy_last", method))
         return 100.0 * (d - c) / (o - c) if abs(o - c) > 1e-9 else float("nan")
 
-    S = next(iter(confusions.values())).shape[0]
-    g = torch.Generator().manual_seed(seed)
-    values = torch.tensor([closed(torch.randint(S, (S,), generator=g)) for _ in range(draws)])
-    values = values[~values.isnan()]
-    q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
-    low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)
-    return {"value": closed(None), "low": low, "high": high, "draws": int(values.numel()), "level": level}
+    return _paired_bootstrap(closed, confusions[method].shape[0], draws, seed, level)
 
 
 def bootstrap_difference(confusions: Mapping[str, torch.Tensor], method: str, baseline: str, metric: str,
@@ -163,18 +175,9 @@ def bootstrap_difference(confusions: Mapping[str, torch.Tensor], method: str, ba
     each draw resamples the samples with replacement, the same draw for both. -> {"value", "low", "high",
     "draws", "level"}: an interval that excludes 0 says which one is better beyond the sampling spread.
     """
-    if metric not in ("miou", "mo_miou"):
-        raise ValueError(f"bootstrap_difference: metric={metric!r}; expected 'miou' or 'mo_miou'")
+    _check_metric(metric, "bootstrap_difference")
 
     def diff(index: torch.Tensor | None) -> float:
-        a, b = ((confusions[m] if index is None else confusions[m][index]).sum(0) for m in (method, baseline))
-        return float(scores_from_confusion(a, CLASS_NAMES, MOVING_CLASS_IDS)[metric]
-                     - scores_from_confusion(b, CLASS_NAMES, MOVING_CLASS_IDS)[metric])
+        return _metric(confusions, method, index, metric) - _metric(confusions, baseline, index, metric)
 
-    S = confusions[method].shape[0]
-    g = torch.Generator().manual_seed(seed)
-    values = torch.tensor([diff(torch.randint(S, (S,), generator=g)) for _ in range(draws)])
-    values = values[~values.isnan()]
-    q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
-    low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)
-    return {"value": diff(None), "low": low, "high": high, "draws": int(values.numel()), "level": level}
+    return _paired_bootstrap(diff, confusions[method].shape[0], draws, seed, level)

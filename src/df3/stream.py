@@ -33,14 +33,9 @@ import torch
 from df3.data.transforms import apply_to_image, full_frame, normalize
 from df3.data.vehicle import ACTION_DIM, ACTION_NAMES
 from df3.data.windows import WindowLayout, split_windows, stitch_windows
+from df3.device import resolve_device, resolve_dtype
 
 SIZE_CHANGE_POLICIES = ("resize", "reject")
-# autocast dtype by config name; None = no autocast (float32)
-DTYPES: dict[str, torch.dtype | None] = {
-    "float32": None, "fp32": None, "32": None,
-    "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
-    "float16": torch.float16, "fp16": torch.float16, "16": torch.float16,
-}  # fmt: skip
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
 TIMING_KEYS = ("preprocess", "encode", "forecast", "segmentation", "hooks", "total")
 
@@ -94,26 +89,6 @@ is the example: image-space cost maps at t+1 and t+3.
 
 def hook_name(hook: PlannerHook) -> str:
     return str(getattr(hook, "name", None) or getattr(hook, "__name__", None) or type(hook).__name__)
-
-
-def resolve_device(device: str | torch.device | None) -> torch.device:
-    """``auto`` = the first CUDA device if there is one, else the CPU."""
-    if device is None or str(device) == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device={str(device)!r}, but torch sees no CUDA device; use device=cpu (or auto)")
-    return device
-
-
-def resolve_dtype(dtype: str | torch.dtype | None) -> torch.dtype | None:
-    """The autocast dtype, or None for plain float32."""
-    if dtype is None or isinstance(dtype, torch.dtype):
-        return None if dtype in (None, torch.float32) else dtype
-    key = str(dtype).removeprefix("torch.")
-    if key not in DTYPES:
-        raise ValueError(f"dtype={dtype!r}; expected one of {sorted(DTYPES)}")
-    return DTYPES[key]
 
 
 def as_rgb_uint8(frame: np.ndarray | torch.Tensor) -> np.ndarray:
@@ -211,7 +186,7 @@ class StreamingForecaster:
 
         The segmenter is ``cfg.segmenter`` unless ``stage.segmenter_ckpt``/``stage.segmenter_cfg`` name one.
         """
-        from df3.lit.common import plain
+        from df3.config import plain
         from df3.lit.forecasting import ForecastingModule
 
         cfg = plain(cfg)

@@ -28,18 +28,11 @@ import torch.nn.functional as F
 
 from df3.baselines.dpt import DPTHead
 from df3.baselines.foresight import FeaturePCA, ForesightForecaster, image_features, resolve_layers
+from df3.config import plain
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
+from df3.data.windows import clip_windows, label_windows, stitch_windows
 from df3.lit.checkpoint import load_run
-from df3.lit.common import (
-    FrozenBackboneCheckpoint,
-    PaperRows,
-    check_finite,
-    clip_windows,
-    label_windows,
-    paper_optimizer,
-    plain,
-    stitch,
-)
+from df3.lit.common import FrozenBackboneCheckpoint, PaperRows, check_finite, paper_optimizer
 from df3.lit.forecasting import HORIZON_OF_VAL_SET, same_backbone
 from df3.metrics import SegmentationMetrics
 
@@ -126,7 +119,7 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, L.LightningModule):
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         feats, layout = self.window_features(batch)
-        logits = stitch(read_out(self.head, self.pca, feats, self.grid, self.window), layout)
+        logits = stitch_windows(read_out(self.head, self.pca, feats, self.grid, self.window), layout)
         self.val_metrics.update(logits, batch["label"])  # upsampled to the label's size (data.score_at)
 
     def on_validation_epoch_end(self):
@@ -184,7 +177,7 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
 
     def segment(self, feats: torch.Tensor, layout) -> torch.Tensor:
         # feats: [B*nw, hw, 4C] -> logits [B, K, H, W]
-        return stitch(read_out(self.head, self.forecaster.pca, feats, self.forecaster.grid, self.window), layout)
+        return stitch_windows(read_out(self.head, self.forecaster.pca, feats, self.forecaster.grid, self.window), layout)
 
     def on_train_start(self) -> None:
         if bool(self.forecaster.pca.fitted):  # step 1's PCA, or resumed: the checkpoint carries the fitted PCA

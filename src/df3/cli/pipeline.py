@@ -16,8 +16,9 @@ from omegaconf import DictConfig, OmegaConf
 from df3.ceiling import format_ceilings, warp_ceilings
 from df3.cli.runner import train
 from df3.data.cityscapes import HORIZONS
+from df3.data.windows import stitch_windows
 from df3.lit.checkpoint import checkpoint_file, load_forecasting, load_run
-from df3.lit.common import build_datamodule, stitch
+from df3.lit.common import build_datamodule
 from df3.results import gap_closed, rows_table, write_results
 from df3.viz import feature_pca, fig4, to_image, training_curves
 
@@ -48,7 +49,7 @@ def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: i
         forecast = module.rollout_batch(batch, context, layout.num_windows)[:, -1]
 
         def segment(tokens):
-            return stitch(module.segmenter.semantic_logits(tokens, module.window), layout).argmax(1)
+            return stitch_windows(module.segmenter.semantic_logits(tokens, module.window), layout).argmax(1)
 
         maps = {"oracle": segment(target), "copy_last": segment(context[:, -1]), "df3": segment(forecast)}
     mean, std = module.backbone.mean, module.backbone.std

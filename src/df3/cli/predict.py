@@ -49,8 +49,8 @@ def predict(cfg: DictConfig | dict) -> dict:
     """Run the stream over ``cfg.input``; return what stream.json holds."""
     import cv2
 
+    from df3.config import plain
     from df3.data.vehicle import stream_actions
-    from df3.lit.common import plain
     from df3.stream import FrameSource, StreamingForecaster, latency_summary
     from df3.viz import stream_frame
 

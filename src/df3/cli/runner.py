@@ -15,8 +15,9 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from df3.config import plain
 from df3.lit.checkpoint import load_forecasting
-from df3.lit.common import build_datamodule, plain
+from df3.lit.common import build_datamodule
 from df3.results import rows_table, write_results
 
 log = logging.getLogger("df3")

@@ -86,7 +86,6 @@ LABEL_IDS: dict[str, int] = {
 
 # Moving-object classes scored by MO-mIoU: person, rider, car, truck, bus, train, motorcycle, bicycle.
 MOVING_CLASS_IDS: tuple[int, ...] = tuple(range(11, 19))
-MOVING_CLASSES = MOVING_CLASS_IDS
 
 LABEL_ID_TO_TRAIN_ID = np.full(256, IGNORE_INDEX, dtype=np.uint8)
 for _train_id, _label_id in enumerate(TRAIN_ID_TO_LABEL_ID):

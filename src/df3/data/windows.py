@@ -91,3 +91,22 @@ def stitch_windows(window_logits: torch.Tensor, layout: WindowLayout) -> torch.T
         out[:, :, y : y + oh, x0 : x0 + ow] += per_image[:, i]
         count[:, :, y : y + oh, x0 : x0 + ow] += 1
     return out / count
+
+
+def clip_windows(frames: torch.Tensor, window, stride=None) -> tuple[torch.Tensor, WindowLayout]:
+    """Cut every frame of a clip into the same windows; each window becomes its own clip (stride None: the
+    window, no overlap).
+
+    frames: [B, T, 3, H, W] -> [B * nw, T, 3, h, w] (batch-major, like ``split_windows``).
+    """
+    B, T = frames.shape[:2]
+    win, layout = split_windows(frames.flatten(0, 1), window, stride)  # [(B*T)*nw, 3, h, w]
+    nw = layout.num_windows
+    win = win.unflatten(0, (B, T, nw)).transpose(1, 2).flatten(0, 1)
+    layout = WindowLayout(B, layout.size, layout.window, layout.origins)
+    return win, layout
+
+
+def label_windows(label: torch.Tensor, window, stride) -> torch.Tensor:
+    """label: [B, H, W] -> [B * nw, h, w], the same windows as ``clip_windows``."""
+    return split_windows(label[:, None], window, stride)[0][:, 0]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Mapping
 
+from df3.config import plain
 from df3.fusion import attn, concat, warp, warp_xcorr, xcorr  # noqa: F401  (each registers its variant)
 from df3.fusion.base import FUSIONS, ContextFusion, register_fusion
 
@@ -21,17 +22,6 @@ def fusion_names() -> list[str]:
     return sorted(FUSIONS)
 
 
-def _plain(cfg) -> dict:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(cfg, DictConfig):
-            return OmegaConf.to_container(cfg, resolve=True)
-    except ImportError:  # pragma: no cover - omegaconf ships with hydra
-        pass
-    return dict(cfg)
-
-
 BUILDER_KEYS = ("self", "dim", "grid", "num_prefix", "num_context", "action_dim", "action_scale")  # not config
 
 
@@ -41,7 +31,7 @@ def build_fusion(cfg: Mapping | None, dim: int, grid: tuple[int, int], num_prefi
 
     ``action_dim`` > 0 (the forecaster's ``model.action=fusion``): the variant conditions on the action of the step
     it forecasts; only variants with a flow branch can (``supports_action``)."""
-    cfg = _plain(DEFAULT_FUSION if cfg is None else cfg)
+    cfg = plain(DEFAULT_FUSION if cfg is None else cfg)
     name = cfg.pop("name", None)
     if name not in FUSIONS:
         raise ValueError(f"fusion.name={name!r} is not a fusion; expected one of {fusion_names()}")

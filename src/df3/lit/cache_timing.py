@@ -29,7 +29,8 @@ def main(argv=None) -> None:
     p.add_argument("overrides", nargs="*")
     args = p.parse_args(argv)
 
-    from df3.lit.common import build_datamodule, plain
+    from df3.config import plain
+    from df3.lit.common import build_datamodule
     from df3.lit.forecasting import ForecastingModule
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):

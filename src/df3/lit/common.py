@@ -9,21 +9,12 @@ from collections.abc import Mapping, Sequence
 import hydra
 import lightning as L
 import torch
-from omegaconf import DictConfig, OmegaConf
 from torch import nn
 from torchmetrics import MeanMetric
 
 from df3.backbone import FrozenViT
-from df3.data.windows import WindowLayout, split_windows, stitch_windows
 from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
 from df3.metrics import SegmentationMetrics
-
-
-def plain(cfg) -> dict:
-    """A resolved, plain-python copy of a config (what a checkpoint stores)."""
-    if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)
-    return dict(cfg)
 
 
 def build_datamodule(cfg: Mapping, backbone, **overrides):
@@ -113,29 +104,6 @@ def paper_optimizer(module: L.LightningModule, params, lr: float, weight_decay: 
 
     sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
     return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
-
-
-def clip_windows(frames: torch.Tensor, window, stride) -> tuple[torch.Tensor, WindowLayout]:
-    """Cut every frame of a clip into the same windows; each window becomes its own clip.
-
-    frames: [B, T, 3, H, W] -> [B * nw, T, 3, h, w] (batch-major, like ``split_windows``).
-    """
-    B, T = frames.shape[:2]
-    win, layout = split_windows(frames.flatten(0, 1), window, stride)  # [(B*T)*nw, 3, h, w]
-    nw = layout.num_windows
-    win = win.unflatten(0, (B, T, nw)).transpose(1, 2).flatten(0, 1)
-    layout = WindowLayout(B, layout.size, layout.window, layout.origins)
-    return win, layout
-
-
-def label_windows(label: torch.Tensor, window, stride) -> torch.Tensor:
-    """label: [B, H, W] -> [B * nw, h, w], the same windows as ``clip_windows``."""
-    return split_windows(label[:, None], window, stride)[0][:, 0]
-
-
-def stitch(logits: torch.Tensor, layout: WindowLayout) -> torch.Tensor:
-    """[B * nw, K, h, w] per-window logits -> [B, K, H, W]."""
-    return stitch_windows(logits, layout)
 
 
 class FeatureCache:

@@ -17,17 +17,16 @@ import lightning as L
 import torch
 import torch.nn.functional as F
 
+from df3.config import plain
+from df3.data.windows import clip_windows, stitch_windows
 from df3.lit.checkpoint import load_run
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
     PaperRows,
     check_finite,
-    clip_windows,
     frame_keys,
     paper_optimizer,
-    plain,
-    stitch,
 )
 
 HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
@@ -188,7 +187,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
             return
         label = batch["label"]
         for method, t in tokens.items():
-            logits = stitch(self.segmenter.semantic_logits(t, self.window), layout)  # scored at the label's size
+            logits = stitch_windows(self.segmenter.semantic_logits(t, self.window), layout)  # scored at the label's size
             self.paper_rows.update_segmentation(horizon, method, logits, label)
 
     def on_validation_epoch_end(self):

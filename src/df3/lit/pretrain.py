@@ -23,8 +23,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from df3.config import plain
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
-from df3.lit.common import check_finite, command_line, paper_optimizer, plain
+from df3.lit.common import check_finite, command_line, paper_optimizer
 from df3.metrics import SegmentationMetrics
 
 

@@ -10,18 +10,16 @@ import hydra
 import lightning as L
 import torch
 
+from df3.config import plain
+from df3.data.windows import clip_windows, label_windows, stitch_windows
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
     check_finite,
-    clip_windows,
     command_line,
     frame_keys,
     is_backbone_key,
-    label_windows,
     paper_optimizer,
-    plain,
-    stitch,
 )
 from df3.metrics import SegmentationMetrics
 
@@ -59,7 +57,7 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         tokens, layout = self.encode(batch)
-        logits = stitch(self.segmenter.semantic_logits(tokens, self.window), layout)
+        logits = stitch_windows(self.segmenter.semantic_logits(tokens, self.window), layout)
         self.val_metrics.update(logits, batch["label"])  # upsampled to the label's size (data.score_at)
 
     def on_validation_epoch_end(self):

@@ -7,6 +7,8 @@ import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 
+from df3.config import plain
+
 FORMAT_VERSION = 3  # 3: street furniture a patch wide, narrower street; 2: forward-driving street; 1: side-scroller
 OBJECT_CLASSES = ("car", "truck", "bus", "person", "rider")  # "rider" = a cyclist: rider on a bicycle
 _RANGES = ("ego_speed", "vehicle_speed", "cyclist_speed", "pedestrian_speed", "num_objects", "ego_accel",
@@ -55,7 +57,7 @@ class SyntheticCityConfig:
             return cls()
         if isinstance(values, SyntheticCityConfig):
             return values
-        values = _plain(values)
+        values = plain(values)
         valid = {f.name for f in fields(cls)}
         unknown = sorted(set(values) - valid)
         if unknown:
@@ -120,14 +122,3 @@ def world_dir_name(cfg: SyntheticCityConfig | Mapping | None, base: str = "synth
 def default_config() -> SyntheticCityConfig:
     """The embedded default world (dataclass defaults; needs no yaml)."""
     return SyntheticCityConfig()
-
-
-def _plain(values) -> dict:
-    try:
-        from omegaconf import DictConfig, OmegaConf
-
-        if isinstance(values, DictConfig):
-            return OmegaConf.to_container(values, resolve=True)
-    except ImportError:  # pragma: no cover
-        pass
-    return dict(values)
