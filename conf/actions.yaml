@@ -1,6 +1,7 @@
-# python -m df3.cli.actions: does action conditioning pay on the embedded default? (issue 16, docs/actions.md)
+# df3-actions (python -m df3.cli.actions): does action conditioning pay on the embedded default? (issue 16, docs/actions.md)
 # Trains stage 2 once per placement the way df3-demo does (from the shipped stage-1 checkpoint), writes the
-# counterfactual drives of the val set, and prints/writes the tables (actions.md, actions.json in output_dir).
+# counterfactual drives of the val set, and prints/writes the tables (actions.md, actions.json in output_dir) and the
+# candidate-actions figure (actions_candidates_<placement>.png). df3-actions is the same command.
 # Every run is df3-train composed with `forecasting` + model.action=<placement> + `overrides`.
 defaults:
   - _self_
@@ -20,6 +21,7 @@ actions:
   bootstrap_draws: 1000
   batch_size: 8
   flops: true                            # GFLOPs of each extra candidate action vs one full forecast
+  figure_snippet: 0                      # val snippet of actions_candidates_<placement>.png (forecasts under each drive); null: none
   reuse: false                           # true: measure the checkpoints already in output_dir/checkpoints, no training
 hydra:
   run:

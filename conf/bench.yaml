@@ -3,6 +3,7 @@
 #   df3-bench bench=small                                 # everything, on this machine
 #   df3-bench bench=paper bench.repeats=2 bench.warmup=1 bench.only=[df3_warp_xcorr,df3_streaming,foresight]
 #   df3-bench bench=published bench.measure=[flops,params]   # also the baseline as DINO-Foresight publishes it
+#   df3-bench bench=small bench.action=queries bench.measure=[flops,params]   # + GFLOPs of each extra candidate action
 # Writes bench.json + bench.md to the Hydra run dir, or bench.output=PATH/bench.json.
 defaults:
   - _self_
@@ -27,6 +28,10 @@ bench:
     foresight: {pipeline: foresight}                               # DINO-Foresight-style, all T frames
     foresight_cached: {pipeline: foresight_cached}                 # the same with earlier frames' features cached
   only: null                 # a list of method names to run a subset
+  action: "off"              # model.action of the DF³ methods (docs/actions.md; a method may set its own): queries or
+                             # fusion (fusions with a flow branch: warp, warp_xcorr) conditions them on the step's action
+                             # and adds the GFLOPs of one full forecast and of K candidate actions from one shared context
+  candidates: {ks: [1, 2, 4], steps: [1, 3]}   # that table's candidate counts K and forecast steps (t+1, t+3)
   measure: [flops, params, latency, memory]
   batch_size: 1
   repeats: 10                # timed rounds (round-robin over methods) after `warmup` untimed ones

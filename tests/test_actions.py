@@ -538,8 +538,42 @@ def test_the_measurement_runs_on_a_tiny_world(tmp_path):
     assert [r["method"] for r in stop["rows"]][-1] == "queries" + LOGGED
     assert {(d["a"], d["b"]) for d in stop["differences"]} == {("queries", "off"), ("queries", "warp_ego"),
                                                                ("queries", "queries" + LOGGED)}
-    flops = result["flops"]["queries"]
-    assert 0 < flops["t+1"]["extra_candidate"] < flops["t+1"]["full_forecast_streamed"]
+    flops = result["flops"]["queries"]  # df3.bench.candidate_flops, on meta copies: the modules stay where they are
+    assert 0 < flops["t+1"]["extra_candidate"] < flops["t+1"]["full_forecast"]
+    assert next(modules["queries"].forecaster.parameters()).device.type == "cpu"
     out = write_measurement(result, tmp_path / "m")
     assert "counterfactual drive `stop`" in (out / "actions.md").read_text() == format_measurement(result) + "\n"
     assert json.loads((out / "actions.json").read_text())["logged"]["short"]["samples"] == 2
+
+
+def test_df3_actions_draws_the_forecasts_under_each_drive(tmp_path):
+    """The command's path on an untrained tiny model (actions.reuse=true: its checkpoint, no training): the
+    counterfactual set, the tables, and actions_candidates_<placement>.png, one row per drive."""
+    import cv2
+    from hydra import compose, initialize_config_dir
+
+    from df3.cli.actions import run_actions
+    from df3.config import conf_dir
+    from df3.lit.common import plain
+    from df3.viz import PANEL_PX, TITLE_PX
+    from test_pipeline import TINY, compose_train
+
+    out = tmp_path / "actions"
+    cfg = plain(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}",
+                               f"paths.output_dir={tmp_path / 'run'}", "data.actions=true", "model.action=queries",
+                               "model.context_attention=frame", "data.synthetic.num_sequences.train=1"]))
+    save_forecasting_checkpoint(cfg, out / "checkpoints" / "forecaster_queries.ckpt")
+    S.generate(cfg["data"]["synthetic"], cfg["data"]["root"])
+    with initialize_config_dir(conf_dir(), version_base="1.3"):
+        actions = compose("actions", overrides=[f"actions.output_dir={out}", "actions.reuse=true",
+                                                "actions.placements=[queries]", "actions.horizons=[mid]",
+                                                "actions.alternatives=[stop]", "actions.bootstrap_draws=20",
+                                                "actions.figure_snippet=1", f"paths.data_dir={tmp_path / 'data'}"])
+    result = run_actions(actions)
+    figure = out / "actions_candidates_queries.png"
+    assert result["figures"] == [str(figure)] and result["flops"]["queries"]["t+3"]["extra_candidate"] > 0
+    assert [r["method"] for r in result["counterfactual"]["mid"]["stop"]["rows"]][-1] == "queries" + "@logged"
+    H, W = cfg["data"]["image_size"]
+    # rows: logged, stop; columns: context, rendered t+1, forecast t+1, rendered t+3, true t+3, forecast t+3
+    assert cv2.imread(str(figure)).shape == (2 * round(PANEL_PX * H / W) + TITLE_PX, 6 * PANEL_PX, 3)
+    assert json.loads((out / "actions.json").read_text())["figures"] == [str(figure)]

@@ -188,3 +188,37 @@ def test_peak_heap_by_stage_names_the_stages_of_a_forecast():
     assert {"resident", "embed", "context_blocks", "forecast_terminal", "task"} <= set(heap)
     assert all(v >= heap["resident"] > 0 for k, v in heap.items() if k != "resident")
     assert "Peak live CPU heap by stage" in markdown(report)
+
+
+def test_candidate_actions_share_one_context_and_cost_less_than_k_forecasts(tmp_path):
+    """bench.action=queries: the DF³ methods become action-conditioned, and the report (printed and bench.json)
+    holds the GFLOPs of one full forecast of a new frame and of K candidate actions from one shared context (issue
+    16); with action off it holds nothing of the kind."""
+    cfg = tiny_cfg("bench.action=queries", "bench.only=[df3_warp_xcorr,df3_streaming,copy_last]",
+                   "bench.measure=[flops,params]")
+    report = run_bench(cfg, tmp_path / "bench.json", echo=False)
+    written = json.loads((tmp_path / "bench.json").read_text())["methods"]
+    for name in ("df3_warp_xcorr", "df3_streaming"):
+        c = written[name]["candidate_actions"]
+        assert c["action"] == "queries"
+        for h in ("t+1", "t+3"):
+            v = c[h]
+            full, cands = v["full_forecast"], {int(k): g for k, g in v["candidates"].items()}
+            assert sorted(cands) == [1, 2, 4], (name, h)
+            assert cands[1] == pytest.approx(full), (name, h)  # one candidate is one forecast
+            for k in (2, 4):
+                assert full < cands[k] < k * full, (name, h, k)  # K candidates cost less than K forecasts
+            assert 0 < v["extra_candidate"] < full, (name, h)
+        assert c["t+3"]["full_forecast"] > c["t+1"]["full_forecast"]
+    # the same passes the pipelines run: a streamed frame is df3_streaming's forecast, all T frames df3's
+    methods = report["methods"]
+    assert methods["df3_streaming"]["candidate_actions"]["t+1"]["full_forecast"] == pytest.approx(
+        methods["df3_streaming"]["gflops"])
+    assert methods["df3_warp_xcorr"]["candidate_actions"]["t+1"]["full_forecast_from_scratch"] == pytest.approx(
+        methods["df3_warp_xcorr"]["gflops"])
+    assert "candidate_actions" not in methods["copy_last"]
+    assert "Candidate actions (model.action=queries" in markdown(report)
+    off = run_bench({**tiny_cfg(), "only": ["df3_streaming"], "measure": ["flops"]}, echo=False)
+    assert "candidate_actions" not in off["methods"]["df3_streaming"] and "Candidate actions" not in markdown(off)
+    with pytest.raises(ValueError, match="bench.methods.df3_concat: .*no flow branch"):
+        build(tiny_cfg("bench.action=fusion"), ["df3_concat"], "meta")

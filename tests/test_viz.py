@@ -16,6 +16,7 @@ from df3.data.datamodule import DF3DataModule
 from df3.viz import (
     PANEL_PX,
     TITLE_PX,
+    candidate_actions_figure,
     colorize,
     feature_pca,
     fig4,
@@ -54,6 +55,28 @@ def test_fig4_layout_size_and_colours(tmp_path):
     assert cv2.imread(str(fig4(samples, tmp_path / "fig4b.png"))).shape == (2 * ph + TITLE_PX, 6 * PANEL_PX, 3)
     with pytest.raises(ValueError, match="samples need"):
         fig4([dict(context=image)], tmp_path / "x.png")
+
+
+def test_candidate_actions_figure_puts_each_action_on_its_own_row(tmp_path):
+    """One row per candidate action: context, then per horizon the rendered future, its truth (only where given)
+    and the forecast under that action, each in its own colours."""
+    image = np.full((32, 64, 3), 200, np.uint8)
+    road, car = np.full((32, 64), ROAD), np.full((32, 64), CAR)
+    rows = [{"label": "logged", "future": {1: image, 3: image}, "truth": {3: road}, "forecast": {1: road, 3: road}},
+            {"label": "stop", "future": {1: image, 3: image}, "truth": {3: car}, "forecast": {1: car, 3: car}}]
+    out = cv2.imread(str(candidate_actions_figure(image, rows, tmp_path / "candidates.png")))
+    ph = PANEL_PX * 32 // 64
+    # columns: context, rendered t+1, forecast t+1, rendered t+3, true t+3, forecast t+3 (no truth at t+1)
+    assert out.shape == (2 * ph + TITLE_PX, 6 * PANEL_PX, 3)
+    for r, cls in enumerate((ROAD, CAR)):
+        y = TITLE_PX + r * ph + ph // 2
+        for c in (2, 4, 5):
+            assert out[y, c * PANEL_PX + PANEL_PX // 2].tolist() == bgr(PALETTE[cls]), (r, c)
+        assert out[y, 3 * PANEL_PX + PANEL_PX // 2].tolist() == [200, 200, 200]  # the rendered future
+    shorter = candidate_actions_figure(image, rows, tmp_path / "t1.png", horizons=[1])
+    assert cv2.imread(str(shorter)).shape == (2 * ph + TITLE_PX, 3 * PANEL_PX, 3)
+    with pytest.raises(ValueError, match=r"row 1 \('stop'\) has no forecast at t\+\[3\]"):
+        candidate_actions_figure(image, [rows[0], {**rows[1], "forecast": {1: car}}], tmp_path / "x.png")
 
 
 def test_pca_colours_follow_feature_structure_and_are_shared(tmp_path):

@@ -3,7 +3,7 @@
 # small ViT, 3-step rollout supervision, frame-local context attention) with the ego's action of every step read
 # from the world's vehicle files. Pick the placement with model.action=off|queries|fusion, e.g.
 #   df3-train experiment=actions stage=forecasting model.action=fusion stage.segmenter_ckpt=<stage-1 .ckpt>
-# python -m df3.cli.actions trains all three from the shipped stage 1 and measures them.
+# df3-actions (python -m df3.cli.actions) trains all three from the shipped stage 1 and measures them.
 defaults:
   - /experiment/demo
 

@@ -1,6 +1,6 @@
 """Action-conditioned DF³, measured (issue 16, docs/actions.md): does knowing what the ego will do pay?
 
-``python -m df3.cli.actions`` trains stage 2 three times on the embedded default, observation-only
+``df3-actions`` (``python -m df3.cli.actions``) trains stage 2 three times on the embedded default, observation-only
 (``model.action=off``) and with the action at the prediction queries and in the fusion, and calls ``measure`` here:
 
 - on the world's own val set, at t+1 and t+3: oracle, copy-last, ``warp_ego`` (f_T moved by the flow of the
@@ -11,7 +11,10 @@
   stop, at twice the speed, after the context): every row scored against the future of each drive, the conditioned
   models given that drive's actions and, as a control, the logged ones (so it is the action, not the context,
   that moves the forecast), and ``warp_ego`` moved by that drive's camera motion;
-- the GFLOPs of imagining one more candidate action against one full forecast (``forecast_candidates``).
+- the GFLOPs of imagining one more candidate action against one full forecast (``forecast_candidates``; counted by
+  df3.bench.candidate_flops, the one place, which df3-bench reports with ``bench.action=queries``);
+- a figure of one snippet's forecasts under the candidate drives beside the futures rendered under them
+  (``candidate_figure``: ``candidate_samples`` -> df3.viz.candidate_actions_figure).
 
 All rows of one set read out through one frozen stage-1 segmenter (the modules must share it and the backbone).
 """
@@ -26,12 +29,12 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from df3.bench import candidate_flops, candidate_table
 from df3.ceiling import cell_flows, snippet_index
 from df3.data import synthetic as S
 from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS, CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.synthetic.counterfactual import COUNTERFACTUAL_DIR, COUNTERFACTUAL_MARKER
-from df3.forecaster import flops_of
 from df3.fusion.warp import warp
 from df3.lit.common import clip_windows, stitch
 from df3.metrics import bootstrap_difference, bootstrap_gap_closed, sample_confusions, scores_from_confusion
@@ -143,47 +146,11 @@ def comparisons(modules: Mapping, observation_only: str | None, counterfactual: 
     return out
 
 
-def candidate_flops(module, ks: Sequence[int] = (1, 2), steps: Sequence[int] = (1, 3)) -> dict:
-    """GFLOPs (FlopCounterMode, one window) of encoding a frame, one forecast, one read-out, and of K candidate
-    actions from one context (``forecast_candidates`` + K read-outs); the cost of each extra candidate."""
-    fc, bb = module.forecaster, module.backbone
-    if not fc.conditioned:
-        raise ValueError("candidate_flops: an observation-only forecaster takes no candidate actions")
-    with torch.enable_grad():  # FlopCounterMode's module tracker needs autograd on (views of the queries)
-        return _candidate_flops(module, fc, bb, ks, steps)
-
-
-def _candidate_flops(module, fc, bb, ks, steps) -> dict:
-    H, W = module.window
-    frame = torch.zeros(1, 3, H, W)
-    context = bb.encode_context(torch.zeros(1, fc.num_context, 3, H, W))
-    state = fc.init_stream()
-    for t in range(fc.num_context):
-        fc.stream_push(state, context[:, t])
-    tokens = context[:, -1]
-    out = {"encode_frame": flops_of(bb.encode, frame) / 1e9,
-           "readout": flops_of(lambda: module.segmenter.semantic_logits(tokens, module.window)) / 1e9}
-    for s in steps:
-        one = flops_of(lambda s=s: fc.rollout(context, s, torch.zeros(1, s, 2))) / 1e9
-        per_k = {}
-        for k in ks:
-            per_k[k] = flops_of(lambda k=k, s=s: fc.forecast_candidates(state, torch.zeros(1, k, s, 2))) / 1e9
-            per_k[k] += k * out["readout"]
-        k_max = max(ks)
-        extra = (per_k[k_max] - per_k[min(ks)]) / max(1, k_max - min(ks))
-        stream = out["encode_frame"] + one + out["readout"]  # what a streamed frame costs with one forecast
-        out[f"t+{s}"] = {"forecast": one, "candidates": per_k, "extra_candidate": extra,
-                         "full_forecast_streamed": stream,
-                         "full_forecast_from_scratch": fc.num_context * out["encode_frame"] + one + out["readout"],
-                         "extra_share_of_streamed": extra / stream}
-    return out
-
-
 def counterfactual_spec(world_root: str | Path) -> dict:
     path = Path(world_root) / COUNTERFACTUAL_DIR / COUNTERFACTUAL_MARKER
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: write the counterfactual set first (df3-synth "
-                                f"root={world_root} counterfactual=true, or python -m df3.cli.actions)")
+                                f"root={world_root} counterfactual=true, or df3-actions)")
     return json.loads(path.read_text())
 
 
@@ -223,10 +190,84 @@ def measure(modules: Mapping, observation_only: str | None = "off", horizons: Se
                 result["counterfactual"][h][alt] = summarize(conf, comparisons(modules, observation_only, True),
                                                              draws)
     if flops:
-        conditioned = [n for n, m in modules.items() if m.forecaster.conditioned]
-        if conditioned:
-            result["flops"] = {n: candidate_flops(modules[n]) for n in conditioned}
+        result["flops"] = {n: candidate_flops(m.backbone, m.forecaster, m.segmenter, m.window)
+                           for n, m in modules.items() if m.forecaster.conditioned}
     return result
+
+
+# --------------------------------------------------------------------------------------------------------
+# the candidate-actions figure
+# --------------------------------------------------------------------------------------------------------
+FIGURE_HORIZONS = (1, 3)  # forecast steps the figure shows, where the horizon's protocol reaches them
+
+
+@torch.no_grad()
+def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] | None = None,
+                      index: int = 0) -> tuple[np.ndarray, list[dict]]:
+    """One val snippet of the counterfactual set, imagined under each of its drives (df3.viz.candidate_actions_figure
+    draws what this returns): the last context frame (RGB), and per drive its label, the frames rendered at t+1 and
+    t+3 under it, the true segmentation of the annotated frame and ``module``'s forecasts under the drive's actions.
+
+    The drives share the context (their frames are the logged ones up to the divergence, df3.data.synthetic
+    .counterfactual), so one context pass serves all K of them: ``rollout_candidates`` (``forecast_candidates`` on the
+    context's stream). ``module``: an action-conditioned ForecastingModule on the synthetic world.
+    """
+    if not module.forecaster.conditioned:
+        raise ValueError("candidate_samples: an observation-only model (model.action=off) takes no candidate actions")
+    if module.segmenter is None:
+        raise ValueError("candidate_samples: the model has no stage-1 segmenter (stage.segmenter_ckpt) to read out")
+    from df3.data.cityscapes import HORIZONS
+    from df3.viz import to_image
+
+    data = module.cfg["data"]
+    root = Path(data["root"])
+    spec = counterfactual_spec(root)
+    if horizon not in spec["divergence"]:
+        raise ValueError(f"candidate_samples: horizon {horizon!r} is not in the counterfactual set at {root} "
+                         f"(it holds {sorted(spec['divergence'])})")
+    alternatives = list(spec["alternatives"] if alternatives is None else alternatives)
+    unknown = [a for a in alternatives if a not in spec["alternatives"]]
+    if not alternatives or unknown:
+        raise ValueError(f"candidate_samples: alternatives {alternatives}; the counterfactual set at {root} holds "
+                         f"{spec['alternatives']}")
+    kwargs = dict(image_size=data["image_size"], num_context=data["num_context"], eval_stride=data["eval_stride"],
+                  augment=False, actions=True)
+    items = []
+    for alt in alternatives:
+        ds = CityscapesSequences(S.counterfactual_root(root, horizon, alt), spec["split"], "eval", horizon=horizon,
+                                 **kwargs)
+        if not 0 <= index < len(ds):
+            raise IndexError(f"candidate_samples: snippet {index}; the counterfactual set holds {len(ds)} val snippets")
+        items.append(ds[index])
+    if not all(torch.equal(it["frames"], items[0]["frames"]) for it in items):
+        raise ValueError(f"candidate_samples: the drives {alternatives} of snippet {index} do not share their context "
+                         "frames; the counterfactual set is not the one this world writes")
+    T, steps = module.forecaster.num_context, HORIZONS[horizon]
+    actions = torch.stack([it["actions"][T - 1:] for it in items])  # [K, steps, A]: the forecast steps' actions
+    frames = items[0]["frames"][None]  # [1, T, 3, H, W]
+    context = _encode(module, frames)  # [1, T, N, C]
+    tokens = module.forecaster.rollout_candidates(context, actions[None].to(context))[0]  # [K, steps, N, C]
+    layout = clip_windows(frames[:, :1], module.window, module.stride)[1]
+    shown = [h for h in FIGURE_HORIZONS if h <= steps]
+    mean, std = module.backbone.mean, module.backbone.std
+    rows = []
+    for k, (alt, item) in enumerate(zip(alternatives, items)):
+        moves = " ".join(f"{d:.2f}" for d in actions[k, :, 0].tolist())
+        rows.append({"label": f"{alt}: {moves} m/step",
+                     "future": {h: to_image(item["target_frames"][h - 1], mean, std) for h in shown},
+                     "truth": {steps: item["label"].numpy()} if item["has_label"] and steps in shown else {},
+                     "forecast": {h: stitch(module.segmenter.semantic_logits(tokens[k, h - 1][None], module.window),
+                                            layout)[0].argmax(0).numpy() for h in shown}})
+    return to_image(frames[0, -1], mean, std), rows
+
+
+def candidate_figure(module, path: str | Path, horizon: str = "mid", alternatives: Sequence[str] | None = None,
+                     index: int = 0) -> Path:
+    """The candidate-actions figure of docs/actions.md for ``module`` (``candidate_samples``), written to ``path``."""
+    from df3.viz import candidate_actions_figure
+
+    context, rows = candidate_samples(module, horizon, alternatives, index)
+    return candidate_actions_figure(context, rows, path)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -259,14 +300,13 @@ def format_measurement(result: Mapping) -> str:
             out += [f"### counterfactual drive `{alt}`, {h} horizon ({summary['samples']} samples; scored against the "
                     f"future rendered under `{alt}`; `{LOGGED[1:]}` rows: the same model given the logged actions)",
                     "", *_table(summary), ""]
-    for name, f in result.get("flops", {}).items():
-        out += [f"### GFLOPs of imagining candidate actions, {name} (one window, FlopCounterMode)", "",
-                f"encode one frame {f['encode_frame']:.3f}, one read-out {f['readout']:.3f}", "",
-                "| horizon | one forecast | full forecast (streamed frame) | each extra candidate | extra / full |",
-                "|---|---|---|---|---|"]
-        out += [f"| {k} | {v['forecast']:.3f} | {v['full_forecast_streamed']:.3f} | {v['extra_candidate']:.3f} | "
-                f"{100 * v['extra_share_of_streamed']:.0f} % |" for k, v in f.items() if k.startswith("t+")]
-        out.append("")
+    if result.get("flops"):
+        costs = "; ".join(f"{n}: encode a frame {f['encode_frame']:.3f}, its context pass {f['context_pass']:.3f}, "
+                          f"one read-out {f['readout']:.3f}" for n, f in result["flops"].items())
+        out += ["### GFLOPs of imagining candidate actions (one window, FlopCounterMode on the meta device; "
+                "df3.bench.candidate_flops)", "", f"A new frame, the earlier T-1 in the stream ({costs}); K "
+                "candidates from its one shared context: forecast_candidates + K read-outs.", "",
+                *candidate_table(result["flops"]), ""]
     return "\n".join(out)
 
 

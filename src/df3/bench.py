@@ -13,6 +13,9 @@ included: EoMT task queries for DF³ and copy-last, the DPT head for the DINO-Fo
 * Peak memory: on a GPU ``torch.cuda.max_memory_allocated`` during the forward minus what was allocated before it,
   plus the method's resident weights, inputs and state; on a CPU a fresh ``python -m df3.bench --peak-rss METHOD``
   process per method (see ``MEMORY_MEASURE``).
+* Candidate actions (``bench.action=queries|fusion``, docs/actions.md): the DF³ methods become action-conditioned
+  (``model.action``) and each gets the GFLOPs of one full forecast of a new frame and of K candidate actions
+  imagined from its one shared context (``candidate_flops``, the one place this is counted).
 
 Importing this module imports torch only; df3's models are imported when a pipeline is built.
 """
@@ -177,7 +180,8 @@ class _Segmented(Pipeline):
 
 
 class DF3Pipeline(_Segmented):
-    """DF³: encode all T context frames, forecast L1 tokens inside the terminal blocks + fusion, task pass."""
+    """DF³: encode all T context frames, forecast L1 tokens inside the terminal blocks + fusion, task pass.
+    With ``action`` (queries, fusion) the forecast takes the step's action (zeros: cost does not depend on it)."""
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
@@ -190,17 +194,32 @@ class DF3Pipeline(_Segmented):
         self.forecaster = DF3Forecaster(backbone, self.window, num_context=self.num_context,
                                         fusion=dict(fusions[name]),
                                         context_attention=spec.get("context_attention", "joint"),
-                                        compile=cfg.get("compile", False)).eval()
+                                        compile=cfg.get("compile", False), action=cfg.get("action", "off")).eval()
 
     def modules(self):
         return [self.backbone, self.forecaster, self.segmenter]
 
+    def inputs(self, batch, device):
+        return {**super().inputs(batch, device), **self._action_input(batch, device)}
+
+    def _action_input(self, batch: int, device) -> dict[str, torch.Tensor]:
+        """The commanded motion of the step, action [B, A], when the forecaster is conditioned."""
+        from df3.forecaster import ACTION_DIM
+
+        return {"action": torch.zeros(batch, ACTION_DIM, device=device)} if self.forecaster.conditioned else {}
+
+    @staticmethod
+    def _window_action(inputs, num_windows: int) -> torch.Tensor | None:
+        # action: [B, A] -> [B*nw, A], every window of an image its image's
+        a = inputs.get("action")
+        return None if a is None else a.repeat_interleave(num_windows, 0)
+
     def run(self, inputs, meter):
-        # frames: [B, T, 3, H, W]
+        # frames: [B, T, 3, H, W]; action: [B, A] (conditioned only)
         win, layout = clip_windows(inputs["frames"], self.window)
         context = self._encode_context(win, meter)  # [B*nw, T, N, C]
         with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
-            forecast = self.forecaster(context)
+            forecast = self.forecaster(context, self._window_action(inputs, layout.num_windows))
         return _stitch(self._task(forecast, meter), layout)
 
 
@@ -219,14 +238,14 @@ class DF3StreamingPipeline(DF3Pipeline):
             self.stream = self.forecaster.init_stream()
             for t in range(self.num_context):  # fill the cache (not counted, not timed)
                 self.forecaster.stream_push(self.stream, self.backbone.encode(win[:, t]))
-        return {"frame": torch.randn(batch, 3, H, W, device=device)}
+        return {"frame": torch.randn(batch, 3, H, W, device=device), **self._action_input(batch, device)}
 
     def state(self):
         s = self.stream
         return [] if s is None else [*s.frames, *(t for frame in s.kv for kv in frame for t in (kv.k, kv.v))]
 
     def run(self, inputs, meter):
-        # frame: [B, 3, H, W], the newest
+        # frame: [B, 3, H, W], the newest; action: [B, A] (conditioned only)
         from df3.data.windows import split_windows
 
         win, layout = split_windows(inputs["frame"], self.window)
@@ -234,7 +253,7 @@ class DF3StreamingPipeline(DF3Pipeline):
         with meter("context_pass"):
             self.forecaster.stream_push(self.stream, tokens)
         with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
-            forecast = self.forecaster.forecast_stream(self.stream)
+            forecast = self.forecaster.forecast_stream(self.stream, self._window_action(inputs, layout.num_windows))
         return _stitch(self._task(forecast, meter), layout)
 
 
@@ -342,7 +361,7 @@ def selected_methods(cfg: Mapping) -> dict[str, dict]:
 
 
 # What a method may set for itself (bench.methods.<name>.<key>), e.g. a baseline in its own published setting.
-SETTING_KEYS = ("backbone", "image_size", "window", "num_context", "segmenter", "foresight", "dpt")
+SETTING_KEYS = ("backbone", "image_size", "window", "num_context", "segmenter", "foresight", "dpt", "action")
 
 
 def method_setting(cfg: Mapping, spec: Mapping) -> dict:
@@ -369,7 +388,10 @@ def build(cfg: Mapping, names: Iterable[str], device) -> dict[str, Pipeline]:
             key = json.dumps(setting["backbone"], sort_keys=True)
             if key not in backbones:
                 backbones[key] = build_backbone(setting)
-            pipes[n] = PIPELINES[methods[n]["pipeline"]](setting, methods[n], backbones[key])
+            try:
+                pipes[n] = PIPELINES[methods[n]["pipeline"]](setting, methods[n], backbones[key])
+            except ValueError as e:  # e.g. bench.action=fusion on a fusion without a flow branch
+                raise ValueError(f"bench.methods.{n}: {e}") from e
     return pipes
 
 
@@ -446,7 +468,8 @@ def count_train_flops(pipe: Pipeline, batch: int) -> dict[str, float] | None:
             segmentation = flops(lambda: pipe.segmenter(tokens))
         finally:
             pipe.segmenter.eval()
-        forecasting = flops(lambda: pipe.forecaster(clip[:, :-1]))
+        action = pipe._window_action(pipe._action_input(batch, "meta"), win.shape[0] // batch)  # [M, A] or None
+        forecasting = flops(lambda: pipe.forecaster(clip[:, :-1], action))
         T = pipe.num_context
         context_rows = flops(lambda: pipe.forecaster.context_pass(clip[:, :-1].flatten(1, 2), T,
                                                                   pipe.forecaster.context_attention))
@@ -454,6 +477,91 @@ def count_train_flops(pipe: Pipeline, batch: int) -> dict[str, float] | None:
     # the context rows never see the queries: no gradient flows through them
     return {"segmentation": encode + 3 * segmentation,
             "forecasting": (T + 1) * encode + context_rows + 3 * (forecasting - context_rows)}
+
+
+def candidate_flops(backbone: nn.Module, forecaster: nn.Module, segmenter: nn.Module, window,
+                    ks: Iterable[int] = (1, 2, 4), steps: Iterable[int] = (1, 3), windows: int = 1) -> dict:
+    """GFLOPs of imagining K candidate actions for a new frame against one full forecast of it (issue 16,
+    docs/actions.md), for an action-conditioned ``forecaster``; the one place df3 counts this.
+
+    A new frame of ``windows`` windows of ``window`` size, the earlier T - 1 frames in the stream already. One full
+    forecast at ``s`` steps: the frame's encode and context pass (``context_attention=frame``; nothing in joint
+    mode, whose forecast passes the whole window), ``rollout_stream`` of s steps, one read-out (``forecast``: the
+    rollout alone). K candidates: the same encode and context pass once, ``forecast_candidates`` (K query passes
+    from the shared context as one batch; from step 2 on each candidate's own context pass) and K read-outs.
+    ``extra_candidate``: what each candidate beyond the smallest K adds; ``full_forecast_from_scratch``: all T
+    frames encoded. FlopCounterMode on the meta device, on meta copies when the parts live elsewhere (on CPU
+    tensors the counter misses the fused attention kernel).
+    """
+    import copy
+
+    from df3.forecaster import ACTION_DIM, flops_of
+
+    if not forecaster.conditioned:
+        raise ValueError("candidate_flops: an observation-only forecaster (model.action=off) takes no candidate "
+                         "actions; use model.action=queries or fusion (bench.action in df3-bench)")
+    ks, steps = sorted({int(k) for k in ks}), sorted({int(s) for s in steps})
+    if len(ks) < 2 or ks[0] < 1:
+        raise ValueError(f"candidate_flops ks={ks}: expected two or more candidate counts K >= 1")
+    if not steps or steps[0] < 1:
+        raise ValueError(f"candidate_flops steps={steps}: expected forecast steps >= 1")
+    if next(forecaster.parameters()).device.type != "meta":
+        backbone, forecaster, segmenter = (m.to("meta") for m in copy.deepcopy((backbone, forecaster, segmenter)))
+
+    def gflops(fn) -> float:
+        return flops_of(fn) / 1e9
+
+    fc, T, window = forecaster, forecaster.num_context, tuple(int(v) for v in window)
+    frame = torch.zeros(windows, 3, *window, device="meta")
+    with torch.enable_grad():  # as count_flops: FlopCounterMode's module tracker needs autograd on
+        tokens = backbone.encode(frame)  # [M, N, C]
+        stream = fc.init_stream()
+        for _ in range(T):  # the stream as a new frame leaves it (not counted)
+            fc.stream_push(stream, tokens)
+        out = {"encode_frame": gflops(lambda: backbone.encode(frame)),
+               "context_pass": gflops(lambda: fc.stream_push(fc.init_stream(), tokens)),
+               "readout": gflops(lambda: segmenter.semantic_logits(tokens, window))}
+        new_frame = out["encode_frame"] + out["context_pass"]
+        for s in steps:
+            actions = torch.zeros(windows, 1, s, ACTION_DIM, device="meta")  # [M, 1, steps, A]
+            forecast = gflops(lambda s=s, a=actions: fc.rollout_stream(stream, s, a[:, 0]))
+            full = new_frame + forecast + out["readout"]
+            candidates = {k: new_frame + out["readout"] * k
+                          + gflops(lambda k=k, a=actions: fc.forecast_candidates(stream, a.expand(-1, k, -1, -1)))
+                          for k in ks}
+            extra = (candidates[ks[-1]] - candidates[ks[0]]) / (ks[-1] - ks[0])
+            out[f"t+{s}"] = {"forecast": forecast, "full_forecast": full,
+                             "full_forecast_from_scratch": T * new_frame + forecast + out["readout"],
+                             "candidates": candidates, "extra_candidate": extra, "extra_share": extra / full}
+    return out
+
+
+def count_candidate_flops(pipe: Pipeline, cfg: Mapping) -> dict | None:
+    """``candidate_flops`` of an action-conditioned DF³ method, per image (all its windows) at the preset's
+    ``candidates`` (K and forecast steps); None for any other method."""
+    if not isinstance(pipe, DF3Pipeline) or not pipe.forecaster.conditioned:
+        return None
+    spec = dict(cfg.get("candidates") or {})
+    unknown = sorted(set(spec) - {"ks", "steps"})
+    if unknown:
+        raise ValueError(f"bench.candidates has unknown keys {unknown}; expected ks (candidate counts K) and steps")
+    windows = describe_setting(pipe)["num_windows"]
+    return {"action": pipe.forecaster.action,
+            **candidate_flops(pipe.backbone, pipe.forecaster, pipe.segmenter, pipe.window, windows=windows, **spec)}
+
+
+def candidate_table(rows: Mapping[str, Mapping]) -> list[str]:
+    """Markdown rows of ``candidate_flops`` results ({name: result}), one per name and horizon."""
+    ks = sorted({int(k) for r in rows.values() for h, v in r.items() if h.startswith("t+") for k in v["candidates"]})
+    lines = ["| Method | horizon | one full forecast | " + " | ".join(f"K={k}" for k in ks)
+             + " | each extra candidate | extra / full |", "|---|---|---|" + "---|" * len(ks) + "---|---|"]
+    for name, r in rows.items():
+        for h, v in r.items():
+            if h.startswith("t+"):
+                cells = [_gflops(v["candidates"][k]) if k in v["candidates"] else "–" for k in ks]
+                lines.append(f"| {name} | {h} | {_gflops(v['full_forecast'])} | " + " | ".join(cells)
+                             + f" | {_gflops(v['extra_candidate'])} | {100 * v['extra_share']:.0f} % |")
+    return lines
 
 
 def _sync(device: torch.device) -> None:
@@ -681,6 +789,11 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
     if "train_flops" in measures:
         for n, p in meta.items():
             results[n]["train_gflops"] = count_train_flops(p, batch)
+    if "flops" in measures:
+        for n, p in meta.items():
+            candidates = count_candidate_flops(p, cfg)
+            if candidates is not None:
+                results[n]["candidate_actions"] = candidates
     del meta
     memory_measure = None
     if "latency" in measures or ("memory" in measures and device.type == "cuda"):
@@ -814,6 +927,12 @@ def markdown(report: Mapping) -> str:
         lines += [f"| {n} | " + " | ".join(f"{h[c]:.0f}" if c in h else "–" for c in cols) + " |"
                   for n, h in heap.items()]
         lines.append("")
+    cands = {n: r["candidate_actions"] for n, r in report["methods"].items() if r.get("candidate_actions")}
+    if cands:
+        actions = ", ".join(sorted({c["action"] for c in cands.values()}))
+        lines += [f"Candidate actions (model.action={actions}; GFLOPs per new frame, the earlier T-1 frames in the "
+                  "stream; K candidates from one shared context: forecast_candidates + K read-outs):", "",
+                  *candidate_table(cands), ""]
     train = {n: r["train_gflops"] for n, r in report["methods"].items() if r.get("train_gflops")}
     if train:
         lines += ["Training GFLOPs per clip (frozen passes once, 3x the differentiated ones; losses left out):", "",

@@ -23,7 +23,7 @@ forecast step: ``forward(context, action [B, A])``, ``rollout(context, steps, ac
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import torch
 from torch import nn
@@ -266,11 +266,23 @@ class DF3Forecaster(nn.Module):
         state = self.init_stream()
         for t in range(context.shape[1]):
             self.stream_push(state, context[:, t])
+        return self.rollout_stream(state, steps, actions)
+
+    def rollout_stream(self, state: StreamingContext, steps: int, actions: torch.Tensor | None = None) -> torch.Tensor:
+        """``rollout`` from the stream's last T frames -> [B, steps, N, C], on a copy of the stream: the stream
+        keeps only the frames pushed into it. ``actions`` [B, steps, A] (when conditioned)."""
+        if not state.ready:
+            raise ValueError(f"rollout_stream: the stream holds {len(state.frames)} frame(s), the forecaster "
+                             f"needs model.num_context={self.num_context}")
+        if steps < 1:
+            raise ValueError(f"rollout steps={steps}: expected >= 1")
+        self._check_action(actions, (state.frames[-1].shape[0], steps), "rollout_stream(state, steps, actions)")
+        branch = replace(state, frames=list(state.frames), kv=list(state.kv))
         forecasts = []
         for step in range(steps):
-            forecasts.append(self.forecast_stream(state, None if actions is None else actions[:, step]))
+            forecasts.append(self.forecast_stream(branch, None if actions is None else actions[:, step]))
             if step < steps - 1:
-                self.stream_push(state, forecasts[-1])
+                self.stream_push(branch, forecasts[-1])
         return torch.stack(forecasts, 1)
 
     def rollout_candidates(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,6 @@ Also here: the frame sources ``df3-predict`` reads (a video file or a folder of 
 
 from __future__ import annotations
 
-import dataclasses
 import statistics
 import time
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -285,23 +284,17 @@ class StreamingForecaster:
     def forecast(self, actions: torch.Tensor | None = None) -> dict[int, torch.Tensor]:
         """Forecast L1 tokens [nw, N, C] per horizon from the stream's last T frames; {} while warming up.
 
-        Later horizons roll out on a copy of the stream (forecasts appended, oldest frames dropped), so the
-        stream keeps only true frames. ``actions`` [steps, A] (``step_actions``): the step's action, the same for
-        every window of the frame.
+        Later horizons roll out on a copy of the stream (``DF3Forecaster.rollout_stream``: forecasts appended, oldest
+        frames dropped), so the stream keeps only true frames. ``actions`` [steps, A] (``step_actions``): the step's
+        action, the same for every window of the frame.
         """
         if not self.state.ready:
             return {}
-        state = dataclasses.replace(self.state, frames=list(self.state.frames), kv=list(self.state.kv))
-        nw = self.state.frames[-1].shape[0]
-        out = {}
-        for step in range(1, self.horizons[-1] + 1):
-            action = None if actions is None else actions[step - 1].expand(nw, -1)
-            tokens = self.forecaster.forecast_stream(state, action)
-            if step in self.horizons:
-                out[step] = tokens
-            if step < self.horizons[-1]:
-                self.forecaster.stream_push(state, tokens)
-        return out
+        steps, nw = self.horizons[-1], self.state.frames[-1].shape[0]
+        if actions is not None:
+            actions = actions.expand(nw, -1, -1)  # [steps, A] -> [nw, steps, A]
+        tokens = self.forecaster.rollout_stream(self.state, steps, actions)  # [nw, steps, N, C]
+        return {h: tokens[:, h - 1] for h in self.horizons}
 
     def imagine(self, candidates: torch.Tensor) -> dict[int, torch.Tensor]:
         """Forecasts under K candidate action sequences from the stream's context: horizon -> [K, nw, N, C]

@@ -1,5 +1,6 @@
 """Figures: the paper's Fig. 4 (segmentations of oracle / copy-last / DF³), feature PCA, training curves, the
-planner figure of docs/deployment.md, and the tiles of df3-predict's video.
+planner figure of docs/deployment.md, the candidate-actions figure of docs/actions.md, and the tiles of
+df3-predict's video.
 
 Matplotlib through its object API on the Agg canvas (no pyplot state, no display). Figures have fixed pixel sizes
 (``dpi`` x inches, no tight bounding box), so a caller knows what it gets: a panel is ``PANEL_PX`` wide.
@@ -463,4 +464,56 @@ def planner_figure(checkpoint: str | Path, path: str | Path, input: str | Path |
                 axes[r][c].set_title(titles[c], fontsize=8, pad=2)
         axes[r][0].text(2, 2, f"t={i}", color="white", fontsize=7, va="top",
                         bbox=dict(facecolor="black", alpha=0.5, pad=1, linewidth=0))
+    return _save(fig, path, colors=colors)
+
+
+# --------------------------------------------------------------------------------------------------------
+# imagine before acting: forecasts under candidate actions (docs/actions.md)
+# --------------------------------------------------------------------------------------------------------
+
+
+def candidate_actions_figure(context: np.ndarray, rows: Sequence[Mapping], path: str | Path,
+                             horizons: Sequence[int] | None = None, panel_px: int = PANEL_PX,
+                             colors: int | None = None) -> Path:
+    """One snippet's forecasts under K candidate actions beside the futures rendered under those actions.
+
+    One row per candidate; columns: the last context frame (shared by every row, with the row's ``label`` on it),
+    then per horizon h the frame rendered at t+h under the candidate, its true segmentation (a column only where a
+    row has one) and the forecast segmentation under the same candidate.
+
+    context: RGB uint8 [H, W, 3]; each row ``{"label": str, "future": {h: RGB uint8 [H, W, 3]},
+    "truth": {h: [H, W] trainIds, 255 ignore} (optional), "forecast": {h: [H, W] trainIds}}``. ``horizons``
+    defaults to the first row's forecast horizons; ``colors`` quantises the PNG (None: full colour).
+    """
+    if not rows:
+        raise ValueError("candidate_actions_figure: no candidate rows")
+    horizons = sorted(rows[0]["forecast"]) if horizons is None else [int(h) for h in horizons]
+    for r, row in enumerate(rows):
+        for key in ("future", "forecast"):
+            missing = [h for h in horizons if h not in row.get(key, {})]
+            if missing:
+                raise ValueError(f"candidate_actions_figure: row {r} ({row.get('label')!r}) has no {key} at "
+                                 f"t+{missing}; horizons {horizons}")
+    columns = [("context", None)]
+    for h in horizons:
+        columns += [("future", h)] + ([("truth", h)] if any(h in row.get("truth", {}) for row in rows) else [])
+        columns += [("forecast", h)]
+    titles = {"context": lambda h: "t: last context frame", "future": lambda h: f"rendered t+{h}",
+              "truth": lambda h: f"true t+{h}", "forecast": lambda h: f"DF³ forecast t+{h}"}
+    ph = _panel_height(np.asarray(context).shape[:2], panel_px)
+    fig = _new_figure(panel_px * len(columns), ph * len(rows) + TITLE_PX)
+    axes = _panel_grid(fig, len(rows), len(columns), (panel_px, ph), TITLE_PX)
+    for r, row in enumerate(rows):
+        for c, (key, h) in enumerate(columns):
+            ax = axes[r][c]
+            if r == 0:
+                ax.set_title(titles[key](h), fontsize=8, pad=2)
+            if key == "context":
+                ax.imshow(np.asarray(context), interpolation="nearest")
+                ax.text(2, 2, str(row.get("label", r)), color="white", fontsize=7, va="top",
+                        bbox=dict(facecolor="black", alpha=0.5, pad=1, linewidth=0))
+            elif key == "future":
+                ax.imshow(np.asarray(row["future"][h]), interpolation="nearest")
+            elif h in row.get(key, {}):
+                ax.imshow(colorize(row[key][h]), interpolation="nearest")
     return _save(fig, path, colors=colors)

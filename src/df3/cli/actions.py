@@ -1,7 +1,8 @@
-"""python -m df3.cli.actions: train observation-only and action-conditioned DF³ on the embedded default and
-measure them (df3.actions; docs/actions.md). Overrides are Hydra's, e.g.
+"""df3-actions (python -m df3.cli.actions): train observation-only and action-conditioned DF³ on the embedded
+default, measure them and draw the forecasts under candidate actions (df3.actions; docs/actions.md). Overrides are
+Hydra's, e.g.
 
-    python -m df3.cli.actions                                     # the measurement docs/actions.md quotes
+    df3-actions                                                   # the measurement docs/actions.md quotes
     python -m df3.cli.actions 'actions.overrides=[trainer.max_steps=2]' actions.output_dir=/tmp/a   # a smoke run
 """
 
@@ -22,9 +23,10 @@ log = logging.getLogger("df3.actions")
 
 
 def run_actions(cfg: DictConfig) -> dict:
-    from df3.actions import format_measurement, measure, write_measurement
+    from df3.actions import candidate_figure, format_measurement, measure, write_measurement
     from df3.cli.pipeline import _stage
     from df3.data import synthetic as S
+    from df3.data.cityscapes import HORIZONS
     from df3.lit.checkpoint import load_forecasting
 
     t0 = time.time()
@@ -46,19 +48,26 @@ def run_actions(cfg: DictConfig) -> dict:
         shutil.copyfile(res["checkpoint"], out / "checkpoints" / f"forecaster_{placement}.ckpt")
         modules[placement] = res["module"]
     data = modules[placements[0]].cfg["data"]
+    drives = list(dict.fromkeys(["logged", *a.alternatives]))  # the counterfactual set always holds the logged drive
     if a.alternatives:
-        S.write_counterfactuals(data["synthetic"], data["root"], horizons=list(a.horizons),
-                                alternatives=list(dict.fromkeys(["logged", *a.alternatives])),
+        S.write_counterfactuals(data["synthetic"], data["root"], horizons=list(a.horizons), alternatives=drives,
                                 stride=int(data["eval_stride"]), num_context=int(data["num_context"]), verbose=True)
     result = measure(modules, "off" if "off" in modules else None, list(a.horizons), list(a.alternatives),
                      int(a.bootstrap_draws), int(a.batch_size), bool(a.flops))
+    figures = []
+    if a.alternatives and a.get("figure_snippet") is not None:  # the forecasts under each drive, one snippet
+        horizon = max(a.horizons, key=HORIZONS.__getitem__)
+        for name, module in modules.items():
+            if module.forecaster.conditioned:
+                figures.append(str(candidate_figure(module, out / f"actions_candidates_{name}.png", horizon, drives,
+                                                    int(a.figure_snippet))))
     minutes = (time.time() - t0) / 60
     result.update(minutes=round(minutes, 2), torch_threads=torch.get_num_threads(), placements=placements,
-                  command="python -m df3.cli.actions " + " ".join(_overrides()))
+                  figures=figures, command="python -m df3.cli.actions " + " ".join(_overrides()))
     header = (f"# action-conditioned DF³ (python -m df3.cli.actions)\n\nworld {data['root']}; placements "
               f"{placements}; {minutes:.1f} min, {result['torch_threads']} torch threads")
     write_measurement(result, out, header)
-    print(header + "\n\n" + format_measurement(result), flush=True)
+    print(header + "\n\n" + format_measurement(result) + "".join(f"\nwrote {f}" for f in figures), flush=True)
     return result
 
 
