@@ -256,8 +256,9 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
         rows.append({"label": f"{alt}: {moves} m/step",
                      "future": {h: to_image(item["target_frames"][h - 1], mean, std) for h in shown},
                      "truth": {steps: item["label"].numpy()} if item["has_label"] and steps in shown else {},
-                     "forecast": {h: stitch_windows(module.segmenter.semantic_logits(tokens[k, h - 1][None], module.window),
-                                            layout)[0].argmax(0).numpy() for h in shown}})
+                     "forecast": {h: stitch_windows(module.segmenter.semantic_logits(tokens[k, h - 1][None],
+                                                                                    module.window),
+                                                    layout)[0].argmax(0).numpy() for h in shown}})
     return to_image(frames[0, -1], mean, std), rows
 
 
