@@ -11,7 +11,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 from torch.utils.flop_counter import FlopCounterMode
 
-from conftest import TINY
+from conftest import TINY, tiny_backbone
 from df3.attention import block_forward
 from df3.backbone import FrozenViT
 from df3.bench import Meter, build, count_flops, count_params, markdown, measure_latency, run_bench
@@ -222,3 +222,25 @@ def test_candidate_actions_share_one_context_and_cost_less_than_k_forecasts(tmp_
     assert "candidate_actions" not in off["methods"]["df3_streaming"] and "Candidate actions" not in markdown(off)
     with pytest.raises(ValueError, match="bench.methods.df3_concat: .*no flow branch"):
         build(tiny_cfg("bench.action=fusion"), ["df3_concat"], "meta")
+
+
+def test_forecaster_report_counts_attention_on_the_meta_device():
+    """python -m df3.cli.forecaster_report's numbers exist; its FLOPs are counted on the meta device, where
+    FlopCounterMode sees scaled_dot_product_attention (on CPU tensors it does not: the fused kernel is missed)."""
+    from df3.backbone import FrozenViT
+    from df3.bench.forecaster import forecaster_report, format_report
+    from df3.bench.measures import flops_of
+    from df3.forecaster import DF3Forecaster
+
+    r = forecaster_report(repeats=1, threads=1)
+    assert r["vitb_gflops_forward_frame"] < r["vitb_gflops_forward"] < r["vitb_gflops_forward_all"]
+    assert r["tiny_forward_ms_median"] > 0 and r["tiny_gflops_forward"] > 0
+    assert "GFLOPs on the meta device" in format_report(r, 1)
+    fc = DF3Forecaster(tiny_backbone(), (32, 32)).eval()
+    ctx = torch.randn(1, fc.num_context, fc.num_tokens, fc.backbone.embed_dim)
+    cpu = flops_of(fc, ctx)  # grad mode on: FlopCounterMode's module hooks need it (see count_flops)
+    source, name, kwargs = TINY["dinov3"]
+    with torch.device("meta"):  # the same architecture on the meta device, as the report and df3-bench count
+        bb = FrozenViT(source, name, context_layer=2, model_kwargs=kwargs)
+        meta = flops_of(DF3Forecaster(bb, (32, 32)), torch.empty(ctx.shape))
+    assert meta > cpu > 0

@@ -1,0 +1,341 @@
+"""df3-bench's pipelines: one class per kind of method, from context frames to the next frame's per-pixel class
+logits (windows cut and stitched as in evaluation), timed and FLOP-counted by named stage through ``Meter``."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from contextlib import contextmanager
+
+import torch
+from torch import nn
+
+from df3.data.windows import clip_windows, stitch_windows
+
+STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
+          "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
+
+
+class Meter:
+    """Names the stages of one forecast; counts each stage's FLOPs when ``count``, else does nothing.
+
+    ``split={part: module}`` books the FLOPs spent inside ``module``'s calls as stage ``part`` and the rest as
+    ``stage`` (a nested counter entered and left by the module's forward hooks), so the stages still sum up.
+    """
+
+    def __init__(self, count: bool = False):
+        self.count = count
+        self.flops: dict[str, int] = {}
+
+    def _add(self, stage: str, flops: int) -> None:
+        self.flops[stage] = self.flops.get(stage, 0) + flops
+
+    @contextmanager
+    def __call__(self, stage: str, split: Mapping[str, nn.Module] | None = None):
+        if not self.count:
+            yield
+            return
+        from torch.utils.flop_counter import FlopCounterMode
+
+        inside = dict.fromkeys(split or {}, 0)
+        handles = []
+        for part, module in (split or {}).items():
+            nested = FlopCounterMode(display=False)
+
+            def enter(mod, args, nested=nested):
+                nested.__enter__()
+
+            def leave(mod, args, out, nested=nested, part=part):
+                nested.__exit__(None, None, None)
+                inside[part] += nested.get_total_flops()
+
+            handles += [module.register_forward_pre_hook(enter), module.register_forward_hook(leave)]
+        try:
+            with FlopCounterMode(display=False) as counter:
+                yield
+        finally:
+            for h in handles:
+                h.remove()
+        for part, flops in inside.items():
+            self._add(part, flops)
+        self._add(stage, counter.get_total_flops() - sum(inside.values()))
+
+
+class Pipeline:
+    """One method: its modules (built on the current default device), its inputs, one forecast."""
+
+    def __init__(self, cfg: Mapping, spec: Mapping, backbone: nn.Module):
+        self.cfg, self.spec, self.backbone = cfg, spec, backbone
+        self.image_size = tuple(int(v) for v in cfg["image_size"])
+        self.window = tuple(int(v) for v in (cfg.get("window") or self.image_size))
+        self.grid = backbone.grid_size(self.window)
+        self.num_context = int(cfg["num_context"])
+        self.num_classes = int(cfg["num_classes"])
+
+    def modules(self) -> list[nn.Module]:
+        raise NotImplementedError
+
+    def inputs(self, batch: int, device) -> dict[str, torch.Tensor]:
+        """Context frames [B, T, 3, H, W] at the full image size (random: cost does not depend on content)."""
+        H, W = self.image_size
+        return {"frames": torch.randn(batch, self.num_context, 3, H, W, device=device)}
+
+    def state(self) -> list[torch.Tensor]:
+        """Tensors a method keeps between forecasts (a streaming cache), for resident-memory accounting."""
+        return []
+
+    def run(self, inputs: Mapping[str, torch.Tensor], meter: Meter) -> torch.Tensor:
+        """One forecast -> class logits [B, K, H, W]."""
+        raise NotImplementedError
+
+    def _encode(self, images: torch.Tensor, meter: Meter) -> torch.Tensor:
+        # images: [M, 3, h, w] -> L1 tokens [M, N, C]
+        bb = self.backbone
+        with meter("embed"):
+            tokens = bb.embed(images)
+        with meter("context_blocks"):
+            return bb.run_blocks(bb.context_blocks, tokens, self.grid)
+
+    def _encode_context(self, clips: torch.Tensor, meter: Meter) -> torch.Tensor:
+        # clips: [M, T, 3, h, w] -> context [M, T, N, C], frame by frame as FrozenViT.encode_context
+        return torch.stack([self._encode(clips[:, t], meter) for t in range(clips.shape[1])], 1)
+
+
+class _Segmented(Pipeline):
+    """Read-out by EoMT task queries through the terminal blocks (DF³ and copy-last)."""
+
+    def __init__(self, cfg, spec, backbone):
+        super().__init__(cfg, spec, backbone)
+        from df3.segmenter import EoMTSegmenter
+
+        seg = dict(cfg.get("segmenter") or {})
+        self.segmenter = EoMTSegmenter(backbone, self.window, num_classes=self.num_classes, **seg).eval()
+
+    def _task(self, tokens: torch.Tensor, meter: Meter) -> torch.Tensor:
+        with meter("task"):
+            return self.segmenter.semantic_logits(tokens, self.window)
+
+
+class DF3Pipeline(_Segmented):
+    """DF³: encode all T context frames, forecast L1 tokens inside the terminal blocks + fusion, task pass.
+    With ``action`` (queries, fusion) the forecast takes the step's action (zeros: cost does not depend on it)."""
+
+    def __init__(self, cfg, spec, backbone):
+        super().__init__(cfg, spec, backbone)
+        from df3.forecaster import DF3Forecaster
+
+        fusions = cfg.get("fusions") or {}
+        name = spec.get("fusion", "warp_xcorr")
+        if name not in fusions:
+            raise ValueError(f"bench method fusion={name!r} is not in bench.fusions ({sorted(fusions)})")
+        self.forecaster = DF3Forecaster(backbone, self.window, num_context=self.num_context,
+                                        fusion=dict(fusions[name]),
+                                        context_attention=spec.get("context_attention", "joint"),
+                                        compile=cfg.get("compile", False), action=cfg.get("action", "off")).eval()
+
+    def modules(self):
+        return [self.backbone, self.forecaster, self.segmenter]
+
+    def inputs(self, batch, device):
+        return {**super().inputs(batch, device), **self._action_input(batch, device)}
+
+    def _action_input(self, batch: int, device) -> dict[str, torch.Tensor]:
+        """The commanded motion of the step, action [B, A], when the forecaster is conditioned."""
+        from df3.forecaster import ACTION_DIM
+
+        return {"action": torch.zeros(batch, ACTION_DIM, device=device)} if self.forecaster.conditioned else {}
+
+    @staticmethod
+    def _window_action(inputs, num_windows: int) -> torch.Tensor | None:
+        # action: [B, A] -> [B*nw, A], every window of an image its image's
+        a = inputs.get("action")
+        return None if a is None else a.repeat_interleave(num_windows, 0)
+
+    def run(self, inputs, meter):
+        # frames: [B, T, 3, H, W]; action: [B, A] (conditioned only)
+        win, layout = clip_windows(inputs["frames"], self.window)
+        context = self._encode_context(win, meter)  # [B*nw, T, N, C]
+        with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
+            forecast = self.forecaster(context, self._window_action(inputs, layout.num_windows))
+        return stitch_windows(self._task(forecast, meter), layout)
+
+
+class DF3StreamingPipeline(DF3Pipeline):
+    """DF³ per new frame (context_attention=frame): one encode, the frame's context pass (its terminal-block K/V
+    cached), the query pass over the cached K/V of the last T frames + fusion, the task pass."""
+
+    def __init__(self, cfg, spec, backbone):
+        super().__init__(cfg, {**spec, "context_attention": "frame"}, backbone)
+        self.stream = None
+
+    def inputs(self, batch, device):
+        H, W = self.image_size
+        win, _ = clip_windows(torch.randn(batch, self.num_context, 3, H, W, device=device), self.window)
+        with torch.no_grad():
+            self.stream = self.forecaster.init_stream()
+            for t in range(self.num_context):  # fill the cache (not counted, not timed)
+                self.forecaster.stream_push(self.stream, self.backbone.encode(win[:, t]))
+        return {"frame": torch.randn(batch, 3, H, W, device=device), **self._action_input(batch, device)}
+
+    def state(self):
+        s = self.stream
+        return [] if s is None else [*s.frames, *(t for frame in s.kv for kv in frame for t in (kv.k, kv.v))]
+
+    def run(self, inputs, meter):
+        # frame: [B, 3, H, W], the newest; action: [B, A] (conditioned only)
+        from df3.data.windows import split_windows
+
+        win, layout = split_windows(inputs["frame"], self.window)
+        tokens = self._encode(win, meter)  # [B*nw, N, C]
+        with meter("context_pass"):
+            self.forecaster.stream_push(self.stream, tokens)
+        with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
+            forecast = self.forecaster.forecast_stream(self.stream, self._window_action(inputs, layout.num_windows))
+        return stitch_windows(self._task(forecast, meter), layout)
+
+
+class CopyLastPipeline(_Segmented):
+    """Copy-last: encode only the last context frame (all it needs) and read it out as the forecast."""
+
+    def __init__(self, cfg, spec, backbone):
+        super().__init__(cfg, spec, backbone)
+        from df3.baselines.copy_last import CopyLast
+
+        self.forecaster = CopyLast()
+
+    def modules(self):
+        return [self.backbone, self.segmenter]
+
+    def run(self, inputs, meter):
+        win, layout = clip_windows(inputs["frames"][:, -1:], self.window)
+        context = self._encode_context(win, meter)  # [B*nw, 1, N, C]
+        return stitch_windows(self._task(self.forecaster(context), meter), layout)
+
+
+class ForesightPipeline(Pipeline):
+    """DINO-Foresight-style: multi-layer features of all T frames, PCA, masked transformer, inverse PCA, DPT head."""
+
+    def __init__(self, cfg, spec, backbone):
+        super().__init__(cfg, spec, backbone)
+        from df3.baselines.dpt import DPTHead
+        from df3.baselines.foresight import ForesightForecaster
+
+        self.forecaster = ForesightForecaster(backbone, self.window, num_context=self.num_context,
+                                              **dict(cfg.get("foresight") or {})).eval()
+        self.head = DPTHead(backbone.embed_dim, num_layers=len(self.forecaster.layers), num_classes=self.num_classes,
+                            patch_size=backbone.patch_size, **dict(cfg.get("dpt") or {})).eval()
+
+    def modules(self):
+        return [self.backbone, self.forecaster, self.head]
+
+    def _features(self, images: torch.Tensor, meter: Meter) -> torch.Tensor:
+        # images: [M, 3, h, w] -> [M, hw, 4C]
+        with meter("embed"):
+            tokens = self.backbone.embed(images)
+        with meter("backbone_blocks"):
+            return self.forecaster.layer_features(tokens, self.grid)
+
+    def _context_features(self, clips: torch.Tensor, meter: Meter) -> torch.Tensor:
+        # clips: [M, T, 3, h, w] -> [M, T, hw, 4C], frame by frame as ForesightForecaster.features
+        return torch.stack([self._features(clips[:, t], meter) for t in range(clips.shape[1])], 1)
+
+    def _read_out(self, feats: torch.Tensor, layout, meter: Meter) -> torch.Tensor:
+        with meter("predictor"):
+            pred = self.forecaster(feats)
+        with meter("dpt_head"):
+            logits = self.head(pred, self.grid, self.window)
+        return stitch_windows(logits, layout)
+
+    def run(self, inputs, meter):
+        win, layout = clip_windows(inputs["frames"], self.window)
+        feats = self._context_features(win, meter)  # [B*nw, T, hw, 4C]
+        return self._read_out(feats, layout, meter)
+
+
+class ForesightCachedPipeline(ForesightPipeline):
+    """The baseline given the same streaming advantage: the T-1 earlier frames' features cached, one backbone pass
+    per new frame; its predictor still runs over all T+1 frames."""
+
+    def inputs(self, batch, device):
+        H, W = self.image_size
+        win, _ = clip_windows(torch.randn(batch, self.num_context - 1, 3, H, W, device=device), self.window)
+        with torch.no_grad():
+            self.cache = self._context_features(win, Meter())
+        return {"frame": torch.randn(batch, 3, H, W, device=device)}
+
+    def state(self):
+        return [self.cache]
+
+    def run(self, inputs, meter):
+        from df3.data.windows import split_windows
+
+        win, layout = split_windows(inputs["frame"], self.window)
+        feats = self._features(win, meter)  # [B*nw, hw, 4C]
+        return self._read_out(torch.cat([self.cache, feats[:, None]], 1), layout, meter)
+
+
+PIPELINES: dict[str, type[Pipeline]] = {
+    "df3": DF3Pipeline,
+    "df3_streaming": DF3StreamingPipeline,
+    "copy_last": CopyLastPipeline,
+    "foresight": ForesightPipeline,
+    "foresight_cached": ForesightCachedPipeline,
+}
+
+
+def selected_methods(cfg: Mapping) -> dict[str, dict]:
+    methods = {k: dict(v) for k, v in cfg["methods"].items()}
+    only = cfg.get("only")
+    if only:
+        unknown = [m for m in only if m not in methods]
+        if unknown:
+            raise ValueError(f"bench.only={list(only)}: unknown methods {unknown}; known: {sorted(methods)}")
+        methods = {k: methods[k] for k in only}
+    for name, spec in methods.items():
+        if spec.get("pipeline") not in PIPELINES:
+            raise ValueError(f"bench.methods.{name}.pipeline={spec.get('pipeline')!r}; expected one of {sorted(PIPELINES)}")
+    return methods
+
+
+# What a method may set for itself (bench.methods.<name>.<key>), e.g. a baseline in its own published setting.
+SETTING_KEYS = ("backbone", "image_size", "window", "num_context", "segmenter", "foresight", "dpt", "action")
+
+
+def method_setting(cfg: Mapping, spec: Mapping) -> dict:
+    """The preset's config with the method's own setting keys (``SETTING_KEYS``) laid over it."""
+    return {**cfg, **{k: spec[k] for k in SETTING_KEYS if k in spec}}
+
+
+def build_backbone(cfg: Mapping) -> nn.Module:
+    from df3.backbone import FrozenViT
+
+    return FrozenViT(**dict(cfg["backbone"]))
+
+
+def build(cfg: Mapping, names: Iterable[str], device) -> dict[str, Pipeline]:
+    """The named pipelines on ``device`` (``meta`` builds without allocating); methods on the same backbone
+    share one frozen backbone."""
+    methods = selected_methods(cfg)
+    torch.manual_seed(int(cfg.get("seed", 0)))
+    backbones: dict[str, nn.Module] = {}
+    pipes = {}
+    with torch.device(device):
+        for n in names:
+            setting = method_setting(cfg, methods[n])
+            key = json.dumps(setting["backbone"], sort_keys=True)
+            if key not in backbones:
+                backbones[key] = build_backbone(setting)
+            try:
+                pipes[n] = PIPELINES[methods[n]["pipeline"]](setting, methods[n], backbones[key])
+            except ValueError as e:  # e.g. bench.action=fusion on a fusion without a flow branch
+                raise ValueError(f"bench.methods.{n}: {e}") from e
+    return pipes
+
+
+def describe_setting(pipe: Pipeline) -> dict:
+    """Backbone, input, windows and tokens per frame of one built method (what its cost is measured at)."""
+    bb = pipe.backbone
+    return {"backbone": bb.name, "image_size": list(pipe.image_size), "window": list(pipe.window),
+            "num_windows": math.prod(math.ceil(i / w) for i, w in zip(pipe.image_size, pipe.window)),
+            "tokens_per_window": bb.num_tokens(pipe.grid), "num_context": pipe.num_context}
