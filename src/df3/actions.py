@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader
 
 from df3.bench import candidate_flops, candidate_table
 from df3.ceiling import cell_flows, snippet_index
-from df3.data import synthetic as S
+from df3.data import synthetic
 from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS, CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.synthetic.counterfactual import COUNTERFACTUAL_DIR, COUNTERFACTUAL_MARKER
@@ -65,7 +65,7 @@ def _encode(module, frames: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
-def score_set(modules: Mapping, dataset: CityscapesSequences, world: S.SyntheticCityConfig,
+def score_set(modules: Mapping, dataset: CityscapesSequences, world: synthetic.SyntheticCityConfig,
               ego_speed=None, logged: CityscapesSequences | None = None, batch_size: int = 8) -> dict:
     """Per-sample confusion matrices {row: [S, K, K]} of one eval set (``actions=True``).
 
@@ -95,7 +95,7 @@ def score_set(modules: Mapping, dataset: CityscapesSequences, world: S.Synthetic
         flows = []
         for b in range(last.shape[0]):
             split, index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
-            offset = int(batch["annotated_frame_id"][b]) - S.ANNOTATED_INDEX  # frame number of plan index 0
+            offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX  # frame number of plan index 0
             to_t, from_t = (int(batch[k][b, i]) - offset for k, i in (("target_frame_ids", -1),
                                                                         ("context_frame_ids", -1)))
             speed = None if ego_speed is None else ego_speed(split, index)
@@ -163,7 +163,7 @@ def measure(modules: Mapping, observation_only: str | None = "off", horizons: Se
     if data.get("source") != "synthetic":
         raise ValueError(f"the action measurement needs the synthetic world (its counterfactual drives and "
                          f"trajectories); this run has data.source={data.get('source')!r}")
-    world = S.SyntheticCityConfig.from_dict(data["synthetic"])
+    world = synthetic.SyntheticCityConfig.from_dict(data["synthetic"])
     root = Path(data["root"])
     kwargs = dict(image_size=data["image_size"], num_context=data["num_context"], eval_stride=data["eval_stride"],
                   augment=False, actions=True)
@@ -178,13 +178,13 @@ def measure(modules: Mapping, observation_only: str | None = "off", horizons: Se
             if h not in spec["divergence"]:
                 continue
             d = spec["divergence"][h]
-            logged = CityscapesSequences(S.counterfactual_root(root, h, "logged"), spec["split"], "eval",
+            logged = CityscapesSequences(synthetic.counterfactual_root(root, h, "logged"), spec["split"], "eval",
                                          horizon=h, **kwargs)
             result["counterfactual"][h] = {}
             for alt in alternatives:
                 def speed(split, index, alt=alt, d=d):
-                    return S.alternative_speed(S.plan_of(world, split, index).ego_speed, alt, d, spec["decel"])
-                ds = CityscapesSequences(S.counterfactual_root(root, h, alt), spec["split"], "eval", horizon=h,
+                    return synthetic.alternative_speed(synthetic.plan_of(world, split, index).ego_speed, alt, d, spec["decel"])
+                ds = CityscapesSequences(synthetic.counterfactual_root(root, h, alt), spec["split"], "eval", horizon=h,
                                          **kwargs)
                 conf = score_set(modules, ds, world, speed, logged, batch_size)
                 result["counterfactual"][h][alt] = summarize(conf, comparisons(modules, observation_only, True),
@@ -234,7 +234,7 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
                   augment=False, actions=True)
     items = []
     for alt in alternatives:
-        ds = CityscapesSequences(S.counterfactual_root(root, horizon, alt), spec["split"], "eval", horizon=horizon,
+        ds = CityscapesSequences(synthetic.counterfactual_root(root, horizon, alt), spec["split"], "eval", horizon=horizon,
                                  **kwargs)
         if not 0 <= index < len(ds):
             raise IndexError(f"candidate_samples: snippet {index}; the counterfactual set holds {len(ds)} val snippets")

@@ -19,24 +19,22 @@ Every row is scored twice: on all pixels, and on the pixels whose content was vi
 bring back what f_T never showed (a backward warp copies the occluder into the background it uncovers), so the
 second scoring is the one that asks "is what was in view predictable from the motion?".
 
-    python -m df3.ceiling outputs/demo/checkpoints/forecaster.ckpt [--split val] [--json ceiling.json]
-    python -m df3.ceiling --labels 16      # the same question on the exact labels, no backbone (label_ceilings)
+    python -m df3.cli.ceiling outputs/demo/checkpoints/forecaster.ckpt [--split val] [--json ceiling.json]
+    python -m df3.cli.ceiling --labels 16      # the same question on the exact labels, no backbone (label_ceilings)
 """
 
 from __future__ import annotations
 
-import argparse
 import functools
 import json
 from collections.abc import Mapping
-from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader
 
-from df3.data import synthetic as S
+from df3.data import synthetic
 from df3.data.cityscapes import (
     CLASS_NAMES,
     IGNORE_INDEX,
@@ -60,25 +58,25 @@ from df3.results import gap_closed
 ROWS = ("oracle", "copy_last", "warp_ego", "warp_true", "df3")
 
 
-def snippet_index(cfg: S.SyntheticCityConfig) -> dict[tuple[str, str, int], tuple[str, int]]:
+def snippet_index(cfg: synthetic.SyntheticCityConfig) -> dict[tuple[str, str, int], tuple[str, int]]:
     """(split, index) of every snippet, keyed by (city, sequence, annotated frame number) as the reader names it."""
     index = {}
-    for split, i in S.all_sequences(cfg):
-        city, seq, start = S.snippet_location(cfg, split, i)
-        index[(city, seq, start + S.ANNOTATED_INDEX)] = (split, i)
+    for split, i in synthetic.all_sequences(cfg):
+        city, seq, start = synthetic.snippet_location(cfg, split, i)
+        index[(city, seq, start + synthetic.ANNOTATED_INDEX)] = (split, i)
     return index
 
 
 @functools.lru_cache(maxsize=128)
 def _frame_geometry(world_json: str, split: str, index: int, t: int,
-                    ego_speed: tuple[float, ...] | None = None) -> tuple[S.SnippetPlan, dict]:
+                    ego_speed: tuple[float, ...] | None = None) -> tuple[synthetic.SnippetPlan, dict]:
     """(plan, surface / depth / billboard maps) of one rendered frame; cached: both horizons score frame 19."""
     speed = None if ego_speed is None else np.array(ego_speed)
-    renderer = S.renderer_of(S.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index, speed)
+    renderer = synthetic.renderer_of(synthetic.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index, speed)
     return renderer.plan, renderer.frame(t)
 
 
-def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
+def cell_flows(world: synthetic.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
                patch: int, ego_speed: np.ndarray | None = None, seen: bool = False) -> dict[str, torch.Tensor]:  # fmt: skip
     """The flows of frame ``to_t`` since ``from_t`` that the two warp rows use, averaged over each patch cell, in
     cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}; with ``seen``, also "seen": [H, W] bool, the pixels
@@ -88,13 +86,13 @@ def cell_flows(world: S.SyntheticCityConfig, split: str, index: int, to_t: int, 
     speed = None if ego_speed is None else tuple(float(v) for v in ego_speed)
     key = json.dumps(world.to_dict(), sort_keys=True)
     plan, geometry = _frame_geometry(key, split, index, to_t, speed)
-    cam = S.Camera.of(world)
-    pixel = {name: S.true_flow(cam, plan, geometry, to_t, from_t, ego_only=name == "warp_ego")
+    cam = synthetic.Camera.of(world)
+    pixel = {name: synthetic.true_flow(cam, plan, geometry, to_t, from_t, ego_only=name == "warp_ego")
              for name in ("warp_ego", "warp_true")}  # [2, H, W] pixels each
     out = {name: F.avg_pool2d(torch.from_numpy(f)[None], patch) / patch for name, f in pixel.items()}
     if seen:
         g_from = _frame_geometry(key, split, index, from_t, speed)[1]
-        out["seen"] = torch.from_numpy(S.seen_before(geometry, g_from, pixel["warp_true"], cam.hood_row))
+        out["seen"] = torch.from_numpy(synthetic.seen_before(geometry, g_from, pixel["warp_true"], cam.hood_row))
     return out
 
 
@@ -110,7 +108,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
                          f"{cfg.get('source')!r}")
     if module.segmenter is None:
         raise ValueError("warp ceilings read out through the stage-1 segmenter; this checkpoint has none")
-    world = S.SyntheticCityConfig.from_dict(cfg["synthetic"])
+    world = synthetic.SyntheticCityConfig.from_dict(cfg["synthetic"])
     snippets = snippet_index(world)
     ds = CityscapesSequences(cfg["root"], split, "eval", horizon=horizon, image_size=cfg["image_size"],
                              num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False,
@@ -139,7 +137,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
         seen = []
         for b in range(last.shape[0]):
             split_index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
-            offset = int(batch["annotated_frame_id"][b]) - S.ANNOTATED_INDEX  # frame number of plan index 0
+            offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX  # frame number of plan index 0
             to_t = int(batch["target_frame_ids"][b, -1]) - offset
             from_t = int(batch["context_frame_ids"][b, -1]) - offset
             cells = cell_flows(world, *split_index, to_t, from_t, patch, seen=True)
@@ -187,8 +185,8 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
 LABEL_ROWS = ("oracle_cells", "copy_last", "warp_cells", "warp_pixels_then_pool", "copy_last_pixels", "warp_pixels")
 
 
-def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: int = 16, patch: int = 8,
-                   to_t: int = S.ANNOTATED_INDEX, steps: int = 1, stride: int = 3) -> dict:  # fmt: skip
+def label_ceilings(world: synthetic.SyntheticCityConfig, split: str = "val", snippets: int = 16, patch: int = 8,
+                   to_t: int = synthetic.ANNOTATED_INDEX, steps: int = 1, stride: int = 3) -> dict:  # fmt: skip
     """The same question on the exact labels, no backbone: how close does frame ``to_t`` come from the last
     context frame's labels, moved by the true flow at cell resolution (what the feature ceilings and MACF's warp
     do) or at pixel resolution? Over the first ``snippets`` snippets of ``split``, ``steps`` context strides ahead:
@@ -200,7 +198,7 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
       ``copy_last``, ``warp_cells`` (shares warped by the cell-averaged flow), ``warp_pixels_then_pool``; pixel
       rows are scored as they are: ``copy_last_pixels``, ``warp_pixels`` (the exact labels warped by the exact
       flow, whose oracle is 100)."""
-    cam, from_t = S.Camera.of(world), to_t - steps * stride
+    cam, from_t = synthetic.Camera.of(world), to_t - steps * stride
     dist: dict[str, list[float]] = {"copy_last": [], "warp_cells": [], "warp_pixels_then_pool": []}
     K = len(CLASS_NAMES)
     confusions = {scope: {k: torch.zeros(K, K, dtype=torch.long) for k in LABEL_ROWS} for scope in ("all", "seen")}
@@ -211,11 +209,11 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
         return F.one_hot(label.long().clamp(max=19), 20).permute(2, 0, 1)[None].float()
 
     for index in range(snippets):
-        r = S.renderer_of(world, split, index)
+        r = synthetic.renderer_of(world, split, index)
         frames = {t: r.frame(t) for t in (from_t, to_t)}
         y = torch.from_numpy(LABEL_ID_TO_TRAIN_ID[frames[to_t]["label"]]).long()  # [H, W]
         src, dst = (shares(torch.from_numpy(LABEL_ID_TO_TRAIN_ID[frames[t]["label"]])) for t in (from_t, to_t))
-        pixel_flow = S.true_flow(cam, r.plan, frames[to_t], to_t, from_t)
+        pixel_flow = synthetic.true_flow(cam, r.plan, frames[to_t], to_t, from_t)
         flow = torch.from_numpy(pixel_flow)[None]  # [1, 2, H, W] px
         target = F.avg_pool2d(dst, patch)
         moved = {"copy_last": F.avg_pool2d(src, patch),
@@ -226,7 +224,7 @@ def label_ceilings(world: S.SyntheticCityConfig, split: str = "val", snippets: i
         preds = {"oracle_cells": labels_at(target[:, :K], y.shape)[0],
                  **{k: labels_at(v[:, :K], y.shape)[0] for k, v in moved.items()},
                  "copy_last_pixels": src[0, :K].argmax(0), "warp_pixels": warp(src, flow)[0, :K].argmax(0)}
-        seen = torch.from_numpy(S.seen_before(frames[to_t], frames[from_t], pixel_flow, cam.hood_row))
+        seen = torch.from_numpy(synthetic.seen_before(frames[to_t], frames[from_t], pixel_flow, cam.hood_row))
         labelled = y != IGNORE_INDEX
         visible[0] += int((seen & labelled).sum())
         visible[1] += int(labelled.sum())
@@ -312,35 +310,3 @@ def format_ceilings(result: Mapping) -> str:
                       closed(seen["gap_closed"], r["method"], "miou"), closed(seen["gap_closed"], r["method"], "mo_miou")]
         lines.append("| " + " | ".join([*cells, cos]) + " |")
     return "\n".join(lines)
-
-
-def main(argv: list[str] | None = None) -> None:
-    from df3.lit.checkpoint import load_forecasting
-
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("checkpoint", nargs="?", help="a forecasting checkpoint trained on the synthetic world")
-    parser.add_argument("--labels", type=int, default=0, metavar="N",
-                        help="instead: the label ceilings (label_ceilings) of the default world on N val snippets")
-    parser.add_argument("--split", default="val")
-    parser.add_argument("--horizon", default="both", choices=["short", "mid", "both"])
-    parser.add_argument("--json", default=None, help="write the rows here")
-    args = parser.parse_args(argv)
-    if args.labels:
-        results = [label_ceilings(S.default_config(), args.split, args.labels, steps=k) for k in (1, 3)]
-        print("\n\n".join(format_label_ceilings(r) for r in results))
-        if args.json:
-            Path(args.json).write_text(json.dumps(results, indent=2))
-        return
-    if args.checkpoint is None:
-        parser.error("a checkpoint is needed (or --labels N)")
-    module, _ = load_forecasting(args.checkpoint)
-    horizons = ["short", "mid"] if args.horizon == "both" else [args.horizon]
-    results = [warp_ceilings(module, h, args.split) for h in horizons]
-    for r in results:
-        print(format_ceilings(r) + "\n")
-    if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
-
-
-if __name__ == "__main__":
-    main()

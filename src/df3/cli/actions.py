@@ -25,7 +25,7 @@ log = logging.getLogger("df3.actions")
 def run_actions(cfg: DictConfig) -> dict:
     from df3.actions import candidate_figure, format_measurement, measure, write_measurement
     from df3.cli.pipeline import _stage
-    from df3.data import synthetic as S
+    from df3.data import synthetic
     from df3.data.cityscapes import HORIZONS
     from df3.lit.checkpoint import load_forecasting
 
@@ -50,7 +50,7 @@ def run_actions(cfg: DictConfig) -> dict:
     data = modules[placements[0]].cfg["data"]
     drives = list(dict.fromkeys(["logged", *a.alternatives]))  # the counterfactual set always holds the logged drive
     if a.alternatives:
-        S.write_counterfactuals(data["synthetic"], data["root"], horizons=list(a.horizons), alternatives=drives,
+        synthetic.write_counterfactuals(data["synthetic"], data["root"], horizons=list(a.horizons), alternatives=drives,
                                 stride=int(data["eval_stride"]), num_context=int(data["num_context"]), verbose=True)
     result = measure(modules, "off" if "off" in modules else None, list(a.horizons), list(a.alternatives),
                      int(a.bootstrap_draws), int(a.batch_size), bool(a.flops))

@@ -159,7 +159,7 @@ def run_demo(cfg: DictConfig) -> dict:
     with open(out / "results.md", "a") as f:
         f.write("\n## floors\n\n" + "\n".join(floors) + "\n")
         if ceilings:
-            f.write("\n## headroom: warping f_T by the world's true motion (python -m df3.ceiling)\n\n"
+            f.write("\n## headroom: warping f_T by the world's true motion (python -m df3.cli.ceiling)\n\n"
                     + "\n\n".join(format_ceilings(c) for c in ceilings) + "\n")
     print("\n".join([rows_table(rows), "", f"segmenter: {stage1}", f"DF³ as trained here: {run['extensions']}",
                       f"finished in {minutes:.1f} min wall time, {run['torch_threads']} torch threads; results in {out}",

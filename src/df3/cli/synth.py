@@ -78,9 +78,9 @@ def main(argv: Sequence[str] | None = None) -> None:
     if options["stats_only"]:
         return
     if options["bench"]:
-        from df3.data.datamodule import benchmark
+        from df3.bench.timing import dataloader_throughput
 
-        benchmark(root, synthetic=cfg)
+        dataloader_throughput(root, synthetic=cfg)
 
 
 if __name__ == "__main__":

@@ -1,13 +1,11 @@
 """One LightningDataModule for every stage: real Cityscapes or the synthetic world, in any reader mode.
 
 Validation sets are always a list of loaders in the order of `val_sets`, so dataloader indices are stable.
-Benchmark: `python -m df3.data.datamodule --benchmark` prints dataloader samples/s for forecasting batches.
+Dataloader throughput: `python -m df3.cli.timing data` (df3.bench.timing).
 """
 
 from __future__ import annotations
 
-import argparse
-import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -18,7 +16,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset, default_collate, get_worker_info
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
-from df3.data.synthetic import MARKER, SyntheticCityConfig, ensure_synthetic, world_dir_name
+from df3.data.synthetic import MARKER, SyntheticCityConfig, ensure_synthetic
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 
 SOURCES = ("cityscapes", "synthetic")
@@ -213,48 +211,3 @@ class DF3DataModule(L.LightningDataModule):
 
     def test_dataloader(self) -> list[DataLoader]:
         return self.val_dataloader()
-
-
-def benchmark(root: str | Path, batches: int = 30, batch_size: int = 8, num_workers: int = 0,
-              warmup: int = 3, synthetic: Mapping | SyntheticCityConfig | None = None) -> float:  # fmt: skip
-    """Samples/s of forecasting training batches (augmentation on), by default on the embedded default world."""
-    dm = DF3DataModule(root, source="synthetic", synthetic=synthetic, train_mode="forecasting",
-                       batch_size=batch_size, num_workers=num_workers, val_sets=[])  # fmt: skip
-    dm.prepare_data()
-    dm.setup("fit")
-    loader = dm.train_dataloader()
-
-    def endless():
-        while True:
-            yield from loader
-
-    stream = endless()
-    for _ in range(warmup):  # worker start-up and first reads are not throughput
-        next(stream)
-    seen, start = 0, time.perf_counter()
-    for _ in range(batches):
-        batch = next(stream)
-        seen += batch["frames"].shape[0]
-    elapsed = time.perf_counter() - start
-    print(f"forecasting batches frames {tuple(batch['frames'].shape)} + target_frames "
-          f"{tuple(batch['target_frames'].shape)}: {seen} samples in {elapsed:.2f} s = {seen / elapsed:.1f} "
-          f"samples/s (batch_size={batch_size}, num_workers={num_workers}, root={dm.root})")  # fmt: skip
-    return seen / elapsed
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--benchmark", action="store_true", help="print dataloader samples/s")
-    parser.add_argument("--root", default=f"data/{world_dir_name(None)}",
-                        help="where the synthetic world (the generator's defaults) lives")
-    parser.add_argument("--batches", type=int, default=30)
-    parser.add_argument("--batch-size", type=int, default=8)
-    parser.add_argument("--num-workers", type=int, default=0)
-    args = parser.parse_args(argv)
-    if not args.benchmark:
-        parser.error("nothing to do: pass --benchmark")
-    benchmark(args.root, args.batches, args.batch_size, args.num_workers)
-
-
-if __name__ == "__main__":
-    main()

@@ -1,0 +1,110 @@
+"""Timings of df3's parts on this machine, each side by side in one process where it compares two things:
+the streaming forecaster's per-frame latency, the dataloader's throughput, and stage 2's step with and without
+the L1 feature cache. ``python -m df3.cli.timing {stream,data,cache}`` prints them."""
+
+from __future__ import annotations
+
+import statistics
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+from hydra import compose, initialize_config_dir
+
+from df3.config import CONF_DIR
+
+
+def stream_latency(overrides: Sequence[str] = (), frames: int = 40, device: str = "cpu", dtype: str | None = None,
+                   seed: int = 0) -> dict:
+    """Stream ``frames`` random frames through a ``train`` config's modules (random init: latency does not depend
+    on the weights, so ``backbone.checkpoint=null``) and summarise the per-frame timings."""
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=["backbone.checkpoint=null", "paths.output_dir=.", *overrides])
+    torch.manual_seed(seed)
+    from df3.stream import StreamingForecaster, latency_summary
+
+    stream = StreamingForecaster.from_config(cfg, device=device, dtype=dtype)
+    rng = np.random.default_rng(seed)
+    records = []
+    for _ in range(frames):
+        r = stream.push(rng.integers(0, 256, (*stream.image_size, 3), dtype=np.uint8))
+        records.append({"ready": r.ready, "timings": r.timings})
+    return {"stream": stream.describe(), "torch_threads": torch.get_num_threads(), "summary": latency_summary(records)}
+
+
+def dataloader_throughput(root: str | Path, batches: int = 30, batch_size: int = 8, num_workers: int = 0,
+                          warmup: int = 3, synthetic: Mapping | None = None) -> float:  # fmt: skip
+    """Samples/s of forecasting training batches (augmentation on), by default on the embedded default world."""
+    from df3.data.datamodule import DF3DataModule
+
+    dm = DF3DataModule(root, source="synthetic", synthetic=synthetic, train_mode="forecasting",
+                       batch_size=batch_size, num_workers=num_workers, val_sets=[])  # fmt: skip
+    dm.prepare_data()
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+
+    def endless():
+        while True:
+            yield from loader
+
+    stream = endless()
+    for _ in range(warmup):  # worker start-up and first reads are not throughput
+        next(stream)
+    seen, start = 0, time.perf_counter()
+    for _ in range(batches):
+        batch = next(stream)
+        seen += batch["frames"].shape[0]
+    elapsed = time.perf_counter() - start
+    print(f"forecasting batches frames {tuple(batch['frames'].shape)} + target_frames "
+          f"{tuple(batch['target_frames'].shape)}: {seen} samples in {elapsed:.2f} s = {seen / elapsed:.1f} "
+          f"samples/s (batch_size={batch_size}, num_workers={num_workers}, root={dm.root})")  # fmt: skip
+    return seen / elapsed
+
+
+def cache_step_times(steps: int = 20, overrides: Sequence[str] = ()) -> dict:
+    """Median stage-2 optimiser step (ms) with and without the L1 feature cache, side by side in one process.
+
+    The backbone is frozen, so with augmentation off (``data.augment=false``) each frame's L1 features can be
+    computed once and reused (``stage.feature_cache=true``). Real optimiser steps of the ForecastingModule on the
+    demo configuration: a warm-up pass fills the cache, then cached and uncached steps alternate so drift on a
+    shared machine hits both alike."""
+    from df3.config import plain
+    from df3.lit.common import build_datamodule
+    from df3.lit.forecasting import ForecastingModule
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = plain(compose("train", overrides=["experiment=demo", "stage=forecasting", "data.augment=false",
+                                                "data.num_workers=0", "paths.output_dir=.", *overrides]))
+    modules = {}
+    for cached in (False, True):
+        c = {**cfg, "stage": {**cfg["stage"], "feature_cache": cached}}
+        torch.manual_seed(0)
+        modules[cached] = ForecastingModule(c)
+    dm = build_datamodule(cfg, modules[False].backbone)
+    dm.prepare_data()
+    dm.setup("fit")
+    batches = [b for _, b in zip(range(steps), dm.train_dataloader())]
+    opts = {k: torch.optim.AdamW(m.forecaster.parameters(), lr=1e-4) for k, m in modules.items()}
+
+    def step(cached: bool, batch) -> float:
+        m, opt = modules[cached], opts[cached]
+        t = time.perf_counter()
+        loss = m.training_step(batch, 0)
+        loss.backward()
+        opt.step()
+        opt.zero_grad()
+        return time.perf_counter() - t
+
+    for b in batches:  # warm-up: fills the cache with every frame these batches use
+        step(True, b)
+    times = {False: [], True: []}
+    for b in batches:
+        for cached in (False, True):
+            times[cached].append(step(cached, b))
+    med = {k: statistics.median(v) * 1000 for k, v in times.items()}
+    result = {"steps": len(batches), "batch_size": cfg["data"]["batch_size"], "step_ms_no_cache": med[False],
+              "step_ms_cache": med[True], "ratio_cache_over_no_cache": med[True] / med[False],
+              "cache_entries": len(modules[True].cache.store)}
+    return result

@@ -1,0 +1,40 @@
+"""python -m df3.cli.ceiling: the warp ceilings of a forecasting checkpoint on its synthetic world (df3.ceiling), or
+the same question on the exact labels (``--labels N``)."""
+
+import argparse
+import json
+from pathlib import Path
+
+from df3.ceiling import format_ceilings, format_label_ceilings, label_ceilings, warp_ceilings
+from df3.data.synthetic import default_config
+from df3.lit.checkpoint import load_forecasting
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m df3.cli.ceiling", description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint", nargs="?", help="a forecasting checkpoint trained on the synthetic world")
+    parser.add_argument("--labels", type=int, default=0, metavar="N",
+                        help="instead: the label ceilings (label_ceilings) of the default world on N val snippets")
+    parser.add_argument("--split", default="val")
+    parser.add_argument("--horizon", default="both", choices=["short", "mid", "both"])
+    parser.add_argument("--json", default=None, help="write the rows here")
+    args = parser.parse_args(argv)
+    if args.labels:
+        results = [label_ceilings(default_config(), args.split, args.labels, steps=k) for k in (1, 3)]
+        print("\n\n".join(format_label_ceilings(r) for r in results))
+        if args.json:
+            Path(args.json).write_text(json.dumps(results, indent=2))
+        return
+    if args.checkpoint is None:
+        parser.error("a checkpoint is needed (or --labels N)")
+    module, _ = load_forecasting(args.checkpoint)
+    horizons = ["short", "mid"] if args.horizon == "both" else [args.horizon]
+    results = [warp_ceilings(module, h, args.split) for h in horizons]
+    for r in results:
+        print(format_ceilings(r) + "\n")
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=2))
+
+
+if __name__ == "__main__":
+    main()
