@@ -14,7 +14,7 @@ from torch.utils.flop_counter import FlopCounterMode
 from conftest import TINY, tiny_backbone
 from df3.attention import block_forward
 from df3.backbone import FrozenViT
-from df3.bench import Meter, build, count_flops, count_params, markdown, measure_latency, run_bench
+from df3.bench import StageMeter, build, count_flops, count_params, markdown, measure_latency, run_bench
 from df3.config import conf_dir
 
 TINY_OVERRIDES = [
@@ -93,7 +93,7 @@ def test_latency_runs_the_streaming_paths_on_real_tensors():
     lat = measure_latency(pipes, batch=1, device=torch.device("cpu"), repeats=1, warmup=0)
     assert all(r["latency_ms"] > 0 and r["latency_repeats"] == 1 for r in lat.values())
     assert len(pipes["df3_streaming"].stream.frames) == cfg["num_context"]  # the ring buffer stays at T
-    out = pipes["df3_streaming"].run(pipes["df3_streaming"].inputs(1, "cpu"), Meter())
+    out = pipes["df3_streaming"].run(pipes["df3_streaming"].inputs(1, "cpu"), StageMeter())
     assert out.shape == (1, cfg["num_classes"], *cfg["image_size"])
 
 

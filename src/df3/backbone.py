@@ -154,7 +154,7 @@ def _hf_mean_std(name_or_dir: str) -> tuple[tuple, tuple]:
     return IMAGENET_MEAN, IMAGENET_STD
 
 
-SOURCES = {"timm": _TimmSource, "hf": _HFSource}
+BACKBONE_SOURCES = {"timm": _TimmSource, "hf": _HFSource}
 
 
 def _existing_file(path: str) -> Path:
@@ -220,9 +220,9 @@ class FrozenViT(nn.Module):
         model_kwargs: dict | None = None,
     ):
         super().__init__()
-        if source not in SOURCES:
-            raise ValueError(f"backbone.source={source!r}; expected one of {sorted(SOURCES)}")
-        src = SOURCES[source](name, checkpoint, pretrained, dict(model_kwargs or {}))
+        if source not in BACKBONE_SOURCES:
+            raise ValueError(f"backbone.source={source!r}; expected one of {sorted(BACKBONE_SOURCES)}")
+        src = BACKBONE_SOURCES[source](name, checkpoint, pretrained, dict(model_kwargs or {}))
         self._src = src
         self.vit = src.model
         self.source, self.name = source, name

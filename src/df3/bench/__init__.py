@@ -30,10 +30,10 @@ from df3.bench.measures import (
     measure_latency,
 )
 from df3.bench.memory import MEMORY_MEASURE, measure_cpu_memory, peak_heap_child, peak_rss_child
-from df3.bench.pipelines import PIPELINES, STAGES, Meter, Pipeline, build, selected_methods
+from df3.bench.pipelines import PIPELINES, STAGES, Pipeline, StageMeter, build, selected_methods
 from df3.bench.report import MEASURES, candidate_table, markdown, run_bench
 
-__all__ = ["MEASURES", "MEMORY_MEASURE", "PIPELINES", "STAGES", "Meter", "Pipeline", "build", "candidate_flops",
+__all__ = ["MEASURES", "MEMORY_MEASURE", "PIPELINES", "STAGES", "StageMeter", "Pipeline", "build", "candidate_flops",
            "candidate_table", "count_candidate_flops", "count_flops", "count_params", "count_train_flops", "markdown",
            "measure_cpu_memory", "measure_cuda_memory", "measure_latency", "peak_heap_child", "peak_rss_child",
            "run_bench", "selected_methods"]

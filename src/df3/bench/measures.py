@@ -11,7 +11,7 @@ from collections.abc import Iterable, Mapping
 import torch
 from torch import nn
 
-from df3.bench.pipelines import DF3Pipeline, Meter, Pipeline, describe_setting
+from df3.bench.pipelines import DF3Pipeline, Pipeline, StageMeter, describe_setting
 from df3.data.windows import clip_windows
 
 
@@ -46,7 +46,7 @@ def count_params(pipe: Pipeline) -> dict[str, float]:
 def count_flops(pipe: Pipeline, batch: int) -> dict[str, float]:
     """GFLOPs per forecast (per image) by stage, on the meta device."""
     inputs = pipe.inputs(batch, "meta")
-    meter = Meter(count=True)
+    meter = StageMeter(count=True)
     # grad mode on (free on meta): under no_grad a view of a parameter requires grad without a grad_fn, which
     # FlopCounterMode's module tracker cannot hook
     with torch.enable_grad():
@@ -189,7 +189,7 @@ def measure_latency(pipes: Mapping[str, Pipeline], batch: int, device: torch.dev
             for n, p in pipes.items():
                 _sync(device)
                 t0 = time.perf_counter()
-                p.run(inputs[n], Meter())
+                p.run(inputs[n], StageMeter())
                 _sync(device)
                 if r >= warmup:
                     times[n].append((time.perf_counter() - t0) * 1e3)
@@ -210,12 +210,12 @@ def measure_cuda_memory(pipes: Mapping[str, Pipeline], batch: int, device: torch
     with torch.inference_mode():
         for n, p in pipes.items():
             inputs = p.inputs(batch, device)
-            p.run(inputs, Meter())  # warm-up: kernels, workspaces
+            p.run(inputs, StageMeter())  # warm-up: kernels, workspaces
             torch.cuda.synchronize(device)
             torch.cuda.empty_cache()
             torch.cuda.reset_peak_memory_stats(device)
             before = torch.cuda.memory_allocated(device)
-            p.run(inputs, Meter())
+            p.run(inputs, StageMeter())
             torch.cuda.synchronize(device)
             extra = torch.cuda.max_memory_allocated(device) - before
             out[n] = (extra + _resident_bytes(p, inputs)) / 2**20

@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from df3.bench.pipelines import Meter, build
+from df3.bench.pipelines import StageMeter, build
 
 MEMORY_MEASURE = {
     "cpu": "peak_rss_mb: peak resident set size during a forward (VmHWM, reset through /proc/self/clear_refs "
@@ -61,9 +61,9 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
     warmup = int(cfg.get("memory_warmup", 1))
     with torch.inference_mode():
         for _ in range(warmup):
-            pipe.run(inputs, Meter())
+            pipe.run(inputs, StageMeter())
         reset = _reset_peak_rss() and _proc_status_kb("VmHWM") is not None
-        pipe.run(inputs, Meter())
+        pipe.run(inputs, StageMeter())
     if reset:
         peak, files = _proc_status_kb("VmHWM"), _proc_status_kb("RssFile") - file0
     else:
@@ -76,7 +76,7 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
 CHILD_PRELOAD = ["df3.bench", "df3.backbone", "df3.segmenter", "df3.forecaster", "df3.baselines"]
 
 
-class _StageMeter(Meter):
+class _CurrentStage(StageMeter):
     """Only names the stage in progress (for ``peak_heap_child``)."""
 
     def __init__(self):
@@ -108,7 +108,7 @@ def peak_heap_child(cfg: Mapping, name: str) -> dict:
     base = live()
     pipe = build(cfg, [name], "cpu")[name]
     inputs = pipe.inputs(int(cfg.get("batch_size", 1)), torch.device("cpu"))
-    meter, peaks = _StageMeter(), {"resident": live() - base}
+    meter, peaks = _CurrentStage(), {"resident": live() - base}
 
     class Probe(TorchDispatchMode):
         def __torch_dispatch__(self, func, types, args=(), kwargs=None):

@@ -1,5 +1,5 @@
 """df3-bench's pipelines: one class per kind of method, from context frames to the next frame's per-pixel class
-logits (windows cut and stitched as in evaluation), timed and FLOP-counted by named stage through ``Meter``."""
+logits (windows cut and stitched as in evaluation), timed and FLOP-counted by named stage through ``StageMeter``."""
 
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusio
           "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
 
 
-class Meter:
+class StageMeter:
     """Names the stages of one forecast; counts each stage's FLOPs when ``count``, else does nothing.
 
     ``split={part: module}`` books the FLOPs spent inside ``module``'s calls as stage ``part`` and the rest as
@@ -85,11 +85,11 @@ class Pipeline:
         """Tensors a method keeps between forecasts (a streaming cache), for resident-memory accounting."""
         return []
 
-    def run(self, inputs: Mapping[str, torch.Tensor], meter: Meter) -> torch.Tensor:
+    def run(self, inputs: Mapping[str, torch.Tensor], meter: StageMeter) -> torch.Tensor:
         """One forecast -> class logits [B, K, H, W]."""
         raise NotImplementedError
 
-    def _encode(self, images: torch.Tensor, meter: Meter) -> torch.Tensor:
+    def _encode(self, images: torch.Tensor, meter: StageMeter) -> torch.Tensor:
         # images: [M, 3, h, w] -> L1 tokens [M, N, C]
         bb = self.backbone
         with meter("embed"):
@@ -97,12 +97,12 @@ class Pipeline:
         with meter("context_blocks"):
             return bb.run_blocks(bb.context_blocks, tokens, self.grid)
 
-    def _encode_context(self, clips: torch.Tensor, meter: Meter) -> torch.Tensor:
+    def _encode_context(self, clips: torch.Tensor, meter: StageMeter) -> torch.Tensor:
         # clips: [M, T, 3, h, w] -> context [M, T, N, C], frame by frame as FrozenViT.encode_context
         return torch.stack([self._encode(clips[:, t], meter) for t in range(clips.shape[1])], 1)
 
 
-class _Segmented(Pipeline):
+class EoMTReadOutPipeline(Pipeline):
     """Read-out by EoMT task queries through the terminal blocks (DF³ and copy-last)."""
 
     def __init__(self, cfg, spec, backbone):
@@ -112,12 +112,12 @@ class _Segmented(Pipeline):
         seg = dict(cfg.get("segmenter") or {})
         self.segmenter = EoMTSegmenter(backbone, self.window, num_classes=self.num_classes, **seg).eval()
 
-    def _task(self, tokens: torch.Tensor, meter: Meter) -> torch.Tensor:
+    def _task(self, tokens: torch.Tensor, meter: StageMeter) -> torch.Tensor:
         with meter("task"):
             return self.segmenter.semantic_logits(tokens, self.window)
 
 
-class DF3Pipeline(_Segmented):
+class DF3Pipeline(EoMTReadOutPipeline):
     """DF³: encode all T context frames, forecast L1 tokens inside the terminal blocks + fusion, task pass.
     With ``action`` (queries, fusion) the forecast takes the step's action (zeros: cost does not depend on it)."""
 
@@ -195,7 +195,7 @@ class DF3StreamingPipeline(DF3Pipeline):
         return stitch_windows(self._task(forecast, meter), layout)
 
 
-class CopyLastPipeline(_Segmented):
+class CopyLastPipeline(EoMTReadOutPipeline):
     """Copy-last: encode only the last context frame (all it needs) and read it out as the forecast."""
 
     def __init__(self, cfg, spec, backbone):
@@ -229,18 +229,18 @@ class ForesightPipeline(Pipeline):
     def modules(self):
         return [self.backbone, self.forecaster, self.head]
 
-    def _features(self, images: torch.Tensor, meter: Meter) -> torch.Tensor:
+    def _features(self, images: torch.Tensor, meter: StageMeter) -> torch.Tensor:
         # images: [M, 3, h, w] -> [M, hw, 4C]
         with meter("embed"):
             tokens = self.backbone.embed(images)
         with meter("backbone_blocks"):
             return self.forecaster.layer_features(tokens, self.grid)
 
-    def _context_features(self, clips: torch.Tensor, meter: Meter) -> torch.Tensor:
+    def _context_features(self, clips: torch.Tensor, meter: StageMeter) -> torch.Tensor:
         # clips: [M, T, 3, h, w] -> [M, T, hw, 4C], frame by frame as ForesightForecaster.features
         return torch.stack([self._features(clips[:, t], meter) for t in range(clips.shape[1])], 1)
 
-    def _read_out(self, feats: torch.Tensor, layout, meter: Meter) -> torch.Tensor:
+    def _read_out(self, feats: torch.Tensor, layout, meter: StageMeter) -> torch.Tensor:
         with meter("predictor"):
             pred = self.forecaster(feats)
         with meter("dpt_head"):
@@ -261,7 +261,7 @@ class ForesightCachedPipeline(ForesightPipeline):
         H, W = self.image_size
         win, _ = clip_windows(torch.randn(batch, self.num_context - 1, 3, H, W, device=device), self.window)
         with torch.no_grad():
-            self.cache = self._context_features(win, Meter())
+            self.cache = self._context_features(win, StageMeter())
         return {"frame": torch.randn(batch, 3, H, W, device=device)}
 
     def state(self):

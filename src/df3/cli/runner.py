@@ -73,7 +73,7 @@ def _checkpoint_path(trainer: L.Trainer) -> str | None:
     return cb.last_model_path or cb.best_model_path or None
 
 
-def guarded(job, cfg: DictConfig):
+def run_recording_failures(job, cfg: DictConfig):
     """Run a job; inside a Hydra multirun, a failure is written to error.txt and the sweep goes on."""
     from hydra.core.hydra_config import HydraConfig
     from hydra.types import RunMode

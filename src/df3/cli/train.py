@@ -8,9 +8,9 @@ from df3.config import conf_dir
 
 @hydra.main(config_path=conf_dir(), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from df3.cli.runner import guarded, train
+    from df3.cli.runner import run_recording_failures, train
 
-    guarded(train, cfg)
+    run_recording_failures(train, cfg)
 
 
 if __name__ == "__main__":

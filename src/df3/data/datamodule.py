@@ -19,7 +19,7 @@ from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
 from df3.data.synthetic import MARKER, SyntheticCityConfig, ensure_synthetic
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
 
-SOURCES = ("cityscapes", "synthetic")
+DATA_SOURCES = ("cityscapes", "synthetic")
 TRAIN_MODES = ("segmentation", "forecasting")
 SCORE_AT = ("native", "model")  # validation labels at their file's resolution, or resized to data.image_size
 VAL_SETS: dict[str, dict] = {  # val set name -> reader mode (and horizon)
@@ -101,8 +101,8 @@ class DF3DataModule(L.LightningDataModule):
         actions: bool = False,
     ) -> None:
         super().__init__()
-        if source not in SOURCES:
-            raise ValueError(f"unknown data source {source!r}; expected one of {list(SOURCES)}")
+        if source not in DATA_SOURCES:
+            raise ValueError(f"unknown data source {source!r}; expected one of {list(DATA_SOURCES)}")
         if train_mode not in TRAIN_MODES:
             raise ValueError(f"unknown train_mode {train_mode!r}; expected one of {list(TRAIN_MODES)}")
         if score_at not in SCORE_AT:
