@@ -70,8 +70,10 @@ def test_subsets_and_bad_names(world):
 
 
 def test_yaml_configs_instantiate(world, tmp_path):
+    # data.train_mode / data.val_sets are the stage's (conf/stage/forecasting.yaml states them once)
+    stage = OmegaConf.load(CONF.parent / "stage" / "forecasting.yaml").stage
     cfg = OmegaConf.create({"paths": {"data_dir": str(world.parent), "cityscapes_root": str(tmp_path / "cs")},
-                            "data": OmegaConf.load(CONF / "synthetic.yaml")})  # fmt: skip
+                            "stage": stage, "data": OmegaConf.load(CONF / "synthetic.yaml")})  # fmt: skip
     cfg.data.synthetic = OmegaConf.merge(cfg.data.synthetic, TINY)
     # the yaml's root names the world by its config (df3.config registers ${df3_world:...}); use the fixture's
     assert cfg.data.root == str(world.parent / world_dir_name(cfg.data.synthetic))

@@ -172,6 +172,8 @@ def test_runs_on_the_meta_device_and_counts_flops(context_attention, fusion):
 
 def test_model_config_instantiates_with_backbone_and_fusion():
     cfg = OmegaConf.load(CONF_DIR / "model" / "df3.yaml")
+    assert cfg._get_node("num_context")._value() == "${data.num_context}"  # stated once, by the data group
+    cfg.num_context = 4
     fusion = OmegaConf.load(CONF_DIR / "fusion" / "warp_xcorr.yaml")
     bb = tiny_backbone()
     fc = hydra.utils.instantiate(cfg, backbone=bb, image_size=list(IMAGE), fusion=fusion, _convert_="all")

@@ -238,6 +238,13 @@ def test_head_step_then_forecasting_step_as_dino_foresight_trains(tmp_path):
     bad["model"]["pca_dim"] = 16
     with pytest.raises(ValueError, match=r"model.pca_dim=32, this run has model.pca_dim=16"):
         ForesightModule(bad)
+    # the stage group does not pick the model group: a run without model=foresight is told so, before building
+    df3_model = {**bad, "model": {"_target_": "df3.forecaster.DF3Forecaster"}}
+    with pytest.raises(ValueError, match="stage=foresight trains the DINO-Foresight-style baseline: pass "
+                                         "model=foresight"):
+        ForesightModule(df3_model)
+    with pytest.raises(ValueError, match="stage=foresight_head trains the DINO-Foresight-style baseline"):
+        ForesightHeadModule({**head_cfg, "model": df3_model["model"]})
 
 
 def test_without_a_head_checkpoint_the_baseline_fits_its_pca_and_reports_feature_cosine_only():

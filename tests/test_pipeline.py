@@ -241,7 +241,7 @@ def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monk
                         lambda self, batch, i: seen.append(batch) or original(self, batch, i))
     baseline = [*TINY, f"paths.data_dir={data_dir}", "backbone.model_kwargs.depth=4", "model.layers=[1,2,3,4]",
                 "model.pca_dim=32", "trainer.max_steps=2"]
-    step1 = train(compose_train(["stage=foresight_head", *baseline, f"paths.output_dir={tmp_path / 'head'}",
+    step1 = train(compose_train(["model=foresight", "stage=foresight_head", *baseline, f"paths.output_dir={tmp_path / 'head'}",
                                  "data.label_frames=annotated", "stage.pca_batches=1", "stage.dpt.features=16",
                                  "stage.dpt.out_channels=[8,16,32,32]"]))
     assert step1["global_step"] == 2 and len(seen) == 2 and bool(step1["module"].pca.fitted)
@@ -254,7 +254,7 @@ def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monk
     state = torch.load(head_ckpt, weights_only=True)["state_dict"]
     assert {k.split(".")[0] for k in state} == {"pca", "head"}  # its own checkpoint: no predictor, no backbone
 
-    out = train(compose_train(["stage=foresight", *baseline, f"paths.output_dir={tmp_path / 'fc'}",
+    out = train(compose_train(["model=foresight", "stage=foresight", *baseline, f"paths.output_dir={tmp_path / 'fc'}",
                                f"stage.head_ckpt={head_ckpt}", "model.depth=1", "model.hidden_dim=48",
                                "model.num_heads=2", "data.val_sets=[eval_short]"]))
     assert out["global_step"] == 2

@@ -38,6 +38,16 @@ from df3.metrics import SegmentationMetrics
 
 ROWS = ("oracle", "copy_last", "foresight")  # all read out by the same DPT head
 HEAD_STAGE = "foresight_head"
+MODEL_TARGET = f"{ForesightForecaster.__module__}.{ForesightForecaster.__qualname__}"  # conf/model/foresight.yaml
+
+
+def require_foresight_model(cfg: Mapping, stage: str) -> None:
+    """Both stages of the baseline build its predictor's config (``model=foresight``); the stage group does not pick
+    the model group for the user, so a run that forgot it is told here, before anything is built."""
+    target = (cfg.get("model") or {}).get("_target_")
+    if target != MODEL_TARGET:
+        raise ValueError(f"stage={stage} trains the DINO-Foresight-style baseline: pass model=foresight with it "
+                         f"(model._target_ is {target!r}, expected {MODEL_TARGET!r})")
 
 
 def build_head(backbone, num_layers: int, dpt: Mapping | None) -> DPTHead:
@@ -81,6 +91,7 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, L.LightningModule):
     def __init__(self, cfg: Mapping):
         super().__init__()
         cfg = plain(cfg)
+        require_foresight_model(cfg, HEAD_STAGE)
         if cfg["data"].get("train_mode") != "segmentation":
             raise ValueError(f"stage={HEAD_STAGE} trains on annotated frames: expected data.train_mode=segmentation, "
                              f"got {cfg['data'].get('train_mode')!r}")
@@ -143,14 +154,13 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
     def __init__(self, cfg: Mapping):
         super().__init__()
         cfg = plain(cfg)
+        require_foresight_model(cfg, "foresight")
         if int(cfg["data"].get("num_targets", 1)) != 1:
             raise ValueError(f"stage=foresight trains one-step forecasts (DINO-Foresight): set data.num_targets=1, "
                              f"got {cfg['data']['num_targets']}")
         self.init_stage(cfg)
         self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
                                                   _convert_="all")
-        if not isinstance(self.forecaster, ForesightForecaster):
-            raise TypeError(f"ForesightModule needs model=foresight; model._target_ built {type(self.forecaster)}")
         self.head = None
         if cfg["stage"].get("head_ckpt"):  # step 1's PCA and head, frozen
             dpt, pca_state, head_state = head_from_checkpoint(cfg["stage"]["head_ckpt"], cfg)

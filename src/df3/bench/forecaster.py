@@ -57,6 +57,7 @@ def forecaster_report(repeats: int = 20, threads: int | None = None) -> dict:
     fusion = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "fusion" / "warp_xcorr.yaml"))
     model = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "model" / "df3.yaml"))
     model.pop("_target_")
+    model["num_context"] = 4  # T = 4 as in the paper (the yaml reads it from the data group, absent here)
     out = {}
     with torch.device("meta"):
         bb = FrozenViT("timm", "vit_base_patch16_dinov3", context_layer=8)

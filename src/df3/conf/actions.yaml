@@ -8,8 +8,7 @@ defaults:
   - paths: default
   - hydra: default
 
-stage:
-  name: actions
+task_name: actions
 actions:
   output_dir: outputs/actions
   segmenter_ckpt: ${df3_asset:tiny_segmenter_synthetic.ckpt}  # the shipped stage 1 (docs/segmenter.md)

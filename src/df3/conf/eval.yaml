@@ -2,17 +2,17 @@
 # Scores oracle, copy-last and DF³ rows with the checkpoint's own config (data, backbone, window) unless
 # overridden here (e.g. data.root=..., data.max_val_samples=...).
 defaults:
-  - _self_
   - paths: default
   - trainer: cpu
   - hydra: default
+  - _self_                # after trainer: one validation pass, not the stage schedule trainer/cpu.yaml reads
 
 checkpoint: ???
 horizon: both
-stage:
-  name: eval
-  epochs: 1
-  val_every: 1
+task_name: eval
+trainer:
+  max_epochs: 1
+  check_val_every_n_epoch: 1
 data:            # overrides merged into the checkpoint's data config (null = keep the checkpoint's)
   root: null     # a synthetic world is generated only at a root given here; the checkpoint's must already exist
   val_batch_size: null

@@ -6,8 +6,7 @@ defaults:
   - paths: default
   - hydra: default
 
-stage:
-  name: predict
+task_name: predict
 input: ???                 # a video OpenCV can read (cv2.VideoCapture) or a folder of PNG/JPG frames (sorted)
 checkpoint_dir: null       # a directory with forecaster.ckpt (the demo's outputs/demo/checkpoints)
 checkpoint: null           # or a forecasting .ckpt directly (df3-train's <run>/checkpoints/last.ckpt); wins

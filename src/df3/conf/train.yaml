@@ -18,6 +18,7 @@ defaults:
   - hydra: default
   - experiment: null
 
+task_name: ${stage.name}   # names the run folder: outputs/<task_name>/runs/<time> (conf/hydra/default.yaml)
 seed: 0
 # per-stage length and learning rate; experiments set these (the paper: forecasting 400 epochs at 5e-5)
 schedule:

@@ -38,6 +38,10 @@ class PretrainModule(L.LightningModule):
         bb, st = cfg["backbone"], cfg["stage"]
         if bb["source"] != "timm":
             raise ValueError(f"stage=pretrain trains timm ViTs; backbone.source={bb['source']!r}")
+        if bb.get("checkpoint"):  # the stage does not rewrite the backbone group; it says what it would ignore
+            raise ValueError(f"stage=pretrain trains the ViT from random init and would not read "
+                             f"backbone.checkpoint={bb['checkpoint']!r}: pass backbone.checkpoint=null "
+                             "(experiment=pretrain_tiny does)")
         kwargs = dict(bb.get("model_kwargs") or {})
         kwargs.setdefault("init_values", st["init_values"])
         self.vit = timm.create_model(bb["name"], num_classes=0, **kwargs)

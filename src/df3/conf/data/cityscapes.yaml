@@ -4,8 +4,8 @@ _target_: df3.data.datamodule.DF3DataModule
 source: cityscapes
 root: ${paths.cityscapes_root}
 synthetic: null
-train_mode: forecasting          # stage configs override: segmentation | forecasting
-val_sets: [eval_short, eval_mid]  # from segmentation, eval_short, eval_mid; val loaders in this order
+train_mode: ${stage.train_mode}   # the stage's (conf/stage/): segmentation | forecasting
+val_sets: ${stage.val_sets}       # the stage's: from segmentation, eval_short, eval_mid; val loaders in this order
 image_size: [768, 1536]           # paper scale; the model runs it as two 768x768 windows
 score_at: native                  # validation scores at the labels' 1024x2048, logits upsampled (DINO-Foresight's
                                   # protocol); model: labels resized to image_size (faster, not the protocol)

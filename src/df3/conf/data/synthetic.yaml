@@ -3,8 +3,8 @@
 _target_: df3.data.datamodule.DF3DataModule
 source: synthetic
 root: ${paths.data_dir}/${df3_world:${data.synthetic}}   # synthetic_city-<id of the config below>: one folder per world
-train_mode: forecasting
-val_sets: [eval_short, eval_mid]
+train_mode: ${stage.train_mode}   # the stage's (conf/stage/): segmentation | forecasting
+val_sets: ${stage.val_sets}       # the stage's: from segmentation, eval_short, eval_mid; val loaders in this order
 image_size: [128, 128]
 num_context: 4
 train_strides: [2, 3, 4]

@@ -1,6 +1,6 @@
 # The DF³ forecaster. backbone, image_size (the window) and fusion (conf/fusion/) are passed at instantiate time.
 _target_: df3.forecaster.DF3Forecaster
-num_context: 4              # T context frames per forecast
+num_context: ${data.num_context}   # T context frames per forecast: the data group states it once
 context_attention: joint    # joint: context attends across the T frames (the paper); frame: within each frame (cacheable);
                             # causal: frame j attends to frames <= j, as loss.supervise=all trains (train = eval)
 query_init_std: 0.02        # truncated-normal std of the prediction queries

@@ -3,7 +3,7 @@
 # (hidden 1152, 8 heads, MLP ratio 4). backbone and image_size are passed by the code that builds it.
 # Its read-out, df3.baselines.dpt.DPTHead, defaults to the paper's: features 256, out_channels 128/256/512/512.
 _target_: df3.baselines.foresight.ForesightForecaster
-num_context: 4
+num_context: ${data.num_context}   # T: the data group states it once
 layers: null
 pca_dim: 1152
 depth: 12

@@ -5,6 +5,8 @@ stage:
   epochs: ${schedule.forecasting.epochs}
   val_every: ${schedule.forecasting.val_every}  # epochs between validations
   module: df3.lit.forecasting.ForecastingModule
+  train_mode: forecasting          # what the training loader yields (data.train_mode reads it)
+  val_sets: [eval_short, eval_mid]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/short/df3/feature_cos
   segmenter_ckpt: null      # a stage-1 checkpoint; without it only feature cosine is reported
   feature_cache: false
@@ -12,6 +14,3 @@ stage:
     lr: ${schedule.forecasting.lr}
     weight_decay: 0.05
     warmup: 0.05
-data:
-  train_mode: forecasting
-  val_sets: [eval_short, eval_mid]

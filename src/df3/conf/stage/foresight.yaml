@@ -1,16 +1,16 @@
 # @package _global_
+# Pass model=foresight with it (the stage group does not choose the model group; the module says so if it is missing).
 # The DINO-Foresight-style baseline, step 2 of 2 (df3.baselines.foresight_module.ForesightModule): the predictor
 # (smooth-L1 on PCA features) trains on forecasting batches in the PCA of step 1 (stage=foresight_head), whose DPT
 # head, frozen, reads out the oracle / copy-last / foresight rows. Without stage.head_ckpt the PCA is fitted on the
 # first pca_batches training batches and only feature cosine is reported. The fusion group is not used.
-defaults:
-  - override /model: foresight
-
 stage:
   name: foresight
   epochs: ${schedule.forecasting.epochs}
   val_every: ${schedule.forecasting.val_every}
   module: df3.baselines.foresight_module.ForesightModule
+  train_mode: forecasting          # what the training loader yields (data.train_mode reads it)
+  val_sets: [eval_short, eval_mid]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/short/foresight/feature_cos
   head_ckpt: null           # a stage=foresight_head checkpoint (its PCA and DPT head); null: feature cosine only
   pca_batches: 8            # without head_ckpt only
@@ -18,6 +18,3 @@ stage:
     lr: ${schedule.forecasting.lr}
     weight_decay: 0.05
     warmup: 0.05
-data:
-  train_mode: forecasting
-  val_sets: [eval_short, eval_mid]

@@ -1,17 +1,17 @@
 # @package _global_
+# Pass model=foresight with it (the stage group does not choose the model group; the module says so if it is missing).
 # The DINO-Foresight-style baseline, step 1 of 2 (df3.baselines.foresight_module.ForesightHeadModule), as that paper
 # trains its read-out before forecasting: the PCA of the multi-layer features (fitted on the first pca_batches
 # training batches) and the DPT head, trained with cross-entropy on the PCA-reconstructed true features of the
 # annotated training frames DF³'s task queries learn on, for the same schedule (schedule.segmentation). Its
 # checkpoint is step 2's stage.head_ckpt (stage=foresight); model.layers and model.pca_dim must match there.
-defaults:
-  - override /model: foresight
-
 stage:
   name: foresight_head
   epochs: ${schedule.segmentation.epochs}
   val_every: ${schedule.segmentation.val_every}
   module: df3.baselines.foresight_module.ForesightHeadModule
+  train_mode: segmentation          # what the training loader yields (data.train_mode reads it)
+  val_sets: [segmentation]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/miou
   pca_batches: 8
   dpt:                      # DPTHead kwargs (the paper: features 256, out_channels 128, 256, 512, 512)
@@ -21,6 +21,3 @@ stage:
     lr: ${schedule.segmentation.lr}
     weight_decay: 0.05
     warmup: 0.05
-data:
-  train_mode: segmentation
-  val_sets: [segmentation]

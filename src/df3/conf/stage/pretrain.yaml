@@ -5,6 +5,8 @@ stage:
   epochs: ${schedule.pretrain.epochs}
   val_every: ${schedule.pretrain.val_every}  # epochs between validations
   module: df3.lit.pretrain.PretrainModule
+  train_mode: segmentation          # what the training loader yields (data.train_mode reads it)
+  val_sets: [segmentation]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/miou
   objective: masked_segmentation
   mask_ratio: [0.0, 0.6]     # share of patch tokens replaced by a mask token, drawn per batch
@@ -16,8 +18,3 @@ stage:
     lr: ${schedule.pretrain.lr}
     weight_decay: 0.05
     warmup: 0.05
-backbone:
-  checkpoint: null
-data:
-  train_mode: segmentation
-  val_sets: [segmentation]

@@ -5,6 +5,8 @@ stage:
   epochs: ${schedule.segmentation.epochs}
   val_every: ${schedule.segmentation.val_every}  # epochs between validations
   module: df3.lit.segmentation.SegmentationModule
+  train_mode: segmentation          # what the training loader yields (data.train_mode reads it)
+  val_sets: [segmentation]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/miou
   feature_cache: false      # true needs data.augment=false: L1 features computed once, reused every epoch
   export: null              # also write a slim stage-1 checkpoint here at the end (what stage.segmenter_ckpt reads)
@@ -12,6 +14,3 @@ stage:
     lr: ${schedule.segmentation.lr}
     weight_decay: 0.05
     warmup: 0.05            # a fraction of all steps, or a step count
-data:
-  train_mode: segmentation
-  val_sets: [segmentation]
