@@ -6,6 +6,8 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
+from df3.schemas import register_schemas
+
 PACKAGE_DIR = Path(__file__).resolve().parent
 ASSETS_DIR = PACKAGE_DIR / "assets"
 CONF_DIR = PACKAGE_DIR / "conf"  # inside the package, so that a wheel carries it; the repository's conf/ links here
@@ -45,3 +47,4 @@ def conf_dir() -> str:
 
 
 register_resolvers()
+register_schemas()

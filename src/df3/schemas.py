@@ -1,0 +1,68 @@
+"""Typed configs: the keys and types of the groups a user edits most, registered with Hydra's ConfigStore.
+
+Each group's YAML starts from its schema (``defaults: [<group>_schema, _self_]``), so a misspelt key in an
+experiment file or a value of the wrong type fails when the config is composed, naming the key, instead of being
+carried along unread. The values stay in the YAML (stated once, with their comments); the schema states only what
+may be there and of which type. The fusion group is checked by the fusion registry against each constructor.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from omegaconf import MISSING
+
+
+@dataclass
+class DataSchema:
+    """``conf/data/*.yaml`` -> ``df3.data.datamodule.DF3DataModule`` (its arguments; docs/data.md)."""
+
+    _target_: str = MISSING
+    source: str = MISSING                     # cityscapes | synthetic
+    root: str = MISSING
+    synthetic: Any = None                     # the generator's config (df3.data.synthetic.SyntheticCityConfig keys)
+    train_mode: str = MISSING                 # the stage's: segmentation | forecasting
+    val_sets: list[str] = MISSING             # the stage's: from segmentation, eval_short, eval_mid
+    image_size: list[int] = MISSING           # [H, W]
+    score_at: str = "model"                   # native | model
+    num_context: int = MISSING                # T
+    train_strides: list[int] = MISSING
+    eval_stride: int = MISSING
+    batch_size: int = MISSING
+    val_batch_size: int | None = None
+    num_workers: int = MISSING
+    train_split: str = MISSING
+    val_split: str = MISSING
+    augment: bool | None = None
+    max_train_samples: int | None = None
+    max_val_samples: int | None = None
+    missing: str = MISSING                    # strict | skip
+    pin_memory: bool = False
+    label_frames: str = MISSING               # annotated | any
+    num_targets: int = MISSING
+    actions: bool = False
+
+
+@dataclass
+class FeatureLossSchema:
+    """``conf/loss/feature.yaml`` -> ``df3.losses.FeatureLoss`` (docs/forecaster.md, *Loss*)."""
+
+    _target_: str = MISSING
+    lambda_huber: float = MISSING
+    lambda_nce: float = MISSING
+    nce_temperature: float = MISSING
+    huber_delta: float = MISSING
+    lambda_task: float = MISSING
+    supervise: str = MISSING                  # last | all | rollout
+
+
+SCHEMAS = {("data", "data_schema"): DataSchema, ("loss", "feature_schema"): FeatureLossSchema}
+
+
+def register_schemas() -> None:
+    from hydra.core.config_store import ConfigStore
+
+    store = ConfigStore.instance()
+    for (group, name), node in SCHEMAS.items():
+        store.store(group=group, name=name, node=node)
