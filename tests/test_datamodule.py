@@ -5,6 +5,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
@@ -70,10 +71,10 @@ def test_subsets_and_bad_names(world):
 
 
 def test_yaml_configs_instantiate(world, tmp_path):
-    # data.train_mode / data.val_sets are the stage's (conf/stage/forecasting.yaml states them once)
-    stage = OmegaConf.load(CONF.parent / "stage" / "forecasting.yaml").stage
-    cfg = OmegaConf.create({"paths": {"data_dir": str(world.parent), "cityscapes_root": str(tmp_path / "cs")},
-                            "stage": stage, "data": OmegaConf.load(CONF / "synthetic.yaml")})  # fmt: skip
+    # composed as df3-train composes them: the group's schema, the stage's train_mode / val_sets
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = compose("train", overrides=[f"paths.data_dir={world.parent}", f"paths.cityscapes_root={tmp_path / 'cs'}"])
+        real_cfg = compose("train", overrides=["data=cityscapes", f"paths.cityscapes_root={tmp_path / 'cs'}"]).data
     cfg.data.synthetic = OmegaConf.merge(cfg.data.synthetic, TINY)
     # the yaml's root names the world by its config (df3.config registers ${df3_world:...}); use the fixture's
     assert cfg.data.root == str(world.parent / world_dir_name(cfg.data.synthetic))
@@ -86,8 +87,7 @@ def test_yaml_configs_instantiate(world, tmp_path):
     dm.setup("fit")
     assert next(iter(dm.train_dataloader()))["frames"].shape[1:] == (4, 3, 32, 64)
 
-    cfg.data = OmegaConf.load(CONF / "cityscapes.yaml")
-    real = instantiate(cfg.data)
+    real = instantiate(real_cfg)
     assert real.source == "cityscapes" and real.image_size == (768, 1536)
     real.prepare_data()  # real Cityscapes is never written
     with pytest.raises(ValueError, match="leftImg8bit_sequence/train"):

@@ -3,7 +3,7 @@
 import hydra
 import pytest
 import torch
-from omegaconf import OmegaConf
+from hydra import compose, initialize_config_dir
 
 from df3.config import CONF_DIR
 from df3.losses import FeatureLoss
@@ -64,7 +64,8 @@ def test_several_steps_are_flattened():
 
 
 def test_loss_config_instantiates():
-    cfg = OmegaConf.load(CONF_DIR / "loss" / "feature.yaml")
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):  # composed: the group starts from its schema
+        cfg = compose("train").loss
     loss = hydra.utils.instantiate(cfg, num_prefix_tokens=5)
     assert isinstance(loss, FeatureLoss) and loss.num_prefix_tokens == 5 and loss.supervise == "last"
     assert (loss.lambda_huber, loss.lambda_nce) == (0.5, 0.5)
