@@ -14,6 +14,7 @@ prefix tokens and prefix queries carry ``sin = 0, cos = 1``, the exact identity 
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass
 
@@ -198,8 +199,8 @@ HF_DINOV3_MODULE = "transformers.models.dinov3_vit.modeling_dinov3_vit"
 
 
 def _adapters() -> list[tuple[type, type[BlockOps]]]:
-    """(block class, ops adapter) pairs; the transformers class only once transformers has built one (importing
-    transformers just to find out that a block is not one of its own would cost seconds)."""
+    """(block class, ops adapter) pairs; the transformers class only once transformers is imported (a block of its
+    class implies it; importing transformers to learn that a block is not one of its own would cost seconds)."""
     from timm.models.eva import EvaBlock
     from timm.models.vision_transformer import Block
 
@@ -210,17 +211,24 @@ def _adapters() -> list[tuple[type, type[BlockOps]]]:
     return pairs
 
 
+@functools.cache
+def _adapter_of(cls: type) -> type[BlockOps] | None:
+    """The ops adapter of a block class (``isinstance`` against each supported class), looked up once per class:
+    block_forward runs in every block of every forward."""
+    return next((ops for base, ops in _adapters() if issubclass(cls, base)), None)
+
+
 def block_ops(block: nn.Module) -> BlockOps:
-    """The ops adapter for a block, by its class (``isinstance``: subclasses of a supported block are supported;
-    one registry, no name checks elsewhere)."""
-    for cls, ops in _adapters():
-        if isinstance(block, cls):
-            return ops(block)
-    raise TypeError(
-        f"df3 cannot walk a block of type {type(block).__module__}.{type(block).__qualname__}; supported: "
-        "timm.models.eva.EvaBlock (DINOv3), timm.models.vision_transformer.Block (DINOv2 / ViT), "
-        f"{HF_DINOV3_MODULE}.DINOv3ViTLayer (transformers DINOv3)."
-    )
+    """The ops adapter for a block, by its class (subclasses of a supported block are supported; one registry, no
+    name checks elsewhere)."""
+    ops = _adapter_of(type(block))
+    if ops is None:
+        raise TypeError(
+            f"df3 cannot walk a block of type {type(block).__module__}.{type(block).__qualname__}; supported: "
+            "timm.models.eva.EvaBlock (DINOv3), timm.models.vision_transformer.Block (DINOv2 / ViT), "
+            f"{HF_DINOV3_MODULE}.DINOv3ViTLayer (transformers DINOv3)."
+        )
+    return ops(block)
 
 
 # --------------------------------------------------------------------------------------------------------
