@@ -31,6 +31,11 @@ def test_a_wrong_type_fails_at_composition_naming_the_key():
     assert "could not be converted to Integer" in str(err.value.__cause__)
     with pytest.raises(Exception, match="lambda_nce"):
         _compose("train", ["loss.lambda_nce=[1,2]"])
+    with pytest.raises(Exception, match="stage.segmenter_ckptt") as err:
+        _compose("train", ["stage.segmenter_ckptt=x"])
+    assert "Key 'segmenter_ckptt' not in 'ForecastingStageSchema'" in str(err.value.__cause__)
+    with pytest.raises(Exception, match="stage.pca_batches=many"):  # each stage has its own schema
+        _compose("train", ["model=foresight", "stage=foresight", "stage.pca_batches=many"])
 
 
 def test_shared_values_are_stated_once():

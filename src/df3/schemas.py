@@ -8,7 +8,7 @@ may be there and of which type. The fusion group is checked by the fusion regist
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 from omegaconf import MISSING
@@ -57,7 +57,66 @@ class FeatureLossSchema:
     supervise: str = MISSING                  # last | all | rollout
 
 
-SCHEMAS = {("data", "data_schema"): DataSchema, ("loss", "feature_schema"): FeatureLossSchema}
+@dataclass
+class OptimSchema:
+    lr: float = MISSING
+    weight_decay: float = MISSING
+    warmup: float = MISSING                   # a fraction of all steps (< 1), or a step count
+
+
+@dataclass
+class StageSchema:
+    """What every ``conf/stage/*.yaml`` holds: its LightningModule, schedule, loaders and optimiser."""
+
+    name: str = MISSING
+    epochs: int = MISSING
+    val_every: int = MISSING                  # epochs between validations
+    module: str = MISSING                     # the LightningModule (df3.lit.checkpoint.ALLOWED_MODULES)
+    train_mode: str = MISSING                 # data.train_mode reads it
+    val_sets: list[str] = MISSING             # data.val_sets reads it
+    monitor: str = MISSING
+    optim: OptimSchema = field(default_factory=OptimSchema)
+
+
+@dataclass
+class PretrainStageSchema(StageSchema):
+    objective: str = MISSING
+    mask_ratio: list[float] = MISSING
+    aux_weight: float = MISSING
+    init_values: float = MISSING
+    export: str | None = None
+    feature_cache: bool = False
+
+
+@dataclass
+class SegmentationStageSchema(StageSchema):
+    feature_cache: bool = False
+    export: str | None = None
+
+
+@dataclass
+class ForecastingStageSchema(StageSchema):
+    segmenter_ckpt: str | None = None
+    feature_cache: bool = False
+
+
+@dataclass
+class ForesightHeadStageSchema(StageSchema):
+    pca_batches: int = MISSING
+    dpt: dict[str, Any] = field(default_factory=dict)   # df3.baselines.dpt.DPTHead keyword arguments
+
+
+@dataclass
+class ForesightStageSchema(StageSchema):
+    head_ckpt: str | None = None
+    pca_batches: int = MISSING
+
+
+SCHEMAS = {("data", "data_schema"): DataSchema, ("loss", "feature_schema"): FeatureLossSchema,
+           ("stage", "pretrain_schema"): PretrainStageSchema, ("stage", "segmentation_schema"): SegmentationStageSchema,
+           ("stage", "forecasting_schema"): ForecastingStageSchema,
+           ("stage", "foresight_head_schema"): ForesightHeadStageSchema,
+           ("stage", "foresight_schema"): ForesightStageSchema}
 
 
 def register_schemas() -> None:
@@ -65,4 +124,4 @@ def register_schemas() -> None:
 
     store = ConfigStore.instance()
     for (group, name), node in SCHEMAS.items():
-        store.store(group=group, name=name, node=node)
+        store.store(group=group, name=name, node=node, package=group)

@@ -4,6 +4,10 @@
 # (smooth-L1 on PCA features) trains on forecasting batches in the PCA of step 1 (stage=foresight_head), whose DPT
 # head, frozen, reads out the oracle / copy-last / foresight rows. Without stage.head_ckpt the PCA is fitted on the
 # first pca_batches training batches and only feature cosine is reported. The fusion group is not used.
+defaults:
+  - foresight_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - _self_
+
 stage:
   name: foresight
   epochs: ${schedule.forecasting.epochs}

@@ -5,6 +5,10 @@
 # training batches) and the DPT head, trained with cross-entropy on the PCA-reconstructed true features of the
 # annotated training frames DF³'s task queries learn on, for the same schedule (schedule.segmentation). Its
 # checkpoint is step 2's stage.head_ckpt (stage=foresight); model.layers and model.pca_dim must match there.
+defaults:
+  - foresight_head_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - _self_
+
 stage:
   name: foresight_head
   epochs: ${schedule.segmentation.epochs}

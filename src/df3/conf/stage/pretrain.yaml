@@ -1,5 +1,9 @@
 # @package _global_
 # Stage 0 (embedded default only): pretrain the small ViT on single frames of the synthetic world.
+defaults:
+  - pretrain_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - _self_
+
 stage:
   name: pretrain
   epochs: ${schedule.pretrain.epochs}

@@ -1,5 +1,9 @@
 # @package _global_
 # Stage 1: task queries + heads on true L1 features of annotated frames.
+defaults:
+  - segmentation_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - _self_
+
 stage:
   name: segmentation
   epochs: ${schedule.segmentation.epochs}
