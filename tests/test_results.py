@@ -33,11 +33,15 @@ def test_results_say_at_which_resolution_they_were_scored(tmp_path):
 
 
 def test_a_row_run_under_several_seeds_is_averaged_and_shows_its_spread():
-    runs = [_run("warp_xcorr", 70.0), _run("warp_xcorr", 66.0), _run("warp_xcorr", 68.0), _run("concat", 60.0)]
-    for r, radii in zip(runs, ([1, 2], [1, 2], [1, 2], None)):
+    runs = [_run("warp_xcorr", 70.0), _run("warp_xcorr", 66.0), _run("warp_xcorr", 68.0), _run("concat", 60.0),
+            _run("warp_xcorr", 64.0), _run("warp_xcorr", 62.0, nce=0.0)]
+    for r, radii in zip(runs, ([1, 2, 4, 8], [1, 2, 4, 8], [1, 2, 4, 8], None, [1, 2], [1, 2, 4, 8])):
         if radii:
             r["config"]["fusion"]["radii"] = radii
     body = report_tables(runs)["table2_fusion"][1]
     assert body[0] == ["concat", "yes", "0.5", 60.0, 30.0, 1, "–"]
     assert body[1] == ["warp_xcorr", "yes", "0.5", 68.0, 34.0, 3, "± 2.0 / ± 1.0"]
-    assert report_tables(runs)["table3_radius"][1] == [["r={1, 2}", 68.0, 34.0, 3, "± 2.0 / ± 1.0"]]
+    assert body[2][:4] == ["warp_xcorr", "yes", "0", 62.0] and len(body) == 3  # r={1, 2} is Table III's, not II's
+    # each table varies one thing: Table III holds the radius sets at the default loss (not the λ_nce=0 run)
+    assert report_tables(runs)["table3_radius"][1] == [["warp_xcorr", "r={1, 2}", 64.0, 32.0, 1, "–"],
+                                                       ["warp_xcorr", "r={1, 2, 4, 8}", 68.0, 34.0, 3, "± 2.0 / ± 1.0"]]

@@ -115,6 +115,30 @@ def _cfg(run: Mapping, *keys, default=None):
 SPREAD_HEADER = ["runs", "half-range mIoU / MO"]
 
 
+def _radii(run: Mapping) -> tuple[int, ...] | None:
+    radii = _cfg(run, "fusion", "radii")
+    return None if radii is None else tuple(int(r) for r in radii)
+
+
+def _default(fusion: str, key: str):
+    """A fusion constructor's default for ``key`` (the fusion registry is the one source of its keys)."""
+    import inspect
+
+    from df3.fusion import FUSIONS
+
+    cls = FUSIONS.get(fusion)
+    param = None if cls is None else inspect.signature(cls).parameters.get(key)
+    return None if param is None else param.default
+
+
+def _default_nce() -> float:
+    import inspect
+
+    from df3.losses import FeatureLoss
+
+    return inspect.signature(FeatureLoss).parameters["lambda_nce"].default
+
+
 def _over_seeds(rows: Sequence[Mapping]) -> list:
     """[mean mIoU, mean MO-mIoU, runs, half-range] of one table row's runs (several seeds, or one run)."""
     def mean(key):
@@ -145,28 +169,32 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
     tables["table1_main"] = (["method", "fusion", "short mIoU", "short MO-mIoU", "mid mIoU", "mid MO-mIoU",
                               "GFLOPs", "latency (ms)", "peak mem (MB)", "params"], t1)
     # Table II: fusion modes, short-term DF³; one row per (fusion, f_T shortcut, λ_nce), so that both readings of
-    # the ablation (fusion.shortcut) and the loss.lambda_nce=0 row sit in one table. Runs of one row under other
-    # seeds are averaged, and the row says how many and how far apart they were (the spread a ranking must beat).
+    # the ablation (fusion.shortcut) and the loss.lambda_nce=0 row sit in one table. Each table varies one thing:
+    # Table II takes the runs at their fusion's default radii, Table III the runs at the default loss and shortcut.
+    # Runs of one row under other seeds are averaged, and the row says how many and how far apart they were (the
+    # spread a ranking must beat).
     order = ["concat", "attn", "warp", "xcorr", "warp_xcorr"]
     t2: dict[tuple, list[Mapping]] = {}
     for run in ok:
         name, row = _cfg(run, "fusion", "name"), _row(run, "df3", "short")
-        if name and row:
+        if name and row and _radii(run) in (None, _default(name, "radii")):
             shortcut, nce = bool(_cfg(run, "fusion", "shortcut", default=True)), _cfg(run, "loss", "lambda_nce")
             t2.setdefault((name, shortcut, nce), []).append(row)
     rank = lambda k: (not k[1], order.index(k[0]) if k[0] in order else 99, -(k[2] or 0))  # noqa: E731
     tables["table2_fusion"] = (["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU", *SPREAD_HEADER],
                                [[k[0], "yes" if k[1] else "no", "–" if k[2] is None else f"{k[2]:g}",
                                  *_over_seeds(t2[k])] for k in sorted(t2, key=rank)])  # fmt: skip
-    # Table III: radius sets of the cross-correlation, short-term DF³.
+    # Table III: radius sets of the cross-correlation, short-term DF³, one row per (fusion, radii).
     t3: dict[tuple, list[Mapping]] = {}
     for run in ok:
-        radii, row = _cfg(run, "fusion", "radii"), _row(run, "df3", "short")
-        if radii is not None and row and _cfg(run, "fusion", "name") in ("xcorr", "warp_xcorr"):
-            t3.setdefault(tuple(radii), []).append(row)
-    tables["table3_radius"] = (["radius set", "mIoU", "MO-mIoU", *SPREAD_HEADER],
-                               [["r={" + ", ".join(map(str, k)) + "}", *_over_seeds(t3[k])]
-                                for k in sorted(t3, key=lambda k: (len(k), k))])  # fmt: skip
+        name, radii, row = _cfg(run, "fusion", "name"), _radii(run), _row(run, "df3", "short")
+        if (radii is not None and row and name in ("xcorr", "warp_xcorr")
+                and bool(_cfg(run, "fusion", "shortcut", default=True)) == _default(name, "shortcut")
+                and _cfg(run, "loss", "lambda_nce") in (None, _default_nce())):
+            t3.setdefault((name, radii), []).append(row)
+    tables["table3_radius"] = (["fusion mode", "radius set", "mIoU", "MO-mIoU", *SPREAD_HEADER],
+                               [[k[0], "r={" + ", ".join(map(str, k[1])) + "}", *_over_seeds(t3[k])]
+                                for k in sorted(t3, key=lambda k: (k[0] != "warp_xcorr", k[0], len(k[1]), k[1]))])  # fmt: skip
     return tables
 
 
