@@ -232,7 +232,7 @@ def test_forecaster_report_counts_attention_on_the_meta_device():
     from df3.bench.measures import flops_of
     from df3.forecaster import DF3Forecaster
 
-    r = forecaster_report(repeats=1, threads=1)
+    r = forecaster_report(repeats=1, threads=1, heap=False)  # the heap probe is a full ViT-B-width branch
     assert r["vitb_gflops_forward_frame"] < r["vitb_gflops_forward"] < r["vitb_gflops_forward_all"]
     assert r["tiny_forward_ms_median"] > 0 and r["tiny_gflops_forward"] > 0
     assert "GFLOPs on the meta device" in format_report(r, 1)

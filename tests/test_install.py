@@ -41,9 +41,6 @@ def _run(site: Path, cwd: Path, *args: str) -> str:
 def test_wheel_entry_point_runs_from_another_folder(installed, tmp_path):
     site, elsewhere = installed, tmp_path / "elsewhere"
     elsewhere.mkdir()
-    # The package imported is the installed one, not this repository's src/.
-    assert _run(site, elsewhere, sys.executable, "-c", "import df3; print(df3.__file__)").strip() == \
-        str(site / "df3" / "__init__.py")
     # df3-train (the wheel's console script) composes the demo from the configs inside the package, and the
     # shipped backbone it names is the package's own file.
     job = _run(site, elsewhere, str(site / "bin" / "df3-train"), "experiment=demo", "stage=forecasting",
@@ -62,9 +59,11 @@ def test_wheel_entry_point_runs_from_another_folder(installed, tmp_path):
         "ref = load_file(cfg.backbone.checkpoint)\n"
         "sd = bb.vit.state_dict()\n"
         "same = [k for k, v in ref.items() if k in sd and torch.equal(v, sd[k])]\n"
-        "print(json.dumps({'conf': str(CONF_DIR), 'same': len(same), 'n': len(ref)}))\n"
+        "import df3\n"
+        "print(json.dumps({'conf': str(CONF_DIR), 'same': len(same), 'n': len(ref), 'package': df3.__file__}))\n"
     )
     info = json.loads(_run(site, elsewhere, sys.executable, "-c", probe).strip().splitlines()[-1])
+    assert info["package"] == str(site / "df3" / "__init__.py")  # the installed package, not this repository's src/
     assert info["conf"] == str(site / "df3" / "conf")
     assert info["n"] > 0 and info["same"] == info["n"]  # every shipped tensor is in the built backbone
     assert not list(elsewhere.iterdir()) or all(p.name == "outputs" for p in elsewhere.iterdir())

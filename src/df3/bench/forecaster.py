@@ -51,7 +51,7 @@ def _tiny(node: dict) -> FrozenViT:
                      model_kwargs=node["model_kwargs"])
 
 
-def forecaster_report(repeats: int = 20, threads: int | None = None) -> dict:
+def forecaster_report(repeats: int = 20, threads: int | None = None, heap: bool = True) -> dict:
     """ViT-B/16 DINOv3 (context_layer 8, 768x768, T=4, warp_xcorr) counted on the meta device; the embedded
     default's architecture (conf/backbone/tiny.yaml, random init) timed on CPU at its 128x128 frames."""
     fusion = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "fusion" / "warp_xcorr.yaml"))
@@ -96,7 +96,7 @@ def forecaster_report(repeats: int = 20, threads: int | None = None) -> dict:
         meta_fc = DF3Forecaster(_tiny(tiny), TINY_IMAGE, fusion=fusion, **model)
         out["tiny_gflops_forward"] = flops_of(meta_fc, torch.empty(ctx.shape)) / 1e9
     out["tiny_image"] = list(TINY_IMAGE)
-    out["xcorr_peak_mib"] = xcorr_peak_heap_mib()
+    out["xcorr_peak_mib"] = xcorr_peak_heap_mib() if heap else None  # heap=False: skip the 48x48 x 768 branch
     out["xcorr_unfold_mib"] = sum((2 * r + 1) ** 2 for r in (1, 2, 4, 8)) * 48 * 48 * 768 * 4 / 2**20
     out["tiny_trainable"] = fc.num_trainable_parameters()
     out["torch_threads"] = torch.get_num_threads()
