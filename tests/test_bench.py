@@ -235,7 +235,7 @@ def test_forecaster_report_counts_attention_on_the_meta_device():
     r = forecaster_report(repeats=1, threads=1, heap=False)  # the heap probe is a full ViT-B-width branch
     assert r["vitb_gflops_forward_frame"] < r["vitb_gflops_forward"] < r["vitb_gflops_forward_all"]
     assert r["tiny_forward_ms_median"] > 0 and r["tiny_gflops_forward"] > 0
-    assert "GFLOPs on the meta device" in format_report(r, 1)
+    assert "GFLOPs on the meta device" in format_report(r, 1) and "n/a (not measured" in format_report(r, 1)
     fc = DF3Forecaster(tiny_backbone(), (32, 32)).eval()
     ctx = torch.randn(1, fc.num_context, fc.num_tokens, fc.backbone.embed_dim)
     cpu = flops_of(fc, ctx)  # grad mode on: FlopCounterMode's module hooks need it (see count_flops)

@@ -97,6 +97,7 @@ def forecaster_report(repeats: int = 20, threads: int | None = None, heap: bool 
         out["tiny_gflops_forward"] = flops_of(meta_fc, torch.empty(ctx.shape)) / 1e9
     out["tiny_image"] = list(TINY_IMAGE)
     out["xcorr_peak_mib"] = xcorr_peak_heap_mib() if heap else None  # heap=False: skip the 48x48 x 768 branch
+    out["xcorr_peak_why_none"] = "not glibc" if heap else "not measured (heap=False)"
     out["xcorr_unfold_mib"] = sum((2 * r + 1) ** 2 for r in (1, 2, 4, 8)) * 48 * 48 * 768 * 4 / 2**20
     out["tiny_trainable"] = fc.num_trainable_parameters()
     out["torch_threads"] = torch.get_num_threads()
@@ -104,7 +105,7 @@ def forecaster_report(repeats: int = 20, threads: int | None = None, heap: bool 
 
 
 def format_report(r: dict, repeats: int) -> str:
-    peak = "n/a (not glibc)" if r["xcorr_peak_mib"] is None else f"{r['xcorr_peak_mib']:.0f} MiB"
+    peak = f"n/a ({r['xcorr_peak_why_none']})" if r["xcorr_peak_mib"] is None else f"{r['xcorr_peak_mib']:.0f} MiB"
     h, w = r["tiny_image"]
     return "\n".join([
         "ViT-B/16 DINOv3, context_layer=8, 768x768 window, T=4, warp_xcorr (meta device):",
