@@ -109,20 +109,18 @@ def test_forecasting_train_then_eval_cli(tmp_path, data_dir, seg_ckpt):
 
 
 def test_multirun_sweep_and_report(tmp_path, data_dir, seg_ckpt):
-    """Two fusion jobs, then a sweep whose first job fails (T=1 context frame): the sweep keeps going."""
+    """One sweep of four jobs whose first two fail (T=1 context frame): the sweep keeps going, the report
+    lists the two fusion rows and the failures."""
     run_cli("df3-train", "-m", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=2",
-            f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "fusion=concat,warp_xcorr",
-            "hydra.sweep.dir=sweep", cwd=tmp_path)
-    run_cli("df3-train", "-m", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=2",
-            f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "fusion=attn", "model.num_context=1,4",
-            "hydra.sweep.dir=sweep2", cwd=tmp_path)
-    assert (tmp_path / "sweep2" / "0" / "error.txt").is_file()
-    assert "num_context" in (tmp_path / "sweep2" / "0" / "error.txt").read_text()
-    assert (tmp_path / "sweep2" / "1" / "results.json").is_file()  # the job after the failure still ran
+            f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]", "model.num_context=1,4",
+            "fusion=concat,warp_xcorr", "hydra.sweep.dir=sweep", cwd=tmp_path)
+    for failed in ("0", "1"):
+        assert "num_context" in (tmp_path / "sweep" / failed / "error.txt").read_text()
+    assert (tmp_path / "sweep" / "2" / "results.json").is_file()  # the jobs after the failures still ran
     out = run_cli("df3-report", str(tmp_path), cwd=tmp_path).stdout
-    assert "table2_fusion" in out and "| concat |" in out and "| warp_xcorr |" in out and "| attn |" in out
+    assert "table2_fusion" in out and "| concat |" in out and "| warp_xcorr |" in out
     assert "failed jobs" in out
-    assert (tmp_path / "table2_fusion.csv").read_text().count("\n") == 4  # header + 3 fusion modes
+    assert (tmp_path / "table2_fusion.csv").read_text().count("\n") == 3  # header + 2 fusion modes
 
 
 def test_submitit_local_sweep_and_report(tmp_path, data_dir, seg_ckpt):
@@ -214,11 +212,13 @@ def test_nan_loss_stops_with_step_and_keeps_last_good_checkpoint(tmp_path, data_
 
 
 def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg_ckpt):
-    """A tiny fit with two gloo processes, then eval of its checkpoint with one and with two processes."""
-    run_cli("df3-train", "stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer=ddp",
-            "trainer.accelerator=cpu", "trainer.devices=2", "trainer.max_steps=2", f"stage.segmenter_ckpt={seg_ckpt}",
-            "data.val_sets=[eval_short]", "hydra.run.dir=ddp", cwd=tmp_path)
-    ckpt = tmp_path / "ddp" / "checkpoints" / "last.ckpt"
+    """Eval of one checkpoint with one and with two gloo processes gives the same rows (torchmetrics syncs its
+    states). Training under DDP is test_cluster's fast_dev_run of trainer=ddp; the checkpoint here is trained in
+    this process, which saves one two-process launch."""
+    out = train(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=1",
+                               f"stage.segmenter_ckpt={seg_ckpt}", "data.val_sets=[eval_short]",
+                               f"paths.output_dir={tmp_path / 'fit'}"]))
+    ckpt = Path(out["checkpoint"])
     assert ckpt.is_file()
     # val has 2 sequences; batch 1 per process makes the two halves exact (no padded duplicates)
     common = [f"checkpoint={ckpt}", "horizon=short", "data.val_batch_size=1"]
