@@ -374,11 +374,11 @@ def test_odometry_from_a_vehicle_folder_or_a_csv(tmp_path):
 # the LightningModule, the stream, the planner and df3-predict
 # --------------------------------------------------------------------------------------------------------
 def conditioned_module(tmp: Path, placement: str = "queries"):
-    from df3.lit.forecasting import ForecastingModule
+    from df3.lit.build import build_module
 
     cfg = tiny_cfg(tmp, "model.context_attention=frame", f"model.action={placement}", "data.actions=true")
     torch.manual_seed(0)
-    module = ForecastingModule({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
+    module = build_module({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
     with torch.no_grad():  # a trained-looking action embedding: the actions must change the forecast
         for p in module.forecaster.trainable_parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -386,11 +386,11 @@ def conditioned_module(tmp: Path, placement: str = "queries"):
 
 
 def test_the_forecasting_module_threads_actions_and_names_data_actions(tmp_path):
-    from df3.lit.forecasting import ForecastingModule
+    from df3.lit.build import build_module
 
     cfg = tiny_cfg(tmp_path, "model.action=fusion")
     with pytest.raises(ValueError, match="model.action=fusion .*set data.actions=true"):
-        ForecastingModule(cfg)
+        build_module(cfg)
     module, _ = conditioned_module(tmp_path, "fusion")
     nw = 3  # 64x128 frames in three 64x64 windows
     batch = {"frames": torch.randn(2, 4, 3, 64, 128), "target_frames": torch.randn(2, 3, 3, 64, 128)}
@@ -517,7 +517,7 @@ def test_the_measurement_runs_on_a_tiny_world(tmp_path):
     (the numbers of docs/actions.md come from python -m df3.cli.actions on the embedded default)."""
     from df3.actions import LOGGED, format_measurement, measure, write_measurement
     from df3.config import plain
-    from df3.lit.forecasting import ForecastingModule
+    from df3.lit.build import build_module
     from test_pipeline import TINY, compose_train
 
     modules = {}
@@ -526,9 +526,9 @@ def test_the_measurement_runs_on_a_tiny_world(tmp_path):
                                    f"paths.output_dir={tmp_path / 'run'}", "data.actions=true",
                                    f"model.action={placement}", "model.context_attention=frame"]))
         torch.manual_seed(0)
-        modules[placement] = ForecastingModule({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
+        modules[placement] = build_module({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
     modules["queries"].segmenter.load_state_dict(modules["off"].segmenter.state_dict())  # one read-out
-    data = modules["off"].cfg["data"]
+    data = modules["off"].run_config["data"]
     S.generate(data["synthetic"], data["root"])
     S.write_counterfactuals(data["synthetic"], data["root"], horizons=("short",), alternatives=("logged", "stop"))
     result = measure(modules, "off", ("short",), ("stop",), draws=20)

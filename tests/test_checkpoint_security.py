@@ -52,17 +52,16 @@ def compose_cli(name: str, overrides: list[str]) -> dict:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """Genuine checkpoints of both stages (untrained, real weights) and the composed configs of each entry point."""
-    from df3.lit.forecasting import ForecastingModule
-    from df3.lit.segmentation import SegmentationModule
+    from df3.lit.build import build_module
 
     tmp = tmp_path_factory.mktemp("guard")
     common = [*TINY, f"paths.data_dir={tmp / 'data'}", f"paths.output_dir={tmp / 'train'}"]
     seg_cfg = plain(compose_train(["stage=segmentation", *common]))
     fc_cfg = plain(compose_train(["stage=forecasting", *common]))
     torch.manual_seed(0)
-    seg = save_checkpoint(SegmentationModule(seg_cfg), tmp / "segmenter.ckpt")
+    seg = save_checkpoint(build_module(seg_cfg), tmp / "segmenter.ckpt")
     fc_module_cfg = {**fc_cfg, "stage": {**fc_cfg["stage"], "segmenter_cfg": copy.deepcopy(fc_cfg["segmenter"])}}
-    fc = save_checkpoint(ForecastingModule(fc_module_cfg), tmp / "forecaster.ckpt")
+    fc = save_checkpoint(build_module(fc_module_cfg), tmp / "forecaster.ckpt")
     frames = tmp / "frames"
     frames.mkdir()
     for i in range(2):
@@ -112,7 +111,8 @@ def foreign(kind: str, victim: Path) -> dict:
 # (dotted key in the stored config, which foreign node): every node built when a forecasting run is rebuilt
 FORECASTING_NODES = [("backbone", "open"), ("model", "copy"), ("loss", "hub"), ("data", "open"),
                      ("fusion.hidden_dim", "copy"),  # fusion is a keyword argument: Hydra builds inside it too
-                     ("stage.segmenter_cfg", "open"), ("stage.segmenter_cfg.loss", "copy")]
+                     ("stage.segmenter_cfg", "open"), ("stage.segmenter_cfg.loss", "copy"),
+                     ("stage.module.optimizer", "open"), ("stage.module.scheduler", "copy")]
 # a stage-1 checkpoint: its segmenter is built; the rest of its config is checked all the same
 SEGMENTATION_NODES = [("segmenter", "open"), ("segmenter.loss", "copy"), ("backbone", "open"), ("data", "hub"),
                       ("trainer", "open"), ("callbacks.model_checkpoint", "copy"), ("logger.csv", "open")]
@@ -147,16 +147,15 @@ def test_every_target_df3s_conf_names_is_allowlisted_and_nothing_else():
     """The allowlist is explicit; this keeps it in step with conf/ (a new group file names a new class here)."""
     targets, modules = set(), set()
 
-    def walk(node):
+    def walk(node, key=""):
         if isinstance(node, dict):
-            targets.update([node["_target_"]] if "_target_" in node else [])
-            if isinstance(node.get("stage"), dict) and "module" in node["stage"]:
-                modules.add(node["stage"]["module"])
-            for v in node.values():
-                walk(v)
+            if "_target_" in node:
+                (modules if key == "stage.module" else targets).add(node["_target_"])
+            for k, v in node.items():
+                walk(v, f"{key}.{k}" if key else k)
         elif isinstance(node, list):
             for v in node:
-                walk(v)
+                walk(v, key)
 
     for path in CONF_DIR.rglob("*.yaml"):
         walk(OmegaConf.to_container(OmegaConf.load(path), resolve=False))
@@ -174,7 +173,7 @@ def test_the_crafted_nodes_are_real_attacks(tmp_path, victim):
 
 def test_genuine_checkpoints_carry_the_schema_version_and_load(runs):
     ckpt = torch.load(runs["fc"], weights_only=True)
-    assert ckpt["hyper_parameters"][VERSION_KEY] == CONFIG_VERSION == 2
+    assert ckpt["hyper_parameters"][VERSION_KEY] == CONFIG_VERSION == 3
     module, run_cfg = load_forecasting(runs["fc"], horizon="short")
     assert module.segmenter is not None and run_cfg["data"]["generate"] is False
 
@@ -186,8 +185,28 @@ def test_checkpoints_from_before_the_version_key_load_and_newer_ones_are_named(r
     for (k, a), b in zip(module.state_dict().items(), genuine.state_dict().values()):
         assert torch.equal(a, b), k
     new = craft(runs["fc"], tmp_path / "v9.ckpt", "seed", 0, version=9)
-    with pytest.raises(ValueError, match=rf"{VERSION_KEY}=9, but this df3 reads .* versions 1 to 2.*upgrade df3"):
+    with pytest.raises(ValueError, match=rf"{VERSION_KEY}=9, but this df3 reads .* versions 1 to 3.*upgrade df3"):
         load_forecasting(new)
+
+
+def test_a_version_2_checkpoint_is_upgraded_to_the_module_node_and_loads_the_same(runs, tmp_path):
+    """Before version 3 the stored config named the module by a string and kept the optimiser as stage.optim."""
+    ckpt = torch.load(runs["fc"], weights_only=True)
+    stage = ckpt["hyper_parameters"]["cfg"]["stage"]
+    node = stage.pop("module")
+    stage["module"] = node["_target_"]
+    stage["optim"] = {"lr": node["optimizer"]["lr"], "weight_decay": node["optimizer"]["weight_decay"],
+                      "warmup": node["scheduler"]["warmup"]}
+    ckpt["hyper_parameters"][VERSION_KEY] = 2
+    torch.save(ckpt, tmp_path / "v2.ckpt")
+    module, run_cfg = load_forecasting(tmp_path / "v2.ckpt", horizon="short")
+    assert run_cfg["stage"]["module"] == node and "optim" not in run_cfg["stage"]
+    genuine, _ = load_forecasting(runs["fc"], horizon="short")
+    for (k, a), b in zip(module.state_dict().items(), genuine.state_dict().values(), strict=True):
+        assert torch.equal(a, b), k
+    bad = craft(tmp_path / "v2.ckpt", tmp_path / "bad.ckpt", "stage.module", "builtins.exec", version=2)
+    with pytest.raises(UntrustedConfigError, match="stage.module='builtins.exec'"):
+        load_forecasting(bad)
 
 
 @pytest.mark.parametrize("entry", ["eval", "predict"])
@@ -205,13 +224,13 @@ def test_eval_and_predict_refuse_a_foreign_target(runs, tmp_path, victim, entry,
 @pytest.mark.parametrize("entry", ["eval", "predict", "segmenter_ckpt", "ckpt_path"])
 def test_a_foreign_stage_module_is_refused_everywhere(runs, tmp_path, entry):
     genuine = runs["seg"] if entry in ("segmenter_ckpt", "ckpt_path") else runs["fc"]
-    bad = craft(genuine, tmp_path / "bad.ckpt", "stage.module", "builtins.exec")
+    bad = craft(genuine, tmp_path / "bad.ckpt", "stage.module._target_", "builtins.exec")
     out = tmp_path / "out"
     with pytest.raises(UntrustedConfigError) as err:
         {"eval": lambda: run_eval(runs, bad, out), "predict": lambda: run_predict(runs, bad, out),
          "segmenter_ckpt": lambda: run_train(runs, out, segmenter_ckpt=bad),
          "ckpt_path": lambda: run_train(runs, out, ckpt_path=bad)}[entry]()
-    assert_refused(err, bad, "stage.module", "builtins.exec")
+    assert_refused(err, bad, "stage.module._target_", "builtins.exec")
 
 
 @pytest.mark.parametrize("key,kind", SEGMENTATION_NODES)

@@ -183,7 +183,11 @@ def _cfg(stage: dict, train_mode: str, val_sets: list[str]) -> dict:
         "window": {"size": None, "stride": None},
         "model": {"_target_": "df3.baselines.foresight.ForesightForecaster", "num_context": 3, "pca_dim": 32,
                   "depth": 1, "hidden_dim": 24, "num_heads": 2},
-        "stage": {"optim": {"lr": 1e-3, "weight_decay": 0.0, "warmup": 0}, "pca_batches": 2, **stage},
+        "stage": {"pca_batches": 2, **stage, "module": {
+            "_target_": f"df3.baselines.foresight_module.{'ForesightHeadModule' if 'dpt' in stage else 'ForesightModule'}",
+            "pca_batches": 2, **({"dpt": stage["dpt"]} if "dpt" in stage else {}),
+            "optimizer": {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": 1e-3, "weight_decay": 0.0},
+            "scheduler": {"_target_": "df3.lit.common.warmup_cosine", "_partial_": True, "warmup": 0}}},
     }
 
 
@@ -200,11 +204,11 @@ def _fit(module, train, val):
 def test_head_step_then_forecasting_step_as_dino_foresight_trains(tmp_path):
     """Step 1 fits the PCA and trains the DPT head on PCA-reconstructed true features of annotated frames, with its own
     checkpoint; step 2 loads both, keeps them frozen, trains the predictor and scores its rows through that head."""
-    from df3.baselines.foresight_module import ForesightHeadModule, ForesightModule
+    from df3.lit.build import build_module
 
     head_cfg = _cfg({"name": "foresight_head", "dpt": {"features": 8, "out_channels": [8, 8, 16, 16]}},
                     "segmentation", ["segmentation"])
-    step1 = ForesightHeadModule(head_cfg)
+    step1 = build_module(head_cfg)
     inputs = []
     step1.head.register_forward_pre_hook(lambda m, args: inputs.append(args[0].detach().clone()))
     before = step1.head.classifier[-1].weight.clone()
@@ -217,9 +221,9 @@ def test_head_step_then_forecasting_step_as_dino_foresight_trains(tmp_path):
     trainer.save_checkpoint(tmp_path / "head.ckpt")
     with pytest.raises(ValueError, match="stage=foresight_head trains on annotated frames: expected "
                                          "data.train_mode=segmentation"):
-        ForesightHeadModule({**head_cfg, "data": {**head_cfg["data"], "train_mode": "forecasting"}})
+        build_module({**head_cfg, "data": {**head_cfg["data"], "train_mode": "forecasting"}})
 
-    step2 = ForesightModule(_cfg({"name": "foresight", "head_ckpt": str(tmp_path / "head.ckpt")}, "forecasting",
+    step2 = build_module(_cfg({"name": "foresight", "head_ckpt": str(tmp_path / "head.ckpt")}, "forecasting",
                                  ["eval_short"]))
     assert torch.equal(step2.forecaster.pca.components, step1.pca.components)
     head = {k: v.clone() for k, v in step2.head.state_dict().items()}
@@ -237,20 +241,20 @@ def test_head_step_then_forecasting_step_as_dino_foresight_trains(tmp_path):
     bad = _cfg({"name": "foresight", "head_ckpt": str(tmp_path / "head.ckpt")}, "forecasting", ["eval_short"])
     bad["model"]["pca_dim"] = 16
     with pytest.raises(ValueError, match=r"model.pca_dim=32, this run has model.pca_dim=16"):
-        ForesightModule(bad)
+        build_module(bad)
     # the stage group does not pick the model group: a run without model=foresight is told so, before building
     df3_model = {**bad, "model": {"_target_": "df3.forecaster.DF3Forecaster"}}
     with pytest.raises(ValueError, match="stage=foresight trains the DINO-Foresight-style baseline: pass "
                                          "model=foresight"):
-        ForesightModule(df3_model)
+        build_module(df3_model)
     with pytest.raises(ValueError, match="stage=foresight_head trains the DINO-Foresight-style baseline"):
-        ForesightHeadModule({**head_cfg, "model": df3_model["model"]})
+        build_module({**head_cfg, "model": df3_model["model"]})
 
 
 def test_without_a_head_checkpoint_the_baseline_fits_its_pca_and_reports_feature_cosine_only():
-    from df3.baselines.foresight_module import ForesightModule
+    from df3.lit.build import build_module
 
-    module = ForesightModule(_cfg({"name": "foresight"}, "forecasting", ["eval_short"]))
+    module = build_module(_cfg({"name": "foresight"}, "forecasting", ["eval_short"]))
     _fit(module, _Items(4), _Items(2))
     assert bool(module.forecaster.pca.fitted) and module.head is None
     assert [r["method"] for r in module.rows] == ["oracle", "copy_last", "foresight"]

@@ -80,7 +80,7 @@ def test_every_experiment_composes():
     paper = compose_train(["experiment=paper_table1", "stage=forecasting", "paths.output_dir=/tmp/x"])
     assert paper.backbone.name == "vit_base_patch16_dinov3" and list(paper.data.image_size) == [768, 1536]
     assert list(paper.window.size) == [768, 768] and paper.trainer.max_epochs == 400
-    assert paper.stage.optim.lr == 5e-5 and list(paper.fusion.radii) == [1, 2, 4, 8]
+    assert paper.stage.module.optimizer.lr == 5e-5 and list(paper.fusion.radii) == [1, 2, 4, 8]
     for name in ("paper_table1", "ablation_fusion", "ablation_radius"):  # Eq. 8: every context step, native labels
         cfg = compose_train([f"experiment={name}", "stage=forecasting", "paths.output_dir=/tmp/x"])
         assert cfg.loss.supervise == "all" and cfg.data.num_targets == 1 and cfg.data.score_at == "native", name
@@ -188,10 +188,10 @@ def test_rollout_and_task_distillation_training_and_their_key_checks(tmp_path, d
 def test_nan_loss_stops_with_step_and_keeps_last_good_checkpoint(tmp_path, data_dir):
     import lightning as L
 
-    from df3.lit.segmentation import SegmentationModule
+    from df3.lit.build import build_module
 
     cfg = compose_train(["stage=segmentation", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}"])
-    module = SegmentationModule(OmegaConf.to_container(cfg, resolve=True))
+    module = build_module(OmegaConf.to_container(cfg, resolve=True))
     dm = build_datamodule(OmegaConf.to_container(cfg, resolve=True), module.backbone)
     original = module.training_step
 

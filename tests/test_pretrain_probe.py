@@ -144,11 +144,11 @@ def test_same_backbone_compares_the_weights_not_where_the_clone_lives(tmp_path):
 def test_pretrain_stage_refuses_a_backbone_checkpoint_it_would_not_read(tmp_path):
     """stage=pretrain builds the ViT from random init; the stage group does not null the backbone's checkpoint for
     the user, so a composed run that still names one is told, before anything is trained or written."""
-    from df3.lit.pretrain import PretrainModule
+    from df3.lit.build import build_module
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["stage=pretrain", f"paths.output_dir={tmp_path}"])
     assert cfg.backbone.checkpoint  # the shipped backbone's file, from backbone=tiny
     with pytest.raises(ValueError, match="pass backbone.checkpoint=null"):
-        PretrainModule(OmegaConf.to_container(cfg, resolve=True))
+        build_module(OmegaConf.to_container(cfg, resolve=True))
     assert not list(tmp_path.iterdir())

@@ -58,11 +58,11 @@ def write_video(path: Path, frames: list[np.ndarray], fps: float = 10.0) -> Path
 def save_forecasting_checkpoint(cfg: dict, path: Path):
     """A Lightning checkpoint of an untrained ForecastingModule with a random-init segmenter (no training),
     built after seeding as ``df3.cli.runner.train`` builds it. Returns the module."""
-    from df3.lit.forecasting import ForecastingModule
+    from df3.lit.build import build_module
 
     cfg = {**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}}
     L.seed_everything(cfg["seed"], verbose=False)
-    module = ForecastingModule(cfg)
+    module = build_module(cfg)
     trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
                         enable_model_summary=False, accelerator="cpu", devices=1)
     trainer.strategy.connect(module)

@@ -159,7 +159,7 @@ def measure(modules: Mapping, observation_only: str | None = "off", horizons: Se
             flops: bool = True) -> dict:
     """Everything the module doc lists, for ``modules`` ({name: ForecastingModule} on one synthetic world)."""
     ref = next(iter(modules.values()))
-    data = ref.cfg["data"]
+    data = ref.run_config["data"]
     if data.get("source") != "synthetic":
         raise ValueError(f"the action measurement needs the synthetic world (its counterfactual drives and "
                          f"trajectories); this run has data.source={data.get('source')!r}")
@@ -219,7 +219,7 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
     from df3.data.cityscapes import HORIZONS
     from df3.viz import to_image
 
-    data = module.cfg["data"]
+    data = module.run_config["data"]
     root = Path(data["root"])
     spec = counterfactual_spec(root)
     if horizon not in spec["divergence"]:

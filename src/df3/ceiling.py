@@ -102,7 +102,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
 
     module: a ForecastingModule with a segmenter, trained on ``data.source=synthetic``.
     """
-    cfg = module.cfg["data"]
+    cfg = module.run_config["data"]
     if cfg.get("source") != "synthetic":
         raise ValueError(f"warp ceilings need the synthetic world's trajectories; this run has data.source="
                          f"{cfg.get('source')!r}")

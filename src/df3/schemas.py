@@ -58,24 +58,56 @@ class FeatureLossSchema:
 
 
 @dataclass
-class OptimSchema:
-    lr: float = MISSING
-    weight_decay: float = MISSING
-    warmup: float = MISSING                   # a fraction of all steps (< 1), or a step count
+class ModuleSchema:
+    """``stage.module``: the LightningModule's ``_target_`` (df3.lit.checkpoint.ALLOWED_MODULES) and the arguments
+    that are not parts (df3.lit.build): the optimiser and scheduler as ``_partial_`` nodes (their own constructors
+    check their keyword arguments), plus a stage's own flags (the subclasses below)."""
+
+    _target_: str = MISSING
+    optimizer: Any = MISSING                  # {_target_: torch.optim.AdamW, _partial_: true, lr, weight_decay}
+    scheduler: Any = MISSING                  # {_target_: df3.lit.common.warmup_cosine, _partial_: true, warmup}
+
+
+@dataclass
+class ForecastingModuleSchema(ModuleSchema):
+    feature_cache: bool = False
+
+
+@dataclass
+class SegmentationModuleSchema(ModuleSchema):
+    feature_cache: bool = False
+    export: str | None = None
+
+
+@dataclass
+class PretrainModuleSchema(ModuleSchema):
+    context_layer: int = MISSING
+    mask_ratio: list[float] = MISSING
+    aux_weight: float = MISSING
+    export: str | None = None
+
+
+@dataclass
+class ForesightHeadModuleSchema(ModuleSchema):
+    pca_batches: int = MISSING
+    dpt: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class ForesightModuleSchema(ModuleSchema):
+    pca_batches: int = MISSING
 
 
 @dataclass
 class StageSchema:
-    """What every ``conf/stage/*.yaml`` holds: its LightningModule, schedule, loaders and optimiser."""
+    """What every ``conf/stage/*.yaml`` holds: its schedule, loaders and LightningModule."""
 
     name: str = MISSING
     epochs: int = MISSING
     val_every: int = MISSING                  # epochs between validations
-    module: str = MISSING                     # the LightningModule (df3.lit.checkpoint.ALLOWED_MODULES)
     train_mode: str = MISSING                 # data.train_mode reads it
     val_sets: list[str] = MISSING             # data.val_sets reads it
     monitor: str = MISSING
-    optim: OptimSchema = field(default_factory=OptimSchema)
 
 
 @dataclass
@@ -86,30 +118,35 @@ class PretrainStageSchema(StageSchema):
     init_values: float = MISSING
     export: str | None = None
     feature_cache: bool = False
+    module: PretrainModuleSchema = field(default_factory=PretrainModuleSchema)
 
 
 @dataclass
 class SegmentationStageSchema(StageSchema):
     feature_cache: bool = False
     export: str | None = None
+    module: SegmentationModuleSchema = field(default_factory=SegmentationModuleSchema)
 
 
 @dataclass
 class ForecastingStageSchema(StageSchema):
     segmenter_ckpt: str | None = None
     feature_cache: bool = False
+    module: ForecastingModuleSchema = field(default_factory=ForecastingModuleSchema)
 
 
 @dataclass
 class ForesightHeadStageSchema(StageSchema):
     pca_batches: int = MISSING
     dpt: dict[str, Any] = field(default_factory=dict)   # df3.baselines.dpt.DPTHead keyword arguments
+    module: ForesightHeadModuleSchema = field(default_factory=ForesightHeadModuleSchema)
 
 
 @dataclass
 class ForesightStageSchema(StageSchema):
     head_ckpt: str | None = None
     pca_batches: int = MISSING
+    module: ForesightModuleSchema = field(default_factory=ForesightModuleSchema)
 
 
 SCHEMAS = {("data", "data_schema"): DataSchema, ("loss", "feature_schema"): FeatureLossSchema,

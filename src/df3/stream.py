@@ -167,7 +167,7 @@ class StreamingForecaster:
     @classmethod
     def from_module(cls, module, **kwargs) -> StreamingForecaster:
         """From a ``df3.lit.forecasting.ForecastingModule`` (its backbone, forecaster, segmenter and config)."""
-        return cls(module.backbone, module.forecaster, module.segmenter, module.cfg["data"]["image_size"],
+        return cls(module.backbone, module.forecaster, module.segmenter, module.run_config["data"]["image_size"],
                    module.window, module.stride, **kwargs)
 
     @classmethod
@@ -186,13 +186,13 @@ class StreamingForecaster:
         The segmenter is ``cfg.segmenter`` unless ``stage.segmenter_ckpt``/``stage.segmenter_cfg`` name one.
         """
         from df3.config import plain
-        from df3.lit.forecasting import ForecastingModule
+        from df3.lit.build import build_module
 
         cfg = plain(cfg)
         cfg["stage"] = dict(cfg.get("stage") or {})
         if not cfg["stage"].get("segmenter_ckpt"):
             cfg["stage"].setdefault("segmenter_cfg", cfg["segmenter"])
-        return cls.from_module(ForecastingModule(cfg), **kwargs)
+        return cls.from_module(build_module(cfg), **kwargs)
 
     def add_hook(self, hook: PlannerHook) -> PlannerHook:
         if not callable(hook):

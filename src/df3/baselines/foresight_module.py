@@ -21,18 +21,15 @@ from __future__ import annotations
 from collections.abc import Mapping
 from pathlib import Path
 
-import hydra
-import lightning as L
 import torch
 import torch.nn.functional as F
 
 from df3.baselines.dpt import DPTHead
-from df3.baselines.foresight import FeaturePCA, ForesightForecaster, image_features, resolve_layers
-from df3.config import plain
+from df3.baselines.foresight import FeaturePCA, ForesightForecaster, image_features
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
 from df3.data.windows import clip_windows, label_windows, stitch_windows
 from df3.lit.checkpoint import load_run
-from df3.lit.common import FrozenBackboneCheckpoint, PaperRows, check_finite, paper_optimizer
+from df3.lit.common import FrozenBackboneCheckpoint, PaperRows, StageModule, check_finite
 from df3.lit.forecasting import HORIZON_OF_VAL_SET, same_backbone
 from df3.metrics import SegmentationMetrics
 
@@ -82,26 +79,26 @@ def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, di
     return dict(head_cfg["stage"].get("dpt") or {}), part("pca."), part("head.")
 
 
-class ForesightHeadModule(FrozenBackboneCheckpoint, L.LightningModule):
+class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
     """Step 1: PCA + DPT head on the true (PCA-reconstructed) features of annotated frames; validates mIoU.
 
     Its checkpoint holds ``pca.*`` and ``head.*`` (and the run config), what ``stage.head_ckpt`` of step 2 reads.
     """
 
-    def __init__(self, cfg: Mapping):
-        super().__init__()
-        cfg = plain(cfg)
-        require_foresight_model(cfg, HEAD_STAGE)
-        if cfg["data"].get("train_mode") != "segmentation":
+    def __init__(self, backbone, window, stride, feature_layers, pca, train_mode: str, pca_batches: int = 8,
+                 dpt: Mapping | None = None, *, optimizer, scheduler, config: Mapping):
+        """backbone, window, stride, feature_layers (model.layers resolved), pca (model.pca_dim components,
+        unfitted), train_mode (the data group's) come from df3.lit.build; pca_batches and dpt (DPTHead kwargs) from
+        ``stage.module``."""
+        super().__init__(optimizer, scheduler, config)
+        if train_mode != "segmentation":
             raise ValueError(f"stage={HEAD_STAGE} trains on annotated frames: expected data.train_mode=segmentation, "
-                             f"got {cfg['data'].get('train_mode')!r}")
-        self.init_stage(cfg)
-        self.layers = resolve_layers(self.backbone, cfg["model"].get("layers"))
-        dim = len(self.layers) * self.backbone.embed_dim
-        self.pca = FeaturePCA(dim, min(int(cfg["model"]["pca_dim"]), dim))
-        self.head = build_head(self.backbone, len(self.layers), cfg["stage"].get("dpt"))
+                             f"got {train_mode!r}")
+        self.backbone, self.window, self.stride = backbone, tuple(window), tuple(stride)
+        self.layers, self.pca = list(feature_layers), pca
+        self.head = build_head(self.backbone, len(self.layers), dpt)
         self.grid = self.backbone.grid_size(self.window)
-        self.pca_batches = int(cfg["stage"].get("pca_batches", 8))
+        self.pca_batches = int(pca_batches)
         self.val_metrics = SegmentationMetrics()
 
     def window_features(self, batch: Mapping):
@@ -138,12 +135,11 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, L.LightningModule):
         self.log_dict({"val/miou": m["miou"], "val/mo_miou": m["mo_miou"]}, prog_bar=True)
         self.val_metrics.reset()
 
-    def configure_optimizers(self):
-        o = self.cfg["stage"]["optim"]
-        return paper_optimizer(self, self.head.parameters(), o["lr"], o["weight_decay"], o["warmup"])
+    def parameters_to_train(self):
+        return self.head.parameters()
 
 
-class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
+class ForesightModule(FrozenBackboneCheckpoint, StageModule):
     """Step 2: trains the predictor on the forecasting data; scores its rows through step 1's frozen head.
 
     The predictor learns the next frame's PCA features (smooth-L1) in the PCA of ``stage.head_ckpt`` (or, without
@@ -151,25 +147,19 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
     The ``fusion`` group is ignored.
     """
 
-    def __init__(self, cfg: Mapping):
-        super().__init__()
-        cfg = plain(cfg)
-        require_foresight_model(cfg, "foresight")
-        if int(cfg["data"].get("num_targets", 1)) != 1:
+    def __init__(self, predictor, frozen_head, window, stride, val_sets, num_targets: int = 1, pca_batches: int = 8,
+                 *, optimizer, scheduler, config: Mapping):
+        """predictor (model=foresight, with step 1's PCA loaded), frozen_head (step 1's DPT head or None), window,
+        stride, val_sets and num_targets (the data group's) come from df3.lit.build; pca_batches from
+        ``stage.module``."""
+        super().__init__(optimizer, scheduler, config)
+        if int(num_targets) != 1:
             raise ValueError(f"stage=foresight trains one-step forecasts (DINO-Foresight): set data.num_targets=1, "
-                             f"got {cfg['data']['num_targets']}")
-        self.init_stage(cfg)
-        self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
-                                                  _convert_="all")
-        self.head = None
-        if cfg["stage"].get("head_ckpt"):  # step 1's PCA and head, frozen
-            dpt, pca_state, head_state = head_from_checkpoint(cfg["stage"]["head_ckpt"], cfg)
-            self.head = build_head(self.backbone, len(self.forecaster.layers), dpt)
-            self.head.load_state_dict(head_state)
-            self.forecaster.pca.load_state_dict(pca_state)
-            self.head.requires_grad_(False).eval()
-        self.pca_batches = int(cfg["stage"].get("pca_batches", 8))
-        self.horizons = [HORIZON_OF_VAL_SET[v] for v in cfg["data"]["val_sets"] if v in HORIZON_OF_VAL_SET]
+                             f"got {num_targets}")
+        self.window, self.stride = tuple(window), tuple(stride)
+        self.forecaster, self.backbone, self.head = predictor, predictor.backbone, frozen_head
+        self.pca_batches = int(pca_batches)
+        self.horizons = [HORIZON_OF_VAL_SET[v] for v in val_sets if v in HORIZON_OF_VAL_SET]
         self.paper_rows = PaperRows(self.horizons, ROWS, scored=self.head is not None)
         self.rows: list[dict] = []
 
@@ -228,6 +218,5 @@ class ForesightModule(FrozenBackboneCheckpoint, L.LightningModule):
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="foresight")
 
-    def configure_optimizers(self):
-        o = self.cfg["stage"]["optim"]
-        return paper_optimizer(self, self.forecaster.parameters(), o["lr"], o["weight_decay"], o["warmup"])
+    def parameters_to_train(self):
+        return self.forecaster.parameters()

@@ -71,17 +71,17 @@ def cache_step_times(steps: int = 20, overrides: Sequence[str] = ()) -> dict:
     demo configuration: a warm-up pass fills the cache, then cached and uncached steps alternate so drift on a
     shared machine hits both alike."""
     from df3.config import plain
+    from df3.lit.build import build_module
     from df3.lit.common import build_datamodule
-    from df3.lit.forecasting import ForecastingModule
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = plain(compose("train", overrides=["experiment=demo", "stage=forecasting", "data.augment=false",
                                                 "data.num_workers=0", "paths.output_dir=.", *overrides]))
     modules = {}
     for cached in (False, True):
-        c = {**cfg, "stage": {**cfg["stage"], "feature_cache": cached}}
+        c = {**cfg, "stage": {**cfg["stage"], "module": {**cfg["stage"]["module"], "feature_cache": cached}}}
         torch.manual_seed(0)
-        modules[cached] = ForecastingModule(c)
+        modules[cached] = build_module(c)
     dm = build_datamodule(cfg, modules[False].backbone)
     dm.prepare_data()
     dm.setup("fit")

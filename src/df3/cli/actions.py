@@ -47,7 +47,7 @@ def run_actions(cfg: DictConfig) -> dict:
                                                   f"stage.segmenter_ckpt={a.segmenter_ckpt}"], out)
         shutil.copyfile(res["checkpoint"], out / "checkpoints" / f"forecaster_{placement}.ckpt")
         modules[placement] = res["module"]
-    data = modules[placements[0]].cfg["data"]
+    data = modules[placements[0]].run_config["data"]
     drives = list(dict.fromkeys(["logged", *a.alternatives]))  # the counterfactual set always holds the logged drive
     if a.alternatives:
         synthetic.write_counterfactuals(data["synthetic"], data["root"], horizons=list(a.horizons), alternatives=drives,

@@ -120,7 +120,7 @@ def run_demo(cfg: DictConfig) -> dict:
     if d.pretrain:
         backbone_file = ckpt_dir / "backbone.safetensors"
         res = _stage("pretrain", [*d.pretrain_overrides, *common, f"stage.export={backbone_file}"], out)
-        configs["pretrain"] = res["module"].cfg
+        configs["pretrain"] = res["module"].run_config
         common.append(f"backbone.checkpoint={backbone_file}")
 
     if d.segmenter_ckpt and not d.pretrain:  # stage 1 made the documented way (docs/segmenter.md), shipped
@@ -131,12 +131,12 @@ def run_demo(cfg: DictConfig) -> dict:
     else:
         res = _stage("segmentation", [*d.segmentation, *common], out)
         shutil.copyfile(res["checkpoint"], ckpt_dir / "segmenter.ckpt")
-        configs["segmentation"] = res["module"].cfg
+        configs["segmentation"] = res["module"].run_config
         stage1 = "stage 1 trained in this run"
 
     res = _stage("forecasting", [*d.forecasting, *common, f"stage.segmenter_ckpt={ckpt_dir / 'segmenter.ckpt'}"], out)
     shutil.copyfile(res["checkpoint"], ckpt_dir / "forecaster.ckpt")
-    configs["forecasting"] = res["module"].cfg
+    configs["forecasting"] = res["module"].run_config
 
     # stage 2 validates once, after its last epoch, on the val split at t+1 and t+3 with oracle, copy-last and
     # DF³ through the frozen stage-1 segmenter: those are the demo's rows (df3-eval on forecaster.ckpt gives

@@ -16,6 +16,7 @@ import torch
 from omegaconf import DictConfig, OmegaConf
 
 from df3.config import plain
+from df3.lit.build import build_module
 from df3.lit.checkpoint import load_forecasting
 from df3.lit.common import build_datamodule
 from df3.results import rows_table, write_results
@@ -48,7 +49,7 @@ def train(cfg: DictConfig | Mapping) -> dict:
     L.seed_everything(cfg["seed"], workers=True)
     out = output_dir(cfg)
     (out / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.create(cfg)))
-    module = hydra.utils.get_class(cfg["stage"]["module"])(cfg)
+    module = build_module(cfg)
     dm = build_datamodule(cfg, getattr(module, "backbone", module))  # pretraining has no frozen backbone
     trainer = build_trainer(cfg)
     trainer.fit(module, datamodule=dm, ckpt_path=cfg.get("ckpt_path"), weights_only=True)

@@ -19,7 +19,8 @@ from pathlib import Path
 import torch
 
 VERSION_KEY = "df3_config_version"  # next to ``cfg`` in a checkpoint's hyper_parameters
-CONFIG_VERSION = 2  # 1: before stored configs were checked (no key); 2: checked, carries the key
+CONFIG_VERSION = 3  # 1: before stored configs were checked (no key); 2: checked, carries the key;
+# 3: stage.module is a node (the LightningModule's _target_, its optimiser and scheduler as partials: df3.lit.build)
 
 # Everything df3's conf/ builds by ``_target_`` (tests/test_checkpoint_security.py keeps this in step with conf/).
 ALLOWED_TARGETS = frozenset({
@@ -31,6 +32,8 @@ ALLOWED_TARGETS = frozenset({
     "df3.losses.FeatureLoss",
     "df3.segmenter.EoMTSegmenter",
     "df3.segmenter.MaskClassificationLoss",
+    "df3.lit.common.warmup_cosine",
+    "torch.optim.AdamW",
     "lightning.Trainer",
     "lightning.pytorch.callbacks.LearningRateMonitor",
     "lightning.pytorch.callbacks.ModelCheckpoint",
@@ -39,7 +42,7 @@ ALLOWED_TARGETS = frozenset({
     "lightning.pytorch.loggers.TensorBoardLogger",
     "lightning.pytorch.loggers.WandbLogger",
 })
-ALLOWED_MODULES = frozenset({  # stage.module: the LightningModule of each stage
+ALLOWED_MODULES = frozenset({  # stage.module._target_: the LightningModule of each stage
     "df3.baselines.foresight_module.ForesightHeadModule",
     "df3.baselines.foresight_module.ForesightModule",
     "df3.lit.forecasting.ForecastingModule",
@@ -74,9 +77,12 @@ def check_stored_config(cfg: Mapping, source: str) -> None:
     arguments too (``fusion=cfg["fusion"]`` would build a ``_target_`` inside it)."""
     stage = cfg.get("stage")
     module = stage.get("module") if isinstance(stage, Mapping) else None
+    key = "stage.module"
+    if isinstance(module, Mapping):  # version 3: a node
+        module, key = module.get("_target_"), "stage.module._target_"
     if module is not None and module not in ALLOWED_MODULES:
         raise UntrustedConfigError(
-            f"{source}: stage.module={module!r} is not one of df3's stage modules {sorted(ALLOWED_MODULES)}; "
+            f"{source}: {key}={module!r} is not one of df3's stage modules {sorted(ALLOWED_MODULES)}; "
             "a checkpoint's config may only name df3's own classes. Nothing was built.")
     _walk(cfg, "", source)
 
@@ -85,7 +91,7 @@ def _walk(node, key: str, source: str) -> None:
     if isinstance(node, Mapping):
         for k, v in node.items():
             here = f"{key}.{k}" if key else str(k)
-            if k == "_target_" and v not in ALLOWED_TARGETS:
+            if k == "_target_" and here != "stage.module._target_" and v not in ALLOWED_TARGETS:
                 raise UntrustedConfigError(
                     f"{source}: {here}={v!r} is not one of the classes df3 builds from a stored config "
                     f"({', '.join(sorted(ALLOWED_TARGETS))}). A checkpoint is data: its config may only name "
@@ -116,7 +122,32 @@ def stored_config(ckpt: Mapping, path: str | Path, what: str) -> dict:
         raise ValueError(f"{source}: hyper_parameters.{VERSION_KEY}={version!r}, but this df3 reads stored configs "
                          f"of versions 1 to {CONFIG_VERSION}: it was written by a newer df3; upgrade df3 to read it")
     check_stored_config(cfg, source)
-    return dict(cfg)
+    return upgrade_stored_config(dict(cfg), version)
+
+
+def upgrade_stored_config(cfg: dict, version: int) -> dict:
+    """A stored config of an older version in this version's form (called after the checks: nothing in it is
+    built here). Versions 1 and 2 name the stage's module by a string and keep its optimiser under
+    ``stage.optim``; version 3 makes ``stage.module`` a node with the optimiser and scheduler as partials and the
+    stage's flags that the module takes (the same values, so the same run)."""
+    stage = cfg.get("stage")
+    if version >= 3 or not isinstance(stage, Mapping) or not isinstance(stage.get("module"), str):
+        return cfg
+    import inspect
+
+    import hydra
+
+    from df3.lit.build import PARTS  # lazy: df3.lit.build imports the modules, which import this one
+
+    stage = dict(stage)
+    target, optim = stage.pop("module"), dict(stage.pop("optim", None) or {})
+    takes = inspect.signature(hydra.utils.get_class(target).__init__).parameters  # allowlisted above
+    node = {"_target_": target, **{k: v for k, v in stage.items() if k in takes and k not in PARTS}}
+    node["optimizer"] = {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": optim.get("lr", 1e-3),
+                         "weight_decay": optim.get("weight_decay", 0.05)}
+    node["scheduler"] = {"_target_": "df3.lit.common.warmup_cosine", "_partial_": True,
+                         "warmup": optim.get("warmup", 0.05)}
+    return {**cfg, "stage": {**stage, "module": node}}
 
 
 def load_run(path: str | Path, what: str) -> tuple[dict, dict]:
@@ -164,7 +195,7 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
 
     The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
     the user gave; at the stored one it must already exist (``data.generate=false``)."""
-    from df3.lit.forecasting import ForecastingModule  # lazy: df3.lit.forecasting imports this module
+    from df3.lit.build import build_module  # lazy: df3.lit.build imports the modules, which import this one
 
     if horizon not in HORIZON_SETS:
         raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
@@ -173,9 +204,7 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
         raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
     user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
     run_cfg["data"] = {**run_cfg["data"], **user, "val_sets": HORIZON_SETS[horizon], "generate": "root" in user}
-    with torch.random.fork_rng(devices=[]):  # seeded as train() builds it: a random-init backbone (checkpoint
-        torch.manual_seed(int(run_cfg.get("seed", 0)))  # null) is not in the file and must come back the same
-        module = ForecastingModule(run_cfg, from_checkpoint=True)
+    module = build_module(run_cfg, from_checkpoint=True)
     module.load_state_dict(ckpt["state_dict"])
     return module, run_cfg
 

@@ -1,4 +1,4 @@
-"""What every df3 LightningModule shares: building from the run config, the paper's optimiser, frozen-backbone
+"""What every df3 LightningModule shares: the run config in its checkpoints, the paper's schedule, frozen-backbone
 checkpoints, the NaN guard, windows over clips, and the feature cache."""
 
 from __future__ import annotations
@@ -36,6 +36,30 @@ def window_of(cfg: Mapping) -> tuple[tuple[int, int], tuple[int, int]]:
     return size, stride
 
 
+class StageModule(L.LightningModule):
+    """What every df3 LightningModule shares: the run config kept in its checkpoints, and the optimiser and
+    scheduler handed in as ``_partial_`` (``stage.module.optimizer`` / ``.scheduler``; lightning-hydra-template's
+    ``configs/model/mnist.yaml``). The parts a module trains or reads are its constructor's other arguments
+    (df3.lit.build). Subclasses say which parameters train (``parameters_to_train``)."""
+
+    def __init__(self, optimizer, scheduler, config: Mapping):
+        """optimizer: ``partial(torch.optim.AdamW, lr=..., ...)``, called with the parameters to train;
+        scheduler: ``partial(warmup_cosine, warmup=...)``, called with the optimiser and the run's total steps;
+        config: the resolved run config (what df3-eval and the stream rebuild from), with its schema version."""
+        super().__init__()
+        self.save_hyperparameters({"cfg": dict(config), VERSION_KEY: CONFIG_VERSION})
+        self.run_config = dict(config)
+        self.make_optimizer, self.make_scheduler = optimizer, scheduler
+
+    def parameters_to_train(self):
+        raise NotImplementedError
+
+    def configure_optimizers(self):
+        opt = self.make_optimizer([p for p in self.parameters_to_train() if p.requires_grad])
+        sched = self.make_scheduler(opt, total_steps=max(1, int(self.trainer.estimated_stepping_batches)))
+        return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+
+
 def is_backbone_key(key: str) -> bool:
     return key.startswith("backbone.") or ".backbone." in key
 
@@ -45,15 +69,6 @@ class FrozenBackboneCheckpoint:
 
     Saving drops every backbone tensor; loading accepts exactly those as missing and names anything else.
     """
-
-    def init_stage(self, cfg: dict) -> None:
-        """What every stage on the frozen backbone starts with: the resolved run config kept in its checkpoints
-        (what df3-eval and the stream rebuild from, with its schema version), the window the models run at, and
-        the backbone itself."""
-        self.save_hyperparameters({"cfg": cfg, VERSION_KEY: CONFIG_VERSION})
-        self.cfg = cfg
-        self.window, self.stride = window_of(cfg)
-        self.backbone = build_backbone(cfg)
 
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         checkpoint["state_dict"] = {k: v for k, v in checkpoint["state_dict"].items() if not is_backbone_key(k)}
@@ -88,12 +103,13 @@ def check_finite(loss: torch.Tensor, module: L.LightningModule) -> None:
         )
 
 
-def paper_optimizer(module: L.LightningModule, params, lr: float, weight_decay: float, warmup_steps: int | float):
-    """AdamW, cosine schedule with linear warm-up, stepped per optimiser step (the paper's recipe)."""
-    params = [p for p in params if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    total = max(1, int(module.trainer.estimated_stepping_batches))
-    warm = int(warmup_steps * total) if isinstance(warmup_steps, float) and warmup_steps < 1 else int(warmup_steps)
+def warmup_cosine(optimizer: torch.optim.Optimizer, total_steps: int, warmup: int | float = 0.05):
+    """The paper's schedule: linear warm-up, then cosine to zero, stepped per optimiser step.
+
+    ``total_steps``: the run's (Lightning's ``estimated_stepping_batches``, passed by ``StageModule``);
+    ``warmup``: a fraction of them (< 1) or a step count."""
+    total = max(1, int(total_steps))
+    warm = int(warmup * total) if isinstance(warmup, float) and warmup < 1 else int(warmup)
     warm = min(max(warm, 0), total - 1)
 
     def factor(step: int) -> float:
@@ -102,8 +118,7 @@ def paper_optimizer(module: L.LightningModule, params, lr: float, weight_decay: 
         progress = (step - warm) / max(1, total - warm)
         return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, factor)
-    return {"optimizer": opt, "lr_scheduler": {"scheduler": sched, "interval": "step"}}
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, factor)
 
 
 class FeatureCache:

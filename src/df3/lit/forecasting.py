@@ -12,21 +12,18 @@ import filecmp
 from collections.abc import Mapping
 from pathlib import Path
 
-import hydra
-import lightning as L
 import torch
 import torch.nn.functional as F
 
-from df3.config import plain
 from df3.data.windows import clip_windows, stitch_windows
 from df3.lit.checkpoint import load_run
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
     PaperRows,
+    StageModule,
     check_finite,
     frame_keys,
-    paper_optimizer,
 )
 
 HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
@@ -66,43 +63,39 @@ def patch_cosine(pred: torch.Tensor, target: torch.Tensor, num_prefix: int) -> t
     return F.cosine_similarity(pred[:, num_prefix:], target[:, num_prefix:], dim=-1).mean(-1)
 
 
-class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
-    """Trains ``forecaster`` with the feature loss; validates feature cosine and the paper's mIoU rows."""
+class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
+    """Trains ``forecaster`` with the feature loss; validates feature cosine and the paper's mIoU rows.
 
-    def __init__(self, cfg: Mapping, from_checkpoint: bool = False):
-        """``from_checkpoint``: weights (the segmenter's too) will come from a forecasting checkpoint."""
-        super().__init__()
-        cfg = plain(cfg)
-        seg_ckpt, seg_state = cfg["stage"].get("segmenter_ckpt"), None
-        if seg_ckpt and not from_checkpoint:  # stage 2 training: take the stage-1 segmenter, config and weights
-            cfg["stage"]["segmenter_cfg"], seg_state = segmenter_from_checkpoint(seg_ckpt, cfg["backbone"])
-        self.init_stage(cfg)
-        self.forecaster = hydra.utils.instantiate(cfg["model"], backbone=self.backbone, image_size=self.window,
-                                                  fusion=cfg["fusion"], _convert_="all")
-        if self.forecaster.conditioned and not cfg["data"].get("actions"):
+    Args (built by df3.lit.build from their groups, or from ``stage.module``):
+        forecaster: DF³ on the frozen backbone (model + fusion groups).
+        loss: the feature loss (loss group); ``loss.supervise`` picks what is supervised.
+        frozen_segmenter: the stage-1 segmenter (``stage.segmenter_ckpt``), frozen, reading out oracle, copy-last
+            and DF³ alike; None: only feature cosine is scored.
+        window, stride: the windows the models run at over the data image.
+        val_sets, num_targets, actions: the data group's validation loaders, target frames per training clip and
+            whether clips carry the ego's actions.
+        feature_cache: compute each frame's L1 features once (needs data.augment=false).
+        optimizer, scheduler, config: ``StageModule``.
+    """
+
+    def __init__(self, forecaster, loss, frozen_segmenter, window, stride, val_sets, num_targets: int = 1,
+                 actions: bool = False, feature_cache: bool = False, *, optimizer, scheduler, config: Mapping):
+        super().__init__(optimizer, scheduler, config)
+        self.window, self.stride = tuple(window), tuple(stride)
+        self.forecaster, self.backbone, self.loss = forecaster, forecaster.backbone, loss
+        if self.forecaster.conditioned and not actions:
             raise ValueError(f"model.action={self.forecaster.action} forecasts from the ego's action of every step, "
                              "read from the vehicle files: set data.actions=true")
-        self.loss = hydra.utils.instantiate(cfg["loss"], num_prefix_tokens=self.backbone.num_prefix_tokens)
-        self.segmenter = None
-        if cfg["stage"].get("segmenter_cfg"):  # frozen: it reads oracle, copy-last and DF³ alike
-            self.segmenter = hydra.utils.instantiate(cfg["stage"]["segmenter_cfg"], backbone=self.backbone,
-                                                     image_size=self.window, _convert_="all")
-            if seg_state is not None:
-                result = self.segmenter.load_state_dict(seg_state, strict=False)
-                bad = [k for k in result.missing_keys if not k.startswith("backbone.")] + result.unexpected_keys
-                if bad:
-                    raise RuntimeError(f"segmenter checkpoint {seg_ckpt} does not fit its own config: {bad[:5]}")
-            self.segmenter.requires_grad_(False).eval()
-        self.horizons = [HORIZON_OF_VAL_SET[v] for v in cfg["data"]["val_sets"] if v in HORIZON_OF_VAL_SET]
+        self.segmenter = frozen_segmenter
+        self.horizons = [HORIZON_OF_VAL_SET[v] for v in val_sets if v in HORIZON_OF_VAL_SET]
         self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None)
         if self.loss.lambda_task and self.segmenter is None:
             raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
                              "segmenter: set stage.segmenter_ckpt")
-        targets = int(cfg["data"].get("num_targets", 1))
-        if (self.loss.supervise == "rollout") != (targets > 1):
-            raise ValueError(f"loss.supervise={self.loss.supervise!r} with data.num_targets={targets}: a rollout "
+        if (self.loss.supervise == "rollout") != (num_targets > 1):
+            raise ValueError(f"loss.supervise={self.loss.supervise!r} with data.num_targets={num_targets}: a rollout "
                              "trains on K > 1 target frames, the other modes on exactly one")
-        self.cache = FeatureCache() if cfg["stage"].get("feature_cache") else None
+        self.cache = FeatureCache() if feature_cache else None
         self.rows: list[dict] = []
 
     def train(self, mode: bool = True):
@@ -193,6 +186,5 @@ class ForecastingModule(FrozenBackboneCheckpoint, L.LightningModule):
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="df3")
 
-    def configure_optimizers(self):
-        o = self.cfg["stage"]["optim"]
-        return paper_optimizer(self, self.forecaster.parameters(), o["lr"], o["weight_decay"], o["warmup"])
+    def parameters_to_train(self):
+        return self.forecaster.parameters()

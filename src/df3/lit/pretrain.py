@@ -17,36 +17,28 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-import lightning as L
-import timm
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from df3.config import plain
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
-from df3.lit.common import check_finite, command_line, paper_optimizer
+from df3.lit.common import StageModule, check_finite, command_line
 from df3.metrics import SegmentationMetrics
 
 
-class PretrainModule(L.LightningModule):
-    def __init__(self, cfg: Mapping):
-        super().__init__()
-        cfg = plain(cfg)
-        self.save_hyperparameters({"cfg": cfg})
-        self.cfg = cfg
-        bb, st = cfg["backbone"], cfg["stage"]
-        if bb["source"] != "timm":
-            raise ValueError(f"stage=pretrain trains timm ViTs; backbone.source={bb['source']!r}")
-        if bb.get("checkpoint"):  # the stage does not rewrite the backbone group; it says what it would ignore
-            raise ValueError(f"stage=pretrain trains the ViT from random init and would not read "
-                             f"backbone.checkpoint={bb['checkpoint']!r}: pass backbone.checkpoint=null "
-                             "(experiment=pretrain_tiny does)")
-        kwargs = dict(bb.get("model_kwargs") or {})
-        kwargs.setdefault("init_values", st["init_values"])
-        self.vit = timm.create_model(bb["name"], num_classes=0, **kwargs)
+class PretrainModule(StageModule):
+    """Args (df3.lit.build): vit: the timm ViT to train from random init (the backbone group's architecture);
+    context_layer: the block whose output is L1 (the backbone group's); mask_ratio: [lo, hi] share of patch tokens
+    masked, drawn per batch; aux_weight: weight of the L1 read-out's loss; export: write the timm-format backbone
+    there at the end; optimizer, scheduler, config: ``StageModule``."""
+
+    def __init__(self, vit: nn.Module, context_layer: int, mask_ratio: tuple[float, float], aux_weight: float,
+                 export: str | None = None, *, optimizer, scheduler, config: Mapping):
+        super().__init__(optimizer, scheduler, config)
+        self.vit = vit
         self.mean, self.std = self.vit.pretrained_cfg["mean"], self.vit.pretrained_cfg["std"]
-        self.context_layer = int(bb["context_layer"])
+        self.context_layer = int(context_layer)
+        self.mask_ratio, self.aux_weight, self.export = tuple(mask_ratio), float(aux_weight), export
         C = self.vit.embed_dim
         self.mask_token = nn.Parameter(torch.zeros(1, 1, 1, C))
         nn.init.normal_(self.mask_token, std=0.02)
@@ -78,14 +70,14 @@ class PretrainModule(L.LightningModule):
 
     def training_step(self, batch, batch_idx):
         images, labels = batch["frames"][:, 0], batch["label"]
-        lo, hi = self.cfg["stage"]["mask_ratio"]
+        lo, hi = self.mask_ratio
         ratio = float(torch.empty(()).uniform_(lo, hi))
         final, aux = self.patch_logits(images, ratio)
         size = labels.shape[-2:]
         ce = lambda lg: F.cross_entropy(F.interpolate(lg, size, mode="bilinear", align_corners=False), labels,  # noqa: E731
                                         ignore_index=IGNORE_INDEX)
         loss_final, loss_aux = ce(final), ce(aux)
-        loss = loss_final + self.cfg["stage"]["aux_weight"] * loss_aux
+        loss = loss_final + self.aux_weight * loss_aux
         check_finite(loss, self)
         self.log_dict({"train/loss": loss, "train/ce_final": loss_final, "train/ce_l1": loss_aux},
                       prog_bar=True, batch_size=len(labels))
@@ -102,15 +94,13 @@ class PretrainModule(L.LightningModule):
         self.log_dict({"val/miou": m["miou"], "val/pixel_acc": m["pixel_acc"]}, prog_bar=True)
         self.val_metrics.reset()
 
-    def configure_optimizers(self):
-        o = self.cfg["stage"]["optim"]
-        return paper_optimizer(self, self.parameters(), o["lr"], o["weight_decay"], o["warmup"])
+    def parameters_to_train(self):
+        return self.parameters()
 
     def on_train_end(self):
-        export = self.cfg["stage"].get("export")
-        if export and self.trainer.is_global_zero:
+        if self.export and self.trainer.is_global_zero:
             metrics = {k: round(float(v), 2) for k, v in self.trainer.callback_metrics.items() if k.startswith("val/")}
-            export_backbone(self.vit, export, self.cfg,
+            export_backbone(self.vit, self.export, self.run_config,
                             result={"steps": self.trainer.global_step, "final_validation": metrics})
 
 

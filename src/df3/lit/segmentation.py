@@ -6,35 +6,38 @@ import json
 from collections.abc import Mapping
 from pathlib import Path
 
-import hydra
-import lightning as L
 import torch
 
-from df3.config import plain
 from df3.data.windows import clip_windows, label_windows, stitch_windows
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
+    StageModule,
     check_finite,
     command_line,
     frame_keys,
     is_backbone_key,
-    paper_optimizer,
 )
 from df3.metrics import SegmentationMetrics
 
 
-class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
-    """Trains ``segmenter`` (task queries + heads) on annotated frames; validates mIoU / MO-mIoU."""
+class SegmentationModule(FrozenBackboneCheckpoint, StageModule):
+    """Trains ``segmenter`` (task queries + heads) on annotated frames; validates mIoU / MO-mIoU.
 
-    def __init__(self, cfg: Mapping):
-        super().__init__()
-        cfg = plain(cfg)
-        self.init_stage(cfg)
-        self.segmenter = hydra.utils.instantiate(cfg["segmenter"], backbone=self.backbone, image_size=self.window,
-                                                 _convert_="all")
+    Args (df3.lit.build): segmenter: the EoMT-style segmenter on the frozen backbone (segmenter group); window,
+    stride: the windows over the data image; feature_cache: compute each frame's L1 features once (needs
+    data.augment=false); export: also write a slim stage-1 checkpoint there at the end; optimizer, scheduler,
+    config: ``StageModule``.
+    """
+
+    def __init__(self, segmenter, window, stride, feature_cache: bool = False, export: str | None = None, *,
+                 optimizer, scheduler, config: Mapping):
+        super().__init__(optimizer, scheduler, config)
+        self.window, self.stride = tuple(window), tuple(stride)
+        self.segmenter, self.backbone = segmenter, segmenter.backbone
+        self.export = export
         self.val_metrics = SegmentationMetrics()
-        self.cache = FeatureCache() if cfg["stage"].get("feature_cache") else None
+        self.cache = FeatureCache() if feature_cache else None
 
     def encode(self, batch: Mapping) -> tuple[torch.Tensor, object]:
         # batch["frames"]: [B, 1, 3, H, W] -> L1 tokens of every window [B*nw, N, C]
@@ -69,14 +72,12 @@ class SegmentationModule(FrozenBackboneCheckpoint, L.LightningModule):
                 self.log(f"val_class/{name}", iou)
         self.val_metrics.reset()
 
-    def configure_optimizers(self):
-        o = self.cfg["stage"]["optim"]
-        return paper_optimizer(self, self.segmenter.parameters(), o["lr"], o["weight_decay"], o["warmup"])
+    def parameters_to_train(self):
+        return self.segmenter.parameters()
 
     def on_train_end(self):
-        export = self.cfg["stage"].get("export")
-        if export and self.trainer.is_global_zero:
-            export_segmenter(self, export)
+        if self.export and self.trainer.is_global_zero:
+            export_segmenter(self, self.export)
 
 
 def export_segmenter(module: SegmentationModule, path: str | Path) -> Path:
@@ -90,7 +91,7 @@ def export_segmenter(module: SegmentationModule, path: str | Path) -> Path:
     torch.save({"state_dict": state, "hyper_parameters": dict(module.hparams)}, tmp)
     tmp.replace(path)
     metrics = {k: float(v) for k, v in module.trainer.callback_metrics.items() if k.startswith("val/")}
-    card = {"file": path.name, "steps": module.trainer.global_step, "seed": module.cfg["seed"],
+    card = {"file": path.name, "steps": module.trainer.global_step, "seed": module.run_config["seed"],
             "command": command_line(), "final_validation": metrics}  # fmt: skip
     path.with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
     return path

@@ -8,13 +8,22 @@ stage:
   name: forecasting
   epochs: ${schedule.forecasting.epochs}
   val_every: ${schedule.forecasting.val_every}  # epochs between validations
-  module: df3.lit.forecasting.ForecastingModule
   train_mode: forecasting          # what the training loader yields (data.train_mode reads it)
   val_sets: [eval_short, eval_mid]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/short/df3/feature_cos
   segmenter_ckpt: null      # a stage-1 checkpoint; without it only feature cosine is reported
   feature_cache: false
-  optim:
-    lr: ${schedule.forecasting.lr}
-    weight_decay: 0.05
-    warmup: 0.05
+  # the LightningModule, built by df3.lit.build with its parts: the forecaster (model + fusion), the loss and
+  # the frozen stage-1 segmenter; the optimiser and scheduler arrive as partials
+  module:
+    _target_: df3.lit.forecasting.ForecastingModule
+    feature_cache: ${stage.feature_cache}
+    optimizer:
+      _target_: torch.optim.AdamW
+      _partial_: true
+      lr: ${schedule.forecasting.lr}
+      weight_decay: 0.05
+    scheduler:
+      _target_: df3.lit.common.warmup_cosine
+      _partial_: true
+      warmup: 0.05           # a share of all steps, or a step count

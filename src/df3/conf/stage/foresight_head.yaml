@@ -13,7 +13,6 @@ stage:
   name: foresight_head
   epochs: ${schedule.segmentation.epochs}
   val_every: ${schedule.segmentation.val_every}
-  module: df3.baselines.foresight_module.ForesightHeadModule
   train_mode: segmentation          # what the training loader yields (data.train_mode reads it)
   val_sets: [segmentation]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/miou
@@ -21,7 +20,18 @@ stage:
   dpt:                      # DPTHead kwargs (the paper: features 256, out_channels 128, 256, 512, 512)
     features: 256
     out_channels: [128, 256, 512, 512]
-  optim:
-    lr: ${schedule.segmentation.lr}
-    weight_decay: 0.05
-    warmup: 0.05
+  # the LightningModule, built by df3.lit.build with its parts: the backbone, model.layers and model.pca_dim's PCA;
+  # the optimiser and scheduler arrive as partials
+  module:
+    _target_: df3.baselines.foresight_module.ForesightHeadModule
+    pca_batches: ${stage.pca_batches}
+    dpt: ${stage.dpt}
+    optimizer:
+      _target_: torch.optim.AdamW
+      _partial_: true
+      lr: ${schedule.segmentation.lr}
+      weight_decay: 0.05
+    scheduler:
+      _target_: df3.lit.common.warmup_cosine
+      _partial_: true
+      warmup: 0.05           # a share of all steps, or a step count

@@ -8,7 +8,6 @@ stage:
   name: pretrain
   epochs: ${schedule.pretrain.epochs}
   val_every: ${schedule.pretrain.val_every}  # epochs between validations
-  module: df3.lit.pretrain.PretrainModule
   train_mode: segmentation          # what the training loader yields (data.train_mode reads it)
   val_sets: [segmentation]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/miou
@@ -18,7 +17,20 @@ stage:
   init_values: 0.1           # layer-scale init for training from scratch (architecture unchanged)
   export: null               # write the timm-format backbone here (.safetensors) at the end
   feature_cache: false
-  optim:
-    lr: ${schedule.pretrain.lr}
-    weight_decay: 0.05
-    warmup: 0.05
+  # the LightningModule, built by df3.lit.build with its part: the timm ViT of the backbone group, from random init;
+  # the optimiser and scheduler arrive as partials
+  module:
+    _target_: df3.lit.pretrain.PretrainModule
+    context_layer: ${backbone.context_layer}   # L1: the block the aux read-out reads
+    mask_ratio: ${stage.mask_ratio}
+    aux_weight: ${stage.aux_weight}
+    export: ${stage.export}
+    optimizer:
+      _target_: torch.optim.AdamW
+      _partial_: true
+      lr: ${schedule.pretrain.lr}
+      weight_decay: 0.05
+    scheduler:
+      _target_: df3.lit.common.warmup_cosine
+      _partial_: true
+      warmup: 0.05           # a share of all steps, or a step count

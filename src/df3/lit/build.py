@@ -1,0 +1,193 @@
+"""Wiring: the stage's LightningModule is built by ``_target_`` (``stage.module``) with its parts handed in.
+
+As in lightning-hydra-template (``model = hydra.utils.instantiate(cfg.model)``, the network, optimiser and
+scheduler arriving as arguments), with one difference: the frozen backbone is shared by the parts that run on it
+(the forecaster and the stage-1 segmenter read the same terminal blocks), so the parts are built here, once each,
+from their own config groups, and handed to the module by name. A module's constructor names what it takes;
+``PARTS`` says how each part is built; everything else the module takes is in its ``stage.module`` node (the
+optimiser and scheduler as ``_partial_``, flags such as ``feature_cache``). The modules never read the run config.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Mapping
+from contextlib import nullcontext
+from copy import deepcopy
+
+import hydra
+import torch
+
+from df3.config import plain
+from df3.lit.common import build_backbone, window_of
+
+DF3_MODEL = "df3.forecaster.DF3Forecaster"  # conf/model/df3.yaml
+
+
+class Parts:
+    """The parts of one run, each built on first use and then shared (``parts["backbone"]`` is one object)."""
+
+    def __init__(self, cfg: dict, from_checkpoint: bool = False):
+        self.cfg, self.from_checkpoint = cfg, from_checkpoint
+        self.built: dict[str, object] = {}
+
+    def __getitem__(self, name: str):
+        if name not in self.built:
+            self.built[name] = PARTS[name](self)
+        return self.built[name]
+
+
+def _df3_model(parts: Parts) -> dict:
+    model = parts.cfg.get("model") or {}
+    if model.get("_target_") != DF3_MODEL:
+        raise ValueError(f"stage={parts.cfg['stage']['name']} trains DF³: pass model=df3 with it (model._target_ is "
+                         f"{model.get('_target_')!r}, expected {DF3_MODEL!r})")
+    return model
+
+
+def _foresight_model(parts: Parts) -> dict:
+    from df3.baselines.foresight_module import require_foresight_model
+
+    require_foresight_model(parts.cfg, parts.cfg["stage"]["name"])
+    return parts.cfg["model"]
+
+
+def _forecaster(parts: Parts):
+    """DF³ (the model group) on the shared backbone, at the window size, with the fusion group."""
+    return hydra.utils.instantiate(_df3_model(parts), backbone=parts["backbone"],
+                                   image_size=parts["window"], fusion=parts.cfg["fusion"], _convert_="all")
+
+
+def _predictor(parts: Parts):
+    """The DINO-Foresight-style predictor (model=foresight) on the shared backbone, with step 1's frozen PCA
+    (``stage.head_ckpt``) loaded when there is one."""
+    from df3.baselines.foresight_module import head_from_checkpoint
+
+    model = _foresight_model(parts)
+    predictor = hydra.utils.instantiate(model, backbone=parts["backbone"], image_size=parts["window"], _convert_="all")
+    head_ckpt = parts.cfg["stage"].get("head_ckpt")
+    if head_ckpt:
+        dpt, pca_state, head_state = head_from_checkpoint(head_ckpt, parts.cfg)
+        predictor.pca.load_state_dict(pca_state)
+        parts.built["_head"] = (dpt, head_state)
+    return predictor
+
+
+def _frozen_head(parts: Parts):
+    """Step 1's DPT head (``stage.head_ckpt``), frozen, or None: the baseline's read-out."""
+    from df3.baselines.foresight_module import build_head
+
+    predictor = parts["predictor"]
+    if "_head" not in parts.built:
+        return None
+    dpt, state = parts.built["_head"]
+    head = build_head(parts["backbone"], len(predictor.layers), dpt)
+    head.load_state_dict(state)
+    return head.requires_grad_(False).eval()
+
+
+def _feature_layers(parts: Parts) -> list[int]:
+    """The blocks whose features the baseline reads (model.layers, resolved on the backbone)."""
+    from df3.baselines.foresight import resolve_layers
+
+    return resolve_layers(parts["backbone"], _foresight_model(parts).get("layers"))
+
+
+def _pca(parts: Parts):
+    """The baseline's feature PCA (model.pca_dim components of the multi-layer features), unfitted."""
+    from df3.baselines.foresight import FeaturePCA
+
+    dim = len(parts["feature_layers"]) * parts["backbone"].embed_dim
+    return FeaturePCA(dim, min(int(_foresight_model(parts)["pca_dim"]), dim))
+
+
+def _segmenter(parts: Parts):
+    """Stage 1's task queries and heads, from the segmenter group, on the shared backbone (to be trained)."""
+    return hydra.utils.instantiate(parts.cfg["segmenter"], backbone=parts["backbone"], image_size=parts["window"],
+                                   _convert_="all")
+
+
+def _frozen_segmenter(parts: Parts):
+    """Stage 2's read-out: the stage-1 segmenter of ``stage.segmenter_ckpt`` (its config and weights), frozen, or
+    None. Its config is recorded as ``stage.segmenter_cfg`` in the run config, so that a forecasting checkpoint
+    rebuilds it (``from_checkpoint``: the weights then come with the forecasting checkpoint)."""
+    from df3.lit.forecasting import segmenter_from_checkpoint
+
+    stage = parts.cfg["stage"]
+    seg_ckpt, state = stage.get("segmenter_ckpt"), None
+    if seg_ckpt and not parts.from_checkpoint:
+        stage["segmenter_cfg"], state = segmenter_from_checkpoint(seg_ckpt, parts.cfg["backbone"])
+    if not stage.get("segmenter_cfg"):
+        return None
+    segmenter = hydra.utils.instantiate(stage["segmenter_cfg"], backbone=parts["backbone"],
+                                        image_size=parts["window"], _convert_="all")
+    if state is not None:
+        result = segmenter.load_state_dict(state, strict=False)
+        bad = [k for k in result.missing_keys if not k.startswith("backbone.")] + result.unexpected_keys
+        if bad:
+            raise RuntimeError(f"segmenter checkpoint {seg_ckpt} does not fit its own config: {bad[:5]}")
+    return segmenter.requires_grad_(False).eval()
+
+
+def _vit(parts: Parts):
+    """stage=pretrain's network: the backbone group's timm architecture from random init, with the stage's
+    layer-scale init (the same architecture the frozen backbone loads it into)."""
+    import timm
+
+    bb = parts.cfg["backbone"]
+    if bb["source"] != "timm":
+        raise ValueError(f"stage=pretrain trains timm ViTs; backbone.source={bb['source']!r}")
+    if bb.get("checkpoint"):  # the stage does not rewrite the backbone group; it says what it would ignore
+        raise ValueError(f"stage=pretrain trains the ViT from random init and would not read "
+                         f"backbone.checkpoint={bb['checkpoint']!r}: pass backbone.checkpoint=null "
+                         "(experiment=pretrain_tiny does)")
+    kwargs = dict(bb.get("model_kwargs") or {})
+    kwargs.setdefault("init_values", parts.cfg["stage"]["init_values"])
+    return timm.create_model(bb["name"], num_classes=0, **kwargs)
+
+
+def _loss(parts: Parts):
+    return hydra.utils.instantiate(parts.cfg["loss"], num_prefix_tokens=parts["backbone"].num_prefix_tokens)
+
+
+PARTS: dict[str, Callable[[Parts], object]] = {
+    "config": lambda p: p.cfg,                              # the resolved run config (kept in checkpoints)
+    "backbone": lambda p: build_backbone(p.cfg),            # the frozen ViT (df3.backbone.FrozenViT)
+    "window": lambda p: window_of(p.cfg)[0],                # (H, W) the models run at
+    "stride": lambda p: window_of(p.cfg)[1],                # the windows' stride over the data image
+    "forecaster": _forecaster,
+    "predictor": _predictor,
+    "frozen_head": _frozen_head,
+    "feature_layers": _feature_layers,
+    "pca": _pca,
+    "segmenter": _segmenter,
+    "frozen_segmenter": _frozen_segmenter,
+    "vit": _vit,
+    "loss": _loss,
+    "val_sets": lambda p: list(p.cfg["data"]["val_sets"]),  # the data group's, in loader order
+    "train_mode": lambda p: p.cfg["data"]["train_mode"],
+    "num_targets": lambda p: int(p.cfg["data"].get("num_targets", 1)),
+    "actions": lambda p: bool(p.cfg["data"].get("actions")),
+}
+
+
+def build_module(cfg: Mapping, from_checkpoint: bool = False):
+    """The LightningModule ``stage.module`` names, with the parts its constructor asks for.
+
+    ``from_checkpoint``: the weights will come from a checkpoint of this run (the frozen stage-1 segmenter is built
+    from the stored ``stage.segmenter_cfg`` instead of reading ``stage.segmenter_ckpt`` again)."""
+    cfg = plain(cfg)
+    node = deepcopy(cfg["stage"]["module"])
+    if not isinstance(node, Mapping) or "_target_" not in node:
+        raise ValueError(f"stage.module={node!r}: expected a node with the LightningModule's _target_ "
+                         "(conf/stage/*.yaml)")
+    cls = hydra.utils.get_class(node["_target_"])
+    wanted = [n for n in inspect.signature(cls.__init__).parameters if n in PARTS and n not in node]
+    # the node's own arguments through Hydra (the optimiser and scheduler partials); the parts, built objects,
+    # are handed to the constructor directly (Hydra would copy them into a config and instantiate inside them)
+    factory = hydra.utils.instantiate(node, _partial_=True, _convert_="all")
+    with torch.random.fork_rng(devices=[]) if from_checkpoint else nullcontext():
+        if from_checkpoint:  # seeded as train() built it: a random-init backbone (checkpoint null) is not in the
+            torch.manual_seed(int(cfg.get("seed", 0)))  # file and must come back the same
+        parts = Parts(cfg, from_checkpoint)
+        return factory(**{n: parts[n] for n in wanted})
