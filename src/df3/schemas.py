@@ -1,4 +1,5 @@
-"""Typed configs: the keys and types of the groups a user edits most, registered with Hydra's ConfigStore.
+"""Typed configs: the keys and types of the groups a user edits most (data, loss, stage, bench), registered with
+Hydra's ConfigStore.
 
 Each group's YAML starts from its schema (``defaults: [<group>_schema, _self_]``), so a misspelt key in an
 experiment file or a value of the wrong type fails when the config is composed, naming the key, instead of being
@@ -149,7 +150,43 @@ class ForesightStageSchema(StageSchema):
     module: ForesightModuleSchema = field(default_factory=ForesightModuleSchema)
 
 
-SCHEMAS = {("data", "data_schema"): DataSchema, ("loss", "feature_schema"): FeatureLossSchema,
+@dataclass
+class BenchSchema:
+    """``conf/bench/*.yaml`` (the presets, from ``common.yaml``) -> what ``df3.bench.run_bench`` reads
+    (docs/benchmarks.md). Nested settings a method may override (backbone, segmenter, foresight, dpt) and the
+    method table stay untyped: their readers check them."""
+
+    preset: str = MISSING
+    backbone: Any = MISSING                   # FrozenViT keyword arguments (source, name, checkpoint, context_layer, ...)
+    image_size: list[int] = MISSING           # [H, W]
+    window: Any = None                        # [h, w] or null (the whole image)
+    num_context: int = MISSING
+    num_classes: int = MISSING
+    segmenter: Any = None
+    foresight: Any = None                     # ForesightForecaster keyword arguments
+    dpt: Any = None                           # DPTHead keyword arguments
+    methods: dict[str, Any] = field(default_factory=dict)   # name -> {pipeline, fusion, ...} (df3.bench.PIPELINES)
+    fusions: dict[str, Any] = field(default_factory=dict)   # the fusion group's options (bench.yaml's defaults)
+    only: list[str] | None = None
+    action: str = "off"
+    candidates: Any = None                    # {ks: [...], steps: [...]}
+    measure: list[str] = MISSING
+    batch_size: int = 1
+    repeats: int = MISSING
+    warmup: int = MISSING
+    device: str = "auto"
+    tf32: bool = False
+    compile: Any = False                      # bool or torch.compile keyword arguments
+    memory_jobs: int = 1
+    memory_warmup: int = 1
+    output: str | None = None
+    seed: int = 0
+    ratios_vs: Any = "foresight"              # a method or a list of them
+    targets_preset: str | None = None
+    targets: dict[str, Any] = field(default_factory=dict)
+
+
+SCHEMAS = {("bench", "bench_schema"): BenchSchema, ("data", "data_schema"): DataSchema, ("loss", "feature_schema"): FeatureLossSchema,
            ("stage", "pretrain_schema"): PretrainStageSchema, ("stage", "segmentation_schema"): SegmentationStageSchema,
            ("stage", "forecasting_schema"): ForecastingStageSchema,
            ("stage", "foresight_head_schema"): ForesightHeadStageSchema,

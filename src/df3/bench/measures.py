@@ -158,7 +158,7 @@ def count_candidate_flops(pipe: Pipeline, cfg: Mapping) -> dict | None:
     ``candidates`` (K and forecast steps); None for any other method."""
     if not isinstance(pipe, DF3Pipeline) or not pipe.forecaster.conditioned:
         return None
-    spec = dict(cfg.get("candidates") or {})
+    spec = dict(cfg["candidates"] or {})
     unknown = sorted(set(spec) - {"ks", "steps"})
     if unknown:
         raise ValueError(f"bench.candidates has unknown keys {unknown}; expected ks (candidate counts K) and steps")

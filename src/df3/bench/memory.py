@@ -57,8 +57,8 @@ def peak_rss_child(cfg: Mapping, name: str) -> dict:
     if rss0 is None or file0 is None:
         rss0, file0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss, 0
     pipe = build(cfg, [name], "cpu")[name]
-    inputs = pipe.inputs(int(cfg.get("batch_size", 1)), torch.device("cpu"))
-    warmup = int(cfg.get("memory_warmup", 1))
+    inputs = pipe.inputs(int(cfg["batch_size"]), torch.device("cpu"))
+    warmup = int(cfg["memory_warmup"])
     with torch.inference_mode():
         for _ in range(warmup):
             pipe.run(inputs, StageMeter())
@@ -107,7 +107,7 @@ def peak_heap_child(cfg: Mapping, name: str) -> dict:
     build(cfg, [name], "meta")
     base = live()
     pipe = build(cfg, [name], "cpu")[name]
-    inputs = pipe.inputs(int(cfg.get("batch_size", 1)), torch.device("cpu"))
+    inputs = pipe.inputs(int(cfg["batch_size"]), torch.device("cpu"))
     meter, peaks = _CurrentStage(), {"resident": live() - base}
 
     class Probe(TorchDispatchMode):

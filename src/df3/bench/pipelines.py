@@ -68,7 +68,7 @@ class Pipeline:
     def __init__(self, cfg: Mapping, spec: Mapping, backbone: nn.Module):
         self.cfg, self.spec, self.backbone = cfg, spec, backbone
         self.image_size = tuple(int(v) for v in cfg["image_size"])
-        self.window = tuple(int(v) for v in (cfg.get("window") or self.image_size))
+        self.window = tuple(int(v) for v in (cfg["window"] or self.image_size))
         self.grid = backbone.grid_size(self.window)
         self.num_context = int(cfg["num_context"])
         self.num_classes = int(cfg["num_classes"])
@@ -109,7 +109,7 @@ class EoMTReadOutPipeline(Pipeline):
         super().__init__(cfg, spec, backbone)
         from df3.segmenter import EoMTSegmenter
 
-        seg = dict(cfg.get("segmenter") or {})
+        seg = dict(cfg["segmenter"] or {})
         self.segmenter = EoMTSegmenter(backbone, self.window, num_classes=self.num_classes, **seg).eval()
 
     def _task(self, tokens: torch.Tensor, meter: StageMeter) -> torch.Tensor:
@@ -125,14 +125,14 @@ class DF3Pipeline(EoMTReadOutPipeline):
         super().__init__(cfg, spec, backbone)
         from df3.forecaster import DF3Forecaster
 
-        fusions = cfg.get("fusions") or {}
+        fusions = cfg["fusions"] or {}
         name = spec.get("fusion", "warp_xcorr")
         if name not in fusions:
             raise ValueError(f"bench method fusion={name!r} is not in bench.fusions ({sorted(fusions)})")
         self.forecaster = DF3Forecaster(backbone, self.window, num_context=self.num_context,
                                         fusion=dict(fusions[name]),
                                         context_attention=spec.get("context_attention", "joint"),
-                                        compile=cfg.get("compile", False), action=cfg.get("action", "off")).eval()
+                                        compile=cfg["compile"], action=cfg["action"]).eval()
 
     def modules(self):
         return [self.backbone, self.forecaster, self.segmenter]
@@ -222,9 +222,9 @@ class ForesightPipeline(Pipeline):
         from df3.baselines.foresight import ForesightForecaster
 
         self.forecaster = ForesightForecaster(backbone, self.window, num_context=self.num_context,
-                                              **dict(cfg.get("foresight") or {})).eval()
+                                              **dict(cfg["foresight"] or {})).eval()
         self.head = DPTHead(backbone.embed_dim, num_layers=len(self.forecaster.layers), num_classes=self.num_classes,
-                            patch_size=backbone.patch_size, **dict(cfg.get("dpt") or {})).eval()
+                            patch_size=backbone.patch_size, **dict(cfg["dpt"] or {})).eval()
 
     def modules(self):
         return [self.backbone, self.forecaster, self.head]
@@ -286,7 +286,7 @@ PIPELINES: dict[str, type[Pipeline]] = {
 
 def selected_methods(cfg: Mapping) -> dict[str, dict]:
     methods = {k: dict(v) for k, v in cfg["methods"].items()}
-    only = cfg.get("only")
+    only = cfg["only"]
     if only:
         unknown = [m for m in only if m not in methods]
         if unknown:
@@ -317,7 +317,7 @@ def build(cfg: Mapping, names: Iterable[str], device) -> dict[str, Pipeline]:
     """The named pipelines on ``device`` (``meta`` builds without allocating); methods on the same backbone
     share one frozen backbone."""
     methods = selected_methods(cfg)
-    torch.manual_seed(int(cfg.get("seed", 0)))
+    torch.manual_seed(int(cfg["seed"]))
     backbones: dict[str, nn.Module] = {}
     pipes = {}
     with torch.device(device):

@@ -56,16 +56,16 @@ def _ratio(value, base):
 
 def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True) -> dict:
     """Measure every selected method; write ``bench.json`` (or ``output``) and ``bench.md`` next to it."""
-    measures = list(cfg.get("measure") or MEASURES)
+    measures = list(cfg["measure"] or MEASURES)
     bad = [m for m in measures if m not in MEASURES]
     if bad:
         raise ValueError(f"bench.measure={measures}: unknown {bad}; expected a subset of {list(MEASURES)}")
     names = list(selected_methods(cfg))
-    batch = int(cfg.get("batch_size", 1))
-    device = resolve_device(str(cfg.get("device", "auto")))
+    batch = int(cfg["batch_size"])
+    device = resolve_device(str(cfg["device"]))
     results: dict[str, dict] = {n: {"pipeline": selected_methods(cfg)[n]["pipeline"]} for n in names}
 
-    tf32 = bool(cfg.get("tf32", False))
+    tf32 = bool(cfg["tf32"])
     if device.type == "cuda":
         torch.set_float32_matmul_precision("high" if tf32 else "highest")
     meta = build(cfg, names, "meta")
@@ -98,10 +98,10 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
             memory_measure = MEMORY_MEASURE["cuda"]
         del pipes
     if "memory_stages" in measures:
-        for n, r in in_fresh_processes(peak_heap_child, dict(cfg), names, int(cfg.get("memory_jobs", 1))).items():
+        for n, r in in_fresh_processes(peak_heap_child, dict(cfg), names, int(cfg["memory_jobs"])).items():
             results[n].update(r)
     if "memory" in measures and device.type != "cuda":
-        mem, memory_measure = measure_cpu_memory(dict(cfg), names, int(cfg.get("memory_jobs", 1)))
+        mem, memory_measure = measure_cpu_memory(dict(cfg), names, int(cfg["memory_jobs"]))
         for n, mb in mem.items():
             results[n]["peak_mem_mb"] = mb
 
@@ -109,7 +109,7 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
         for key in ("gflops", "params_total", "params_trainable", "params_mb", "latency_ms", "latency_spread_ms",
                     "peak_mem_mb", "flops_breakdown"):
             r.setdefault(key, None)
-    bases = cfg.get("ratios_vs", "foresight")
+    bases = cfg["ratios_vs"]
     bases = [bases] if isinstance(bases, str) else list(bases)
     comparisons = {}
     for base_name in bases:
@@ -124,17 +124,17 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
     base_name = bases[0]
     ratios = comparisons.get(base_name, {})
     targets = {}
-    for key, t in (cfg.get("targets") or {}).items():
+    for key, t in (cfg["targets"] or {}).items():
         vs = t.get("vs", base_name)
         ratio = comparisons.get(vs, {}).get(t["method"], {}).get(t["metric"])
         targets[key] = {"method": t["method"], "metric": t["metric"], "vs": vs, "max": t["max"],
                         "paper": t.get("paper"), "ratio": ratio, "met": None if ratio is None else bool(ratio <= t["max"])}
-    report = {"device": describe_device(device), "preset": cfg.get("preset"), "batch_size": batch,
-              "image_size": list(cfg["image_size"]), "window": list(cfg.get("window") or cfg["image_size"]),
+    report = {"device": describe_device(device), "preset": cfg["preset"], "batch_size": batch,
+              "image_size": list(cfg["image_size"]), "window": list(cfg["window"] or cfg["image_size"]),
               "num_context": int(cfg["num_context"]), "measures": measures, "methods": results,
               "ratios_vs": base_name, "ratios": ratios, "comparisons": comparisons, "targets": targets,
-              "targets_preset": cfg.get("targets_preset"), "memory_measure": memory_measure,
-              "compile": cfg.get("compile", False), "tf32": tf32 if device.type == "cuda" else None,
+              "targets_preset": cfg["targets_preset"], "memory_measure": memory_measure,
+              "compile": cfg["compile"], "tf32": tf32 if device.type == "cuda" else None,
               "flops_note": "FlopCounterMode on the meta device; 2 FLOPs per multiply-add; per image"}
     if output is not None:
         path = Path(output)

@@ -13,7 +13,7 @@ def main(cfg: DictConfig) -> None:
     from df3.bench import run_bench
 
     bench = OmegaConf.to_container(cfg.bench, resolve=True)
-    run_bench(bench, bench.get("output") or HydraConfig.get().runtime.output_dir)
+    run_bench(bench, bench["output"] or HydraConfig.get().runtime.output_dir)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,11 @@
 # The embedded default's size: a DINOv3-architecture ViT 192 wide, 6 blocks, L1 = block 3 (random init is fine
 # for cost), 128x256 as two 128x128 windows. The baseline is scaled with the backbone width (192/768 of the
 # paper's hidden size, PCA and DPT widths; the same depth and heads).
+defaults:
+  - bench_schema   # the keys and types (df3.schemas.BenchSchema): a misspelt key fails at composition
+  - common
+  - _self_
+
 preset: small
 backbone:
   source: timm
