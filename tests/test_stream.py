@@ -17,8 +17,9 @@ import torch
 from conftest import mixing
 from df3.config import plain
 from df3.data.cityscapes import CLASS_NAMES
+from df3.frames import FrameReadError, FrameSource
 from df3.planner import CostMapPlanner
-from df3.stream import FrameReadError, FrameSizeError, FrameSource, StreamingForecaster, latency_summary
+from df3.stream import FrameSizeError, StreamingForecaster, latency_summary
 from test_pipeline import TINY, compose_train
 
 BIN = Path(sys.executable).parent

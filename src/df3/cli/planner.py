@@ -14,10 +14,11 @@ import numpy as np
 
 from df3.data.cityscapes import frame_name, index_snippets, read_image
 from df3.data.vehicle import FPS, read_vehicle, stream_actions, vehicle_path
+from df3.frames import FrameSource
 from df3.lit.checkpoint import checkpoint_file, load_forecasting
 from df3.lit.common import build_datamodule
 from df3.planner import CostMapPlanner
-from df3.stream import FrameSource, StreamingForecaster
+from df3.stream import StreamingForecaster
 from df3.viz import planner_figure
 
 HORIZONS = (1, 3)

@@ -51,7 +51,8 @@ def predict(cfg: DictConfig | dict) -> dict:
 
     from df3.config import plain
     from df3.data.vehicle import stream_actions
-    from df3.stream import FrameSource, StreamingForecaster, latency_summary
+    from df3.frames import FrameSource
+    from df3.stream import StreamingForecaster, latency_summary
     from df3.viz import stream_frame
 
     cfg = plain(cfg)
