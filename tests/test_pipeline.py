@@ -24,7 +24,7 @@ BIN = Path(sys.executable).parent
 TINY = [
     "backbone=tiny", "backbone.checkpoint=null", "backbone.context_layer=2", "backbone.model_kwargs.patch_size=16",
     "backbone.model_kwargs.embed_dim=64", "backbone.model_kwargs.depth=3", "backbone.model_kwargs.num_heads=2",
-    "data.image_size=[64,128]", "data.synthetic.image_size=[64,128]",
+    "data.image_size=[64,128]",  # the world writes its frames at data.image_size
     "data.synthetic.num_sequences.train=4", "data.synthetic.num_sequences.val=2", "data.synthetic.num_objects=[2,3]",
     "data.batch_size=2", "data.num_workers=0", "segmenter.num_queries=8", "segmenter.loss.num_points=256",
     "callbacks.progress_bar=null", "trainer.enable_progress_bar=false",
