@@ -16,6 +16,7 @@ from df3.attention import block_forward
 from df3.backbone import FrozenViT
 from df3.bench import StageMeter, build, count_flops, count_params, markdown, measure_latency, run_bench
 from df3.config import conf_dir
+from df3.data.cityscapes import NUM_CLASSES
 
 TINY_OVERRIDES = [
     "bench.backbone.model_kwargs={embed_dim:48,depth:4,num_heads:2}", "bench.backbone.context_layer=2",
@@ -94,7 +95,7 @@ def test_latency_runs_the_streaming_paths_on_real_tensors():
     assert all(r["latency_ms"] > 0 and r["latency_repeats"] == 1 for r in lat.values())
     assert len(pipes["df3_streaming"].stream.frames) == cfg["num_context"]  # the ring buffer stays at T
     out = pipes["df3_streaming"].run(pipes["df3_streaming"].inputs(1, "cpu"), StageMeter())
-    assert out.shape == (1, cfg["num_classes"], *cfg["image_size"])
+    assert out.shape == (1, NUM_CLASSES, *cfg["image_size"])
 
 
 def test_small_preset_entry_point_writes_the_report(tmp_path, monkeypatch):

@@ -161,7 +161,6 @@ class BenchSchema:
     image_size: list[int] = MISSING           # [H, W]
     window: Any = None                        # [h, w] or null (the whole image)
     num_context: int = MISSING
-    num_classes: int = MISSING
     segmenter: Any = None
     foresight: Any = None                     # ForesightForecaster keyword arguments
     dpt: Any = None                           # DPTHead keyword arguments

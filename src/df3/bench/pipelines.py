@@ -11,6 +11,7 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
+from df3.data.cityscapes import NUM_CLASSES
 from df3.data.windows import clip_windows, stitch_windows
 
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
@@ -71,7 +72,7 @@ class Pipeline:
         self.window = tuple(int(v) for v in (cfg["window"] or self.image_size))
         self.grid = backbone.grid_size(self.window)
         self.num_context = int(cfg["num_context"])
-        self.num_classes = int(cfg["num_classes"])
+        self.num_classes = NUM_CLASSES  # the label set (df3.data.cityscapes)
 
     def modules(self) -> list[nn.Module]:
         raise NotImplementedError

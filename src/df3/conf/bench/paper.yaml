@@ -15,7 +15,6 @@ backbone:
 image_size: [768, 1536]
 window: [768, 768]
 num_context: 4
-num_classes: 19
 segmenter: {num_queries: 100}
 foresight: {layers: null, pca_dim: 1152, depth: 12, hidden_dim: 1152, num_heads: 8, mlp_ratio: 4.0}
 dpt: {features: 256, out_channels: [128, 256, 512, 512]}

@@ -16,7 +16,6 @@ backbone:
 image_size: [128, 256]
 window: [128, 128]
 num_context: 4
-num_classes: 19
 segmenter: {num_queries: 100}
 foresight: {layers: null, pca_dim: 288, depth: 12, hidden_dim: 288, num_heads: 8, mlp_ratio: 4.0}
 dpt: {features: 64, out_channels: [32, 64, 128, 128]}

@@ -1,9 +1,9 @@
 # EoMT-style task queries on the frozen terminal blocks (df3.segmenter.EoMTSegmenter).
 # The training code passes backbone=<the FrozenViT> and image_size=[H, W] (the window) at instantiate time.
+# The label set (its 19 classes) is the data's: df3.data.cityscapes.NUM_CLASSES, the segmenter's and its loss's default.
 # Values follow EoMT (Kerssies et al., CVPR 2025). On CPU (the demo, tests) use fewer queries and points, e.g.
 #   segmenter.num_queries=16 segmenter.loss.num_points=1024
 _target_: df3.segmenter.EoMTSegmenter
-num_classes: 19             # Cityscapes train classes; the class head adds one "no object" logit
 num_queries: 100            # task queries Q
 num_upscale_blocks: null    # null = max(1, log2(patch_size) - 2) 2x ScaleBlocks: masks at 1/4 for patch 16
 masked_attn: true           # EoMT's masked attention with annealing (training only)
@@ -12,7 +12,6 @@ mask_annealing_end: null    #   null = EoMT's staggered schedule (training cut i
 poly_power: 0.9             # (1 - t)^poly_power decay of the mask probability within a block's window
 loss:
   _target_: df3.segmenter.MaskClassificationLoss
-  num_classes: ${..num_classes}
   num_points: 12544         # points sampled per mask for BCE / dice (Mask2Former, EoMT)
   oversample_ratio: 3.0
   importance_sample_ratio: 0.75
