@@ -58,18 +58,21 @@ def _forecaster(parts: Parts):
                                    image_size=parts["window"], fusion=parts.cfg["fusion"], _convert_="all")
 
 
-def _predictor(parts: Parts):
-    """The DINO-Foresight-style predictor (model=foresight) on the shared backbone, with step 1's frozen PCA
-    (``stage.head_ckpt``) loaded when there is one."""
+def _head_checkpoint(parts: Parts):
+    """(``stage.dpt``, PCA state, head state) of the baseline's step 1 (``stage.head_ckpt``), or None."""
     from df3.baselines.foresight_module import head_from_checkpoint
 
-    model = _foresight_model(parts)
-    predictor = hydra.utils.instantiate(model, backbone=parts["backbone"], image_size=parts["window"], _convert_="all")
     head_ckpt = parts.cfg["stage"].get("head_ckpt")
-    if head_ckpt:
-        dpt, pca_state, head_state = head_from_checkpoint(head_ckpt, parts.cfg)
-        predictor.pca.load_state_dict(pca_state)
-        parts.built["_head"] = (dpt, head_state)
+    return head_from_checkpoint(head_ckpt, parts.cfg) if head_ckpt else None
+
+
+def _predictor(parts: Parts):
+    """The DINO-Foresight-style predictor (model=foresight) on the shared backbone, in step 1's PCA when there
+    is a ``stage.head_ckpt``."""
+    predictor = hydra.utils.instantiate(_foresight_model(parts), backbone=parts["backbone"],
+                                        image_size=parts["window"], _convert_="all")
+    if parts["head_checkpoint"] is not None:
+        predictor.pca.load_state_dict(parts["head_checkpoint"][1])
     return predictor
 
 
@@ -77,11 +80,10 @@ def _frozen_head(parts: Parts):
     """Step 1's DPT head (``stage.head_ckpt``), frozen, or None: the baseline's read-out."""
     from df3.baselines.foresight_module import build_head
 
-    predictor = parts["predictor"]
-    if "_head" not in parts.built:
+    if parts["head_checkpoint"] is None:
         return None
-    dpt, state = parts.built["_head"]
-    head = build_head(parts["backbone"], len(predictor.layers), dpt)
+    dpt, _, state = parts["head_checkpoint"]
+    head = build_head(parts["backbone"], len(parts["predictor"].layers), dpt)
     head.load_state_dict(state)
     return head.requires_grad_(False).eval()
 
@@ -156,6 +158,7 @@ PARTS: dict[str, Callable[[Parts], object]] = {
     "window": lambda p: window_of(p.cfg)[0],                # (H, W) the models run at
     "stride": lambda p: window_of(p.cfg)[1],                # the windows' stride over the data image
     "forecaster": _forecaster,
+    "head_checkpoint": _head_checkpoint,
     "predictor": _predictor,
     "frozen_head": _frozen_head,
     "feature_layers": _feature_layers,
