@@ -187,6 +187,10 @@ def _extensions(run_cfg: Mapping) -> str:
     parts = [f"fusion {fusion['name']} radii {fusion.get('radii')}"]
     if loss.get("supervise") == "rollout":
         parts.append(f"df3 extension: {run_cfg['data']['num_targets']}-step rollout supervision (loss.supervise=rollout)")
+    elif loss.get("supervise") == "last":
+        parts.append("supervised on frame T+1 only (loss.supervise=last; the paper: every context step, =all)")
+    if loss.get("lambda_nce") != 0.5:
+        parts.append(f"loss.lambda_nce={loss.get('lambda_nce')} (the paper's weight is 0.5; df3's InfoNCE reading)")
     if loss.get("lambda_task"):
         parts.append(f"df3 extension: task distillation (loss.lambda_task={loss['lambda_task']})")
     if fusion.get("flow_from_xcorr"):

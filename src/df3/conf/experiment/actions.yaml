@@ -1,6 +1,6 @@
 # @package _global_
 # Action-conditioned stage 2 on the embedded default (docs/actions.md): model.action=queries (below) and the demo's recipe (experiment=demo: shipped
-# small ViT, 3-step rollout supervision, frame-local context attention) with the ego's action of every step read
+# small ViT, its stage-2 schedule and loss, frame-local context attention) with the ego's action of every step read
 # from the world's vehicle files. Pick the placement with model.action=off|queries|fusion, e.g.
 #   df3-train experiment=actions stage=forecasting model.action=fusion stage.segmenter_ckpt=<stage-1 .ckpt>
 # df3-actions (python -m df3.cli.actions) trains all three from the shipped stage 1 and measures them.

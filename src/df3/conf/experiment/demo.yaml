@@ -3,10 +3,13 @@
 # small patch-8 ViT that df3 pretrained on its single frames and ships (conf/backbone/tiny.yaml): 16x16 cells.
 # df3-demo runs stage 2 with this file, from the shipped stage-1 checkpoint (made with this file too:
 # docs/segmenter.md). Both stages train without augmentation, so the frozen backbone's L1 features of every frame
-# are computed once (stage.feature_cache). Stage 2 trains on 3-step autoregressive rollouts
-# (loss.supervise=rollout, df3's extension; the paper supervises every context step one frame ahead,
-# loss.supervise=all), and its context attends within each frame (model.context_attention=frame: at 16x16 cells
-# a joint pass over T x N context tokens costs 1.6x more per step; docs/forecaster.md).
+# are computed once (stage.feature_cache). Stage 2: 360 steps, each frame T+1 from the T context frames
+# (loss.supervise=last; the paper supervises every context step one frame ahead, loss.supervise=all), with the
+# InfoNCE term off (loss.lambda_nce=0: the paper never defines it; df3's reading costs MO-mIoU here). A step of
+# 3-step rollouts (loss.supervise=rollout data.num_targets=3) costs three times as much and, measured at the same
+# step count, gives the same t+1 and t+3 rows (docs/forecaster.md, *Stage 2's budget*), so the demo spends its
+# minutes on steps. Its context attends within each frame (model.context_attention=frame: at 16x16 cells a joint
+# pass over T x N context tokens costs 1.6x more per step).
 defaults:
   - override /backbone: tiny
   - override /data: synthetic
@@ -15,13 +18,14 @@ defaults:
 seed: 0
 schedule:
   segmentation: {epochs: 90, lr: 1.0e-3, val_every: 90}
-  forecasting: {epochs: 20, lr: 1.0e-3, val_every: 20}
+  forecasting: {epochs: 60, lr: 1.0e-3, val_every: 60}   # 6 batches per epoch: 360 steps
 model:
   context_attention: frame
 loss:
-  supervise: rollout
+  supervise: last
+  lambda_nce: 0.0
 data:
-  num_targets: 3          # stage 2: the 3 frames after the context, forecast autoregressively (t+1..t+3)
+  num_targets: 1          # stage 2 trains on frame T+1; t+3 is evaluated autoregressively
   batch_size: 8
   num_workers: 0          # decoding 128x128 PNGs is cheap; no worker processes competing for 2 cores
 segmenter:
