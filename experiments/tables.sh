@@ -3,7 +3,7 @@
 # Stage 2 as df3-demo trains it (experiment=demo: the synthetic world, the shipped small ViT and shipped stage 1),
 # scored at t+1 on the demo's 48 val snippets. 13 jobs:
 #   table2/  the five fusions (f_T shortcut, the default)                              5 jobs
-#   nce/     the DF³ row with loss.lambda_nce=0 (df3's InfoNCE reading switched off)    1 job
+#   nce/     the DF³ row with loss.lambda_nce=0.5 (the paper's weight of df3's InfoNCE reading; the demo: 0)  1 job
 #   seeds/   the DF³ row (warp_xcorr, r = {1, 2, 4, 8}) again under seeds 1 and 2      2 jobs (spread of a row)
 #   table3/  warp_xcorr with the radius sets scaled to the 16-cell window              5 jobs
 # On a 2-core CPU the sweeps run in two lanes of one torch thread each (LANES=1: one lane, torch's default threads):
@@ -20,7 +20,7 @@ start=$(date +%s)
 sweep() { "$BIN/df3-train" -m "${COMMON[@]}" "$@"; }
 lane1() {
   sweep fusion=concat,attn,warp,xcorr,warp_xcorr hydra.sweep.dir="$D/table2" "${EXTRA[@]}"
-  sweep fusion=warp_xcorr loss.lambda_nce=0 hydra.sweep.dir="$D/nce" "${EXTRA[@]}"
+  sweep fusion=warp_xcorr loss.lambda_nce=0.5 hydra.sweep.dir="$D/nce" "${EXTRA[@]}"
 }
 lane2() {
   sweep fusion=warp_xcorr seed=1,2 hydra.sweep.dir="$D/seeds" "${EXTRA[@]}"
