@@ -507,9 +507,7 @@ def test_df3_train_reads_actions_and_df3_eval_scores_the_conditioned_checkpoint(
     ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
     sd = torch.load(ckpt, weights_only=True)["state_dict"]
     assert any(k.startswith("forecaster.fusion.action.") for k in sd)
-    proc = run_cli("df3-train", "stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}",
-                   "trainer.max_steps=1", "model.action=queries", "hydra.run.dir=run2", cwd=tmp_path, check=False)
-    assert proc.returncode != 0 and "set data.actions=true" in proc.stderr
+    # a conditioned model without data.actions=true is refused by name: test_the_forecasting_module_threads_actions...
 
 
 def test_the_measurement_runs_on_a_tiny_world(tmp_path):

@@ -15,8 +15,8 @@ import torch
 from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
-from df3.cli.runner import build_datamodule, train
-from df3.config import CONF_DIR
+from df3.cli.runner import build_datamodule, evaluate, train
+from df3.config import CONF_DIR, plain
 
 BIN = Path(sys.executable).parent
 
@@ -222,7 +222,9 @@ def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg
     assert ckpt.is_file()
     # val has 2 sequences; batch 1 per process makes the two halves exact (no padded duplicates)
     common = [f"checkpoint={ckpt}", "horizon=short", "data.val_batch_size=1"]
-    run_cli("df3-eval", *common, "output_dir=single", "hydra.run.dir=e1", cwd=tmp_path)
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):  # one process in this one (the console
+        evaluate(plain(compose("eval", overrides=[*common, f"output_dir={tmp_path / 'single'}",  # script: above)
+                                                  "paths.output_dir=."])))
     run_cli("df3-eval", *common, "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "output_dir=double",
             "hydra.run.dir=e2", cwd=tmp_path)
     one = json.loads((tmp_path / "single" / "results.json").read_text())["rows"]
@@ -278,7 +280,7 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
         (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
     assert {c["floor"].split(" ")[0] for c in results["floors"]} == {"finishes", "oracle", "copy-last", "warp_true",
                                                                     "DF³"}
-    assert len(results["floors"]) == 13 and "torch threads" in out and "rollout supervision" in results["extensions"]
+    assert len(results["floors"]) == 13 and "torch threads" in out and "loss.supervise=last" in results["extensions"]
     assert results["efficiency"]["df3"]["gflops"] > results["efficiency"]["copy_last"]["gflops"] > 0
     # the headroom rows: f_T warped by the world's true motion, read out by the same segmenter
     assert [c["horizon"] for c in results["warp_ceilings"]] == ["short", "mid"]

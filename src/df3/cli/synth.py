@@ -42,7 +42,7 @@ def _yaml_defaults() -> dict:
     if path.is_file():
         node = OmegaConf.load(path).get("synthetic")
         if node is not None:
-            return OmegaConf.to_container(node)
+            return OmegaConf.to_container(node, resolve=True)  # image_size: the data group's (${..image_size})
     return default_config().to_dict()
 
 

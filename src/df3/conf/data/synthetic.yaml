@@ -29,7 +29,7 @@ actions: false                    # ego actions per step from vehicle_sequence/ 
 synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
   seed: 0
   num_sequences: {train: 48, val: 48}
-  image_size: ${data.image_size}  # (H, W) of the written frames = what the models read: 16x16 cells of 8-px patches
+  image_size: ${..image_size}     # (H, W) of the written frames = what the models read: 16x16 cells of 8-px patches
   focal: 1.5                      # focal length / image width (37 degrees field of view)
   horizon: 0.42                   # row of the vanishing point / height
   camera_height: 1.2              # m
