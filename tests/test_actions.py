@@ -497,11 +497,13 @@ def test_df3_predict_takes_actions_from_a_csv_or_a_vehicle_folder(tmp_path):
 # --------------------------------------------------------------------------------------------------------
 # end to end: df3-train with actions, and the measurement
 # --------------------------------------------------------------------------------------------------------
-def test_df3_train_reads_actions_and_df3_eval_scores_the_conditioned_checkpoint(tmp_path):
-    from test_pipeline import TINY, run_cli
+def test_training_reads_actions_into_the_conditioned_checkpoint(tmp_path):
+    from df3.cli.runner import train
+    from test_pipeline import TINY, compose_train
 
-    run_cli("df3-train", "stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}", "trainer.max_steps=2",
-            "model.action=fusion", "data.actions=true", "data.val_sets=[eval_short]", "hydra.run.dir=run", cwd=tmp_path)
+    train(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}", "trainer.max_steps=2",
+                         "model.action=fusion", "data.actions=true", "data.val_sets=[eval_short]",
+                         f"paths.output_dir={tmp_path / 'run'}"]))  # in this process: the console scripts are tested in test_pipeline
     summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert summary["global_step"] == 2 and 0 < summary["metrics"]["val/short/df3/feature_cos"] <= 1
     ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"

@@ -96,7 +96,9 @@ def test_forecasting_train_then_eval_cli(tmp_path, data_dir, seg_ckpt):
     methods = {(r["method"], r["horizon"]) for r in results["rows"]}
     assert methods == {(m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
     ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
-    run_cli("df3-eval", f"checkpoint={ckpt}", "horizon=mid", "output_dir=ev", "hydra.run.dir=evrun", cwd=tmp_path)
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):  # in this process (df3-eval, the console
+        evaluate(plain(compose("eval", overrides=[f"checkpoint={ckpt}", "horizon=mid",  # script: the DDP test)
+                                                  f"output_dir={tmp_path / 'ev'}", "paths.output_dir=."])))
     ev = json.loads((tmp_path / "ev" / "results.json").read_text())
     assert {r["horizon"] for r in ev["rows"]} == {"mid"}
     for r in ev["rows"]:
