@@ -14,7 +14,7 @@ set -euo pipefail
 BIN=${BIN:-.venv/bin}
 D=${TABLES_DIR:-outputs/tables}
 LANES=${LANES:-2}
-COMMON=(experiment=demo stage=forecasting stage.feature_cache=true data.augment=false
+COMMON=(experiment=demo stage=forecasting stage.feature_cache=true stage.context_cache=true data.augment=false
         stage.segmenter_ckpt=src/df3/assets/tiny_segmenter_synthetic.ckpt 'data.val_sets=[eval_short]')
 start=$(date +%s)
 sweep() { "$BIN/df3-train" -m "${COMMON[@]}" "$@"; }

@@ -64,3 +64,34 @@ def test_warmup_cosine_takes_a_share_or_a_step_count():
             opt.step()
             sched.step()
         assert rates.index(max(rates)) == peak and rates[peak] == pytest.approx(1.0)
+
+
+def test_the_context_cache_gives_the_same_training_step_and_is_checked(tmp_path):
+    """stage.context_cache: each context frame's keys/values computed once; the step's loss and gradients are those
+    of the uncached step, bit for bit, and from the second pass on no context frame is encoded again."""
+    from df3.lit.common import build_datamodule
+
+    base = ["stage=forecasting", *TINY, f"paths.data_dir={tmp_path}", "paths.output_dir=/tmp/x",
+            "data.augment=false", "stage.feature_cache=true", "model.context_attention=frame"]
+    modules = {}
+    for cached in (False, True):
+        torch.manual_seed(0)
+        modules[cached] = build_module(plain(compose_train([*base, f"stage.context_cache={cached}"])))
+        modules[cached].log_dict = modules[cached].log = lambda *a, **k: None  # no Trainer attached
+    dm = build_datamodule(plain(compose_train(base)), modules[False].backbone)
+    dm.prepare_data()
+    dm.setup("fit")
+    batch = next(iter(dm.train_dataloader()))
+    for _ in range(2):
+        losses, grads = [], []
+        for m in modules.values():
+            m.zero_grad()
+            loss = m.training_step(batch, 0)
+            loss.backward()
+            losses.append(loss)
+            grads.append(torch.cat([p.grad.flatten() for p in m.parameters_to_train() if p.grad is not None]))
+        assert torch.equal(losses[0], losses[1]) and torch.equal(grads[0], grads[1])
+    cache = modules[True].context_cache
+    assert cache.misses == batch["frames"].shape[0] * batch["frames"].shape[1] == cache.hits
+    with pytest.raises(ValueError, match="stage.context_cache=true .* model.context_attention=frame \\(got 'joint'\\)"):
+        build_module(plain(compose_train([*base, "stage.context_cache=true", "model.context_attention=joint"])))

@@ -55,3 +55,22 @@ def test_stream_errors():
         fc.stream_push(state, context_of(fc, batch=1, frames=1)[:, 0])
     with pytest.raises(ValueError, match="context_attention='frame'"):
         forecaster("joint").stream_push(state, context_of(fc, frames=1)[:, 0])
+
+
+def test_precomputed_context_kv_equals_the_context_pass():
+    """forward / rollout / forward_all given each frame's keys/values (the training loop's stage.context_cache)
+    forecast what the context pass gives; only a frame-mode forecaster takes them."""
+    fc = forecaster("frame")
+    T = fc.num_context
+    frames = context_of(fc, frames=T + 1)
+    context = frames[:, :T]
+    with torch.no_grad():
+        kv = [fc.context_pass(context[:, t], 1, "frame")[0] for t in range(T)]  # per frame, per block
+        assert torch.allclose(fc(context, context_kv=kv), fc(context), atol=1e-6)
+        assert torch.allclose(fc.rollout(context, 2, context_kv=kv), fc.rollout(context, 2), atol=1e-6)
+        for a, b in zip(fc.forward_all(frames, context_kv=kv), fc.forward_all(frames)):
+            assert torch.allclose(a, b, atol=1e-6)
+    with pytest.raises(ValueError, match="expected 4 frames x 2 terminal blocks"):
+        fc(context, context_kv=kv[:3])
+    with pytest.raises(ValueError, match="only for model.context_attention=frame, this forecaster has 'joint'"):
+        forecaster("joint")(context, context_kv=kv)

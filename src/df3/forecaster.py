@@ -71,6 +71,10 @@ class StreamingContext:
         # -> [B, T, N, C]
         return torch.stack(self.frames, 1)
 
+    def joined_kv(self) -> list[ContextKV]:
+        """Frame mode: each terminal block's keys/values of the T frames, joined -> per block k, v [B, H, T*N, D]."""
+        return [ContextKV.cat([frame[i] for frame in self.kv]) for i in range(len(self.kv[0]))]
+
 
 def compile_options(value: bool | Mapping | None, key: str) -> dict | None:
     """None (no torch.compile) or torch.compile's keyword arguments, from False / True / a dict."""
@@ -245,24 +249,45 @@ class DF3Forecaster(nn.Module):
         return torch.cat([prefix, patch], 1)
 
     # --- forecasting -------------------------------------------------------------------------------------
-    def forward(self, context: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, context: torch.Tensor, action: torch.Tensor | None = None,
+                context_kv: list[list[ContextKV]] | None = None) -> torch.Tensor:
         """Forecast frame T+1. context: [B, T, N, C] L1 tokens (action: [B, A], the step's, when conditioned)
-        -> forecast [B, N, C], same layout."""
+        -> forecast [B, N, C], same layout. ``context_kv`` (frame mode): the context frames' keys/values at every
+        terminal block, already computed (``StreamingContext.kv``'s layout; e.g. cached by the training loop)."""
         self._check_action(action, tuple(context.shape[:1]), "forward(context, action)")
+        if context_kv is not None:
+            return self.forecast_stream(self._stream_of(context, context_kv), action)
         q, _ = self.structured_pass(context, action=action)
         return self._readout(q, context, action)
 
-    def rollout(self, context: torch.Tensor, steps: int, actions: torch.Tensor | None = None) -> torch.Tensor:
+    def _stream_of(self, context: torch.Tensor, context_kv: list[list[ContextKV]]) -> StreamingContext:
+        """The stream state of a context [B, T, N, C] whose per-frame keys/values are known (frame mode only:
+        in joint and causal mode a frame's keys/values depend on the frames before it)."""
+        self._check_context(context)
+        if self.context_attention != "frame":
+            raise ValueError(f"context_kv: per-frame keys/values exist only for model.context_attention=frame, "
+                             f"this forecaster has {self.context_attention!r}")
+        blocks = len(self.backbone.terminal_blocks)
+        if len(context_kv) != context.shape[1] or any(len(frame) != blocks for frame in context_kv):
+            raise ValueError(f"context_kv: expected {context.shape[1]} frames x {blocks} terminal blocks of keys/"
+                             f"values, got {len(context_kv)} frames x {[len(f) for f in context_kv]}")
+        return StreamingContext(self.num_context, "frame", list(context.unbind(1)), list(context_kv))
+
+    def rollout(self, context: torch.Tensor, steps: int, actions: torch.Tensor | None = None,
+                context_kv: list[list[ContextKV]] | None = None) -> torch.Tensor:
         """Autoregressive forecasts: append each forecast, drop the oldest frame. -> [B, steps, N, C].
 
         Runs on the streaming path, so in frame mode each step adds only one frame's context pass. ``actions``
-        [B, steps, A] (when conditioned): step k's forecast takes ``actions[:, k]``.
+        [B, steps, A] (when conditioned): step k's forecast takes ``actions[:, k]``; ``context_kv`` as in
+        ``forward``.
         """
         # context: [B, T, N, C]
         self._check_context(context)
         if steps < 1:
             raise ValueError(f"rollout steps={steps}: expected >= 1")
         self._check_action(actions, (context.shape[0], steps), "rollout(context, steps, actions)")
+        if context_kv is not None:
+            return self.rollout_stream(self._stream_of(context, context_kv), steps, actions)
         state = self.init_stream()
         for t in range(context.shape[1]):
             self.stream_push(state, context[:, t])
@@ -320,7 +345,7 @@ class DF3Forecaster(nn.Module):
         self._check_action(actions, (B, K, steps), "forecast_candidates(state, actions)")
         flat = actions.flatten(0, 1)  # [B*K, steps, A], candidate-minor like repeat_interleave
         if self.context_attention == "frame":
-            kvs = [ContextKV.cat([frame[i] for frame in state.kv]) for i in range(len(state.kv[0]))]
+            kvs = state.joined_kv()
         else:
             kvs = list(self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention))
         rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731  [B, ...] -> [B*K, ...]
@@ -334,7 +359,8 @@ class DF3Forecaster(nn.Module):
                 forecasts.append(self.forecast_stream(branch, flat[:, step]))
         return torch.stack(forecasts, 1).unflatten(0, (B, K))
 
-    def forward_all(self, frames: torch.Tensor, actions: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_all(self, frames: torch.Tensor, actions: torch.Tensor | None = None,
+                    context_kv: list[list[ContextKV]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Every-step supervision (the paper's E_t over t = 1..T) in one context pass.
 
         frames: [B, T+1, N, C] = the T context frames then the target. Returns ``(forecasts, targets)``, both
@@ -344,14 +370,18 @@ class DF3Forecaster(nn.Module):
         frame-causally (joint and causal mode: frame j sees frames <= j, so that no step sees the future). In frame
         and causal mode the last step equals ``forward``; in joint mode it differs, because ``forward``'s context
         attends across all T frames: a joint model trains on a context it is not evaluated on. ``actions``
-        [B, T, A] (when conditioned): step t's, frame t to frame t + 1.
+        [B, T, A] (when conditioned): step t's, frame t to frame t + 1. ``context_kv`` (frame mode): the T context
+        frames' keys/values, as in ``forward``.
         """
         self._check_context(frames, self.num_context + 1)
         B, T = frames.shape[0], self.num_context
         self._check_action(actions, (B, T), "forward_all(frames, actions)")
         context, N = frames[:, :T], frames.shape[2]
-        mode = "frame" if self.context_attention == "frame" else "causal"
-        kvs, _ = self.context_pass(context.flatten(1, 2), T, mode)
+        if context_kv is not None:
+            kvs = self._stream_of(context, context_kv).joined_kv()
+        else:
+            mode = "frame" if self.context_attention == "frame" else "causal"
+            kvs, _ = self.context_pass(context.flatten(1, 2), T, mode)
         q = torch.stack([self.query_pass([ContextKV(kv.k[:, :, :(t + 1) * N], kv.v[:, :, :(t + 1) * N])
                                           for kv in kvs], B, None if actions is None else actions[:, t])
                          for t in range(T)], 1)  # [B, T, N, C]
@@ -391,7 +421,7 @@ class DF3Forecaster(nn.Module):
         context = state.context()
         self._check_action(action, tuple(context.shape[:1]), "forecast_stream(state, action)")
         if self.context_attention == "frame":
-            kvs = [ContextKV.cat([frame[i] for frame in state.kv]) for i in range(len(state.kv[0]))]
+            kvs = state.joined_kv()
         else:
             kvs = self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention)
         return self._readout(self.query_pass(kvs, context.shape[0], action), context, action)

@@ -72,6 +72,7 @@ class ModuleSchema:
 @dataclass
 class ForecastingModuleSchema(ModuleSchema):
     feature_cache: bool = False
+    context_cache: bool = False
 
 
 @dataclass
@@ -133,6 +134,7 @@ class SegmentationStageSchema(StageSchema):
 class ForecastingStageSchema(StageSchema):
     segmenter_ckpt: str | None = None
     feature_cache: bool = False
+    context_cache: bool = False
     module: ForecastingModuleSchema = field(default_factory=ForecastingModuleSchema)
 
 

@@ -63,13 +63,18 @@ def dataloader_throughput(root: str | Path, batches: int = 30, batch_size: int =
     return seen / elapsed
 
 
+CACHE_VARIANTS = {"no_cache": (False, False), "cache": (True, False), "context_cache": (True, True)}
+
+
 def cache_step_times(steps: int = 20, overrides: Sequence[str] = ()) -> dict:
-    """Median stage-2 optimiser step (ms) with and without the L1 feature cache, side by side in one process.
+    """Median stage-2 optimiser step (ms) without caches, with the L1 feature cache, and with the L1 and the
+    context cache, side by side in one process.
 
     The backbone is frozen, so with augmentation off (``data.augment=false``) each frame's L1 features can be
-    computed once and reused (``stage.feature_cache=true``). Real optimiser steps of the ForecastingModule on the
-    demo configuration: a warm-up pass fills the cache, then cached and uncached steps alternate so drift on a
-    shared machine hits both alike."""
+    computed once and reused (``stage.feature_cache=true``), and with frame-local context attention each context
+    frame's keys/values at every terminal block too (``stage.context_cache=true``). Real optimiser steps of the
+    ForecastingModule on the demo configuration: a warm-up pass fills the caches, then the variants' steps
+    alternate so drift on a shared machine hits them alike."""
     from df3.config import plain
     from df3.lit.build import build_module
     from df3.lit.common import build_datamodule
@@ -77,19 +82,23 @@ def cache_step_times(steps: int = 20, overrides: Sequence[str] = ()) -> dict:
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = plain(compose("train", overrides=["experiment=demo", "stage=forecasting", "data.augment=false",
                                                 "data.num_workers=0", "paths.output_dir=.", *overrides]))
+    variants = dict(CACHE_VARIANTS)
+    if cfg["model"]["context_attention"] != "frame":  # the context cache needs frame-local context attention
+        variants.pop("context_cache")
     modules = {}
-    for cached in (False, True):
-        c = {**cfg, "stage": {**cfg["stage"], "module": {**cfg["stage"]["module"], "feature_cache": cached}}}
+    for name, (features, context) in variants.items():
+        module_cfg = {**cfg["stage"]["module"], "feature_cache": features, "context_cache": context}
         torch.manual_seed(0)
-        modules[cached] = build_module(c)
-    dm = build_datamodule(cfg, modules[False].backbone)
+        modules[name] = build_module({**cfg, "stage": {**cfg["stage"], "module": module_cfg}})
+        modules[name].log_dict = modules[name].log = lambda *a, **k: None  # no Trainer attached
+    dm = build_datamodule(cfg, modules["no_cache"].backbone)
     dm.prepare_data()
     dm.setup("fit")
     batches = [b for _, b in zip(range(steps), dm.train_dataloader())]
     opts = {k: torch.optim.AdamW(m.forecaster.parameters(), lr=1e-4) for k, m in modules.items()}
 
-    def step(cached: bool, batch) -> float:
-        m, opt = modules[cached], opts[cached]
+    def step(name: str, batch) -> float:
+        m, opt = modules[name], opts[name]
         t = time.perf_counter()
         loss = m.training_step(batch, 0)
         loss.backward()
@@ -97,14 +106,17 @@ def cache_step_times(steps: int = 20, overrides: Sequence[str] = ()) -> dict:
         opt.zero_grad()
         return time.perf_counter() - t
 
-    for b in batches:  # warm-up: fills the cache with every frame these batches use
-        step(True, b)
-    times = {False: [], True: []}
+    for b in batches:  # warm-up: fills the caches with every frame these batches use
+        for name in modules:
+            if name != "no_cache":
+                step(name, b)
+    times = {name: [] for name in modules}
     for b in batches:
-        for cached in (False, True):
-            times[cached].append(step(cached, b))
+        for name in modules:
+            times[name].append(step(name, b))
     med = {k: statistics.median(v) * 1000 for k, v in times.items()}
-    result = {"steps": len(batches), "batch_size": cfg["data"]["batch_size"], "step_ms_no_cache": med[False],
-              "step_ms_cache": med[True], "ratio_cache_over_no_cache": med[True] / med[False],
-              "cache_entries": len(modules[True].cache.store)}
+    result = {"steps": len(batches), "batch_size": cfg["data"]["batch_size"], "threads": torch.get_num_threads(),
+              **{f"step_ms_{k}": v for k, v in med.items()},
+              **{f"ratio_{k}_over_no_cache": v / med["no_cache"] for k, v in med.items() if k != "no_cache"},
+              "cache_entries": len(modules["cache"].cache.store)}
     return result

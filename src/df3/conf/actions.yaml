@@ -14,7 +14,7 @@ actions:
   segmenter_ckpt: ${df3_asset:tiny_segmenter_synthetic.ckpt}  # the shipped stage 1 (docs/segmenter.md)
   placements: ["off", queries, fusion]   # "off" first: the observation-only baseline every comparison is against
   overrides: []                          # added to every run, e.g. ["data.synthetic.seed=3"]
-  forecasting: [experiment=actions, stage=forecasting, stage.feature_cache=true, data.augment=false]
+  forecasting: [experiment=actions, stage=forecasting, stage.feature_cache=true, stage.context_cache=true, data.augment=false]
   horizons: [short, mid]
   alternatives: [logged, stop, double]   # counterfactual drives scored (df3.data.synthetic.counterfactual); [] skips
   bootstrap_draws: 1000

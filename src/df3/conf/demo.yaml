@@ -15,7 +15,7 @@ demo:
   overrides: []
   pretrain_overrides: [experiment=pretrain_tiny]
   segmentation: [experiment=demo, stage=segmentation, stage.feature_cache=true, data.augment=false]
-  forecasting: [experiment=demo, stage=forecasting, stage.feature_cache=true, data.augment=false]
+  forecasting: [experiment=demo, stage=forecasting, stage.feature_cache=true, stage.context_cache=true, data.augment=false]
   floors:                   # issue 13's floors 4-6, checked and printed by the demo (mIoU and MO-mIoU each)
     minutes: 15
     oracle: {miou: 65, mo_miou: 50}                       # stage-1 task queries on the true features, t+1

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 from torchmetrics import MeanMetric
 
+from df3.attention import ContextKV
 from df3.backbone import FrozenViT
 from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
 from df3.metrics import SegmentationMetrics
@@ -139,6 +140,39 @@ class FeatureCache:
             for i, f in zip(todo, fresh):
                 self.store[keys[i]] = f.detach().cpu()
         return torch.stack([self.store[k] for k in keys]).to(images.device)
+
+
+class ContextCache:
+    """Each context frame's keys/values at every terminal block, computed once (``stage.context_cache``).
+
+    With frame-local context attention (``model.context_attention=frame``) a frame's keys/values depend on its own
+    L1 tokens alone and the blocks are frozen, so, like the L1 features (``FeatureCache``, whose keys it shares),
+    they never change between epochs: a training step is then the query rows, the fusion and their backward only.
+    Values live in memory (CPU): per frame 2 x (terminal blocks) tensors the size of its L1 tokens.
+    """
+
+    def __init__(self) -> None:
+        self.store: dict[str, list] = {}
+        self.hits = self.misses = 0
+
+    def context_kv(self, forecaster, context: torch.Tensor, keys: Sequence[str]) -> list[list]:
+        # context: [B, T, N, C] L1 tokens, keys: B * T frame names (frame_keys' order)
+        #   -> per frame t, per terminal block: ContextKV with k, v [B, H, N, D] (StreamingContext.kv's layout)
+        flat = context.flatten(0, 1)
+        todo = [i for i, k in enumerate(keys) if k not in self.store]
+        self.hits += len(keys) - len(todo)
+        self.misses += len(todo)
+        if todo:
+            with torch.no_grad():
+                kvs, _ = forecaster.context_pass(flat[todo], 1, "frame")
+            for j, i in enumerate(todo):
+                self.store[keys[i]] = [(kv.k[j].clone().cpu(), kv.v[j].clone().cpu()) for kv in kvs]
+        B, T = context.shape[:2]
+        frames = [self.store[k] for k in keys]  # [B * T] x blocks x (k, v) [H, N, D]
+        blocks = range(len(frames[0]))
+        return [[ContextKV(*(torch.stack([frames[b * T + t][i][j] for b in range(B)]).to(context.device)
+                             for j in (0, 1)))
+                 for i in blocks] for t in range(T)]
 
 
 def frame_keys(batch: Mapping, field: str, num_windows: int) -> list[str]:

@@ -18,6 +18,7 @@ import torch.nn.functional as F
 from df3.data.windows import clip_windows, stitch_windows
 from df3.lit.checkpoint import load_run
 from df3.lit.common import (
+    ContextCache,
     FeatureCache,
     FrozenBackboneCheckpoint,
     PaperRows,
@@ -75,11 +76,14 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         val_sets, num_targets, actions: the data group's validation loaders, target frames per training clip and
             whether clips carry the ego's actions.
         feature_cache: compute each frame's L1 features once (needs data.augment=false).
+        context_cache: also compute each context frame's keys/values at every terminal block once (needs
+            feature_cache and model.context_attention=frame, where they depend on that frame alone).
         optimizer, scheduler, config: ``StageModule``.
     """
 
     def __init__(self, forecaster, loss, frozen_segmenter, window, stride, val_sets, num_targets: int = 1,
-                 actions: bool = False, feature_cache: bool = False, *, optimizer, scheduler, config: Mapping):
+                 actions: bool = False, feature_cache: bool = False, context_cache: bool = False, *, optimizer,
+                 scheduler, config: Mapping):
         super().__init__(optimizer, scheduler, config)
         self.window, self.stride = tuple(window), tuple(stride)
         self.forecaster, self.backbone, self.loss = forecaster, forecaster.backbone, loss
@@ -96,6 +100,11 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
             raise ValueError(f"loss.supervise={self.loss.supervise!r} with data.num_targets={num_targets}: a rollout "
                              "trains on K > 1 target frames, the other modes on exactly one")
         self.cache = FeatureCache() if feature_cache else None
+        if context_cache and not (feature_cache and forecaster.context_attention == "frame"):
+            raise ValueError(f"stage.context_cache=true keeps each frame's keys/values by the frame's name: it needs "
+                             f"stage.feature_cache=true (got {feature_cache}) and model.context_attention=frame (got "
+                             f"{forecaster.context_attention!r}), where a frame's keys/values depend on it alone")
+        self.context_cache = ContextCache() if context_cache else None
         self.rows: list[dict] = []
 
     def train(self, mode: bool = True):
@@ -114,6 +123,14 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
             return flat.unflatten(0, windows.shape[:2]), layout
         return self.backbone.encode_context(windows), layout
 
+    def context_kv(self, batch: Mapping, context: torch.Tensor, num_windows: int) -> list | None:
+        """The context frames' keys/values at every terminal block from ``stage.context_cache`` (per frame, per
+        block: ``StreamingContext.kv``'s layout), or None without it. context: [B', T, N, C] from ``encode_clip``."""
+        if self.context_cache is None:
+            return None
+        return self.context_cache.context_kv(self.forecaster, context,
+                                             frame_keys(batch, "context_frame_ids", num_windows))
+
     def batch_actions(self, batch: Mapping, num_windows: int) -> torch.Tensor | None:
         """The batch's actions, one row per window like ``encode_clip``: [B', T - 1 + K, A] (step j: frame j to
         j + 1 of context + targets), or None for an observation-only forecaster (which ignores them)."""
@@ -130,21 +147,24 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         with the batch's actions when the forecaster is conditioned -> [B', K, N, C]."""
         steps = batch["target_frames"].shape[1]
         actions = self.batch_actions(batch, num_windows)
-        return self.forecaster.rollout(context, steps, None if actions is None else actions[:, -steps:])
+        return self.forecaster.rollout(context, steps, None if actions is None else actions[:, -steps:],
+                                       self.context_kv(batch, context, num_windows))
 
     # --- training ----------------------------------------------------------------------------------------
     def training_step(self, batch, batch_idx):
         context, layout = self.encode_clip(batch, "frames")  # [B', T, N, C]
         target, _ = self.encode_clip(batch, "target_frames")  # [B', K, N, C]
         actions = self.batch_actions(batch, layout.num_windows)  # [B', T - 1 + K, A] or None
+        kv = self.context_kv(batch, context, layout.num_windows)  # cached per-frame keys/values, or None
         T, K = context.shape[1], target.shape[1]
         if self.loss.supervise == "all":
             pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
-                                                     None if actions is None else actions[:, :T])
+                                                     None if actions is None else actions[:, :T], kv)
         elif self.loss.supervise == "rollout":
-            pred, true = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:]), target
+            pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv)
+            true = target
         else:
-            pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1]), target[:, 0]
+            pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1], kv), target[:, 0]
         losses = self.loss(pred, true)
         if self.loss.lambda_task:
             losses["task"] = self.task_distillation(pred, true)

@@ -13,11 +13,14 @@ stage:
   monitor: val/short/df3/feature_cos
   segmenter_ckpt: null      # a stage-1 checkpoint; without it only feature cosine is reported
   feature_cache: false
+  context_cache: false     # true (needs feature_cache and model.context_attention=frame): each context frame's
+                            # keys/values at every terminal block computed once too (df3.lit.common.ContextCache)
   # the LightningModule, built by df3.lit.build with its parts: the forecaster (model + fusion), the loss and
   # the frozen stage-1 segmenter; the optimiser and scheduler arrive as partials
   module:
     _target_: df3.lit.forecasting.ForecastingModule
     feature_cache: ${stage.feature_cache}
+    context_cache: ${stage.context_cache}
     optimizer:
       _target_: torch.optim.AdamW
       _partial_: true
