@@ -16,6 +16,7 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from df3.cli.runner import build_datamodule, evaluate, train
+from df3.lit.checkpoint import load_forecasting
 from df3.config import CONF_DIR, plain
 
 BIN = Path(sys.executable).parent
@@ -108,6 +109,22 @@ def test_forecasting_train_then_eval_cli(tmp_path, data_dir, seg_ckpt):
     by = {(r["method"], r["horizon"]): r for r in results["rows"]}
     for r in ev["rows"]:
         assert r["miou"] == pytest.approx(by[(r["method"], "mid")]["miou"], abs=1e-4)
+    # the same weights on the frame-causal context a loss.supervise=all model trains on: only DF³'s row moves
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        causal = evaluate(plain(compose("eval", overrides=[f"checkpoint={ckpt}", "horizon=mid",
+                                                           "model.context_attention=causal",
+                                                           f"output_dir={tmp_path / 'ev_causal'}", "paths.output_dir=."])))
+        with pytest.raises(ValueError, match="model.num_context: an evaluation may change only"):
+            evaluate(plain(compose("eval", overrides=[f"checkpoint={ckpt}", "+model.num_context=3",
+                                                      f"output_dir={tmp_path / 'bad'}", "paths.output_dir=."])))
+    rows = {r["method"]: r for r in ev["rows"]}
+    for r in causal["rows"]:
+        if r["method"] != "df3":
+            assert r["miou"] == pytest.approx(rows[r["method"]]["miou"], abs=1e-4)
+    assert json.loads((tmp_path / "ev_causal" / "results.json").read_text())["config"]["model"][
+        "context_attention"] == "causal"
+    module, _ = load_forecasting(ckpt, model_overrides={"context_attention": "causal"})
+    assert module.forecaster.context_attention == "causal"
 
 
 def test_multirun_sweep_and_report(tmp_path, data_dir, seg_ckpt):

@@ -97,7 +97,8 @@ def run_recording_failures(job, cfg: DictConfig):
 def evaluate(cfg: DictConfig | Mapping) -> dict:
     """Score oracle / copy-last / DF³ for the requested horizons; write metrics.json and results.{json,md}."""
     cfg = plain(cfg)
-    module, run_cfg = load_forecasting(cfg["checkpoint"], cfg.get("data"), cfg.get("horizon", "both"))
+    module, run_cfg = load_forecasting(cfg["checkpoint"], cfg.get("data"), cfg.get("horizon", "both"),
+                                       cfg.get("model"))
     if module.segmenter is None:
         raise ValueError(f"{cfg['checkpoint']} was trained without a stage-1 segmenter (stage.segmenter_ckpt): "
                          "it has no task queries to score mIoU with")

@@ -19,4 +19,8 @@ data:            # overrides merged into the checkpoint's data config (null = ke
   max_val_samples: null
   num_workers: null
   score_at: null   # native: score at the labels' resolution (Cityscapes' default); model: at data.image_size (fast)
+model:           # overrides of the checkpoint's model config (null = keep the checkpoint's)
+  context_attention: null   # joint|frame|causal: the same weights on another context (no parameters depend on
+                            # it); e.g. a joint model trained with loss.supervise=all saw the frame-causal context:
+                            # model.context_attention=causal scores it on the context it was trained on
 output_dir: ${paths.output_dir}

@@ -189,9 +189,14 @@ def _inside(file: str, folder: str) -> bool:
 HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_short", "eval_mid"]}
 
 
-def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both"):
+EVAL_MODEL_KEYS = ("context_attention",)  # model keys an evaluation may change: none of them shapes a parameter
+
+
+def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both",
+                     model_overrides: Mapping | None = None):
     """A ``ForecastingModule`` rebuilt from its checkpoint (weights_only=True; the stored config passes
-    allowlist above first). ``data_overrides`` are the user's own (command line).
+    allowlist above first). ``data_overrides`` and ``model_overrides`` (``EVAL_MODEL_KEYS`` only) are the user's
+    own (command line).
 
     The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
     the user gave; at the stored one it must already exist (``data.generate=false``)."""
@@ -204,6 +209,12 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
         raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
     user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
     run_cfg["data"] = {**run_cfg["data"], **user, "val_sets": HORIZON_SETS[horizon], "generate": "root" in user}
+    model = {k: v for k, v in dict(model_overrides or {}).items() if v is not None}
+    if set(model) - set(EVAL_MODEL_KEYS):
+        raise ValueError(f"model.{sorted(set(model) - set(EVAL_MODEL_KEYS))[0]}: an evaluation may change only "
+                         f"{['model.' + k for k in EVAL_MODEL_KEYS]} of a checkpoint's model (the others shape its "
+                         "parameters)")
+    run_cfg["model"] = {**run_cfg["model"], **model}
     module = build_module(run_cfg, from_checkpoint=True)
     module.load_state_dict(ckpt["state_dict"])
     return module, run_cfg
