@@ -93,9 +93,34 @@ def test_latency_runs_the_streaming_paths_on_real_tensors():
     pipes = build(cfg, ["df3_streaming", "foresight_cached"], "cpu")
     lat = measure_latency(pipes, batch=1, device=torch.device("cpu"), repeats=1, warmup=0)
     assert all(r["latency_ms"] > 0 and r["latency_repeats"] == 1 for r in lat.values())
-    assert len(pipes["df3_streaming"].stream.frames) == cfg["num_context"]  # the ring buffer stays at T
+    assert [len(s.frames) for s in pipes["df3_streaming"].streams] == [cfg["num_context"]]  # the ring stays at T
     out = pipes["df3_streaming"].run(pipes["df3_streaming"].inputs(1, "cpu"), StageMeter())
     assert out.shape == (1, NUM_CLASSES, *cfg["image_size"])
+
+
+def test_one_window_at_a_time_gives_the_batched_forecast():
+    """bench.window_batch=1 runs each window through encode, forecast and read-out alone (one window's working
+    memory, docs/benchmarks.md): the logits and the FLOPs are the batched run's, for every pipeline."""
+    names = ["df3_warp_xcorr", "df3_streaming", "copy_last", "foresight", "foresight_cached"]
+    out, flops = {}, {}
+    for wb in (None, 1):
+        pipes = build(tiny_cfg(f"bench.window_batch={'null' if wb is None else wb}"), names, "cpu")
+        for n, pipe in pipes.items():
+            assert pipe.window_batch == wb
+            torch.manual_seed(1)
+            inputs = pipe.inputs(2, "cpu")  # 2 images x 2 windows: chunks of one window cross the image boundary
+            with torch.no_grad():
+                out[n, wb] = pipe.run(inputs, StageMeter())
+        if wb == 1:
+            assert len(pipes["df3_streaming"].streams) == 4  # one stream per window
+        flops[wb] = {n: count_flops(p, batch=1)["gflops"] for n, p in build(tiny_cfg(
+            f"bench.window_batch={'null' if wb is None else wb}"), names, "meta").items()}
+    for n in names:
+        assert out[n, None].shape == (2, NUM_CLASSES, 64, 128), n
+        torch.testing.assert_close(out[n, 1], out[n, None], atol=1e-4, rtol=1e-4, msg=n)
+        assert flops[1][n] == pytest.approx(flops[None][n], rel=1e-6), n
+    with pytest.raises(ValueError, match="bench.window_batch=0"):
+        build(tiny_cfg("bench.window_batch=0"), ["copy_last"], "meta")
 
 
 def test_small_preset_entry_point_writes_the_report(tmp_path, monkeypatch):

@@ -173,6 +173,7 @@ class BenchSchema:
     candidates: Any = None                    # {ks: [...], steps: [...]}
     measure: list[str] = MISSING
     batch_size: int = 1
+    window_batch: int | None = None           # windows per pass through a method (null: all at once)
     repeats: int = MISSING
     warmup: int = MISSING
     device: str = "auto"

@@ -73,6 +73,7 @@ class Pipeline:
         self.grid = backbone.grid_size(self.window)
         self.num_context = int(cfg["num_context"])
         self.num_classes = NUM_CLASSES  # the label set (df3.data.cityscapes)
+        self.window_batch = window_batch(cfg)
 
     def modules(self) -> list[nn.Module]:
         raise NotImplementedError
@@ -89,6 +90,14 @@ class Pipeline:
     def run(self, inputs: Mapping[str, torch.Tensor], meter: StageMeter) -> torch.Tensor:
         """One forecast -> class logits [B, K, H, W]."""
         raise NotImplementedError
+
+    def _by_windows(self, fn, *tensors):
+        """``fn`` over chunks of ``bench.window_batch`` windows (None: all at once), outputs concatenated, so the
+        working memory is one chunk's. tensors: [B*nw, ...] batch-major, None passed through -> [B*nw, ...]."""
+        n = tensors[0].shape[0]
+        step = self.window_batch or n
+        outs = [fn(*(None if t is None else t[i:i + step] for t in tensors)) for i in range(0, n, step)]
+        return outs[0] if len(outs) == 1 else torch.cat(outs)
 
     def _encode(self, images: torch.Tensor, meter: StageMeter) -> torch.Tensor:
         # images: [M, 3, h, w] -> L1 tokens [M, N, C]
@@ -156,44 +165,59 @@ class DF3Pipeline(EoMTReadOutPipeline):
     def run(self, inputs, meter):
         # frames: [B, T, 3, H, W]; action: [B, A] (conditioned only)
         win, layout = clip_windows(inputs["frames"], self.window)
-        context = self._encode_context(win, meter)  # [B*nw, T, N, C]
-        with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
-            forecast = self.forecaster(context, self._window_action(inputs, layout.num_windows))
-        return stitch_windows(self._task(forecast, meter), layout)
+
+        def forecast(clips, action):  # clips: [M, T, 3, h, w], action: [M, A] or None -> logits [M, K, h, w]
+            context = self._encode_context(clips, meter)  # [M, T, N, C]
+            with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
+                tokens = self.forecaster(context, action)
+            return self._task(tokens, meter)
+
+        return stitch_windows(self._by_windows(forecast, win, self._window_action(inputs, layout.num_windows)), layout)
 
 
 class DF3StreamingPipeline(DF3Pipeline):
     """DF³ per new frame (context_attention=frame): one encode, the frame's context pass (its terminal-block K/V
-    cached), the query pass over the cached K/V of the last T frames + fusion, the task pass."""
+    cached), the query pass over the cached K/V of the last T frames + fusion, the task pass.
+    (With ``bench.window_batch`` each chunk of windows is its own stream.)"""
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, {**spec, "context_attention": "frame"}, backbone)
-        self.stream = None
+        self.streams = []
 
     def inputs(self, batch, device):
         H, W = self.image_size
         win, _ = clip_windows(torch.randn(batch, self.num_context, 3, H, W, device=device), self.window)
+        step = self.window_batch or win.shape[0]
+        self.streams = []
         with torch.no_grad():
-            self.stream = self.forecaster.init_stream()
-            for t in range(self.num_context):  # fill the cache (not counted, not timed)
-                self.forecaster.stream_push(self.stream, self.backbone.encode(win[:, t]))
+            for i in range(0, win.shape[0], step):  # fill the caches (not counted, not timed)
+                stream = self.forecaster.init_stream()
+                for t in range(self.num_context):
+                    self.forecaster.stream_push(stream, self.backbone.encode(win[i:i + step, t]))
+                self.streams.append(stream)
         return {"frame": torch.randn(batch, 3, H, W, device=device), **self._action_input(batch, device)}
 
     def state(self):
-        s = self.stream
-        return [] if s is None else [*s.frames, *(t for frame in s.kv for kv in frame for t in (kv.k, kv.v))]
+        return [t for s in self.streams
+                for t in (*s.frames, *(x for frame in s.kv for kv in frame for x in (kv.k, kv.v)))]
 
     def run(self, inputs, meter):
         # frame: [B, 3, H, W], the newest; action: [B, A] (conditioned only)
         from df3.data.windows import split_windows
 
         win, layout = split_windows(inputs["frame"], self.window)
-        tokens = self._encode(win, meter)  # [B*nw, N, C]
-        with meter("context_pass"):
-            self.forecaster.stream_push(self.stream, tokens)
-        with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
-            forecast = self.forecaster.forecast_stream(self.stream, self._window_action(inputs, layout.num_windows))
-        return stitch_windows(self._task(forecast, meter), layout)
+        streams = iter(self.streams)
+
+        def forecast(images, action):  # images: [M, 3, h, w] (one chunk, its own stream) -> logits [M, K, h, w]
+            stream = next(streams)
+            tokens = self._encode(images, meter)  # [M, N, C]
+            with meter("context_pass"):
+                self.forecaster.stream_push(stream, tokens)
+            with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
+                out = self.forecaster.forecast_stream(stream, action)
+            return self._task(out, meter)
+
+        return stitch_windows(self._by_windows(forecast, win, self._window_action(inputs, layout.num_windows)), layout)
 
 
 class CopyLastPipeline(EoMTReadOutPipeline):
@@ -210,8 +234,11 @@ class CopyLastPipeline(EoMTReadOutPipeline):
 
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"][:, -1:], self.window)
-        context = self._encode_context(win, meter)  # [B*nw, 1, N, C]
-        return stitch_windows(self._task(self.forecaster(context), meter), layout)
+
+        def forecast(clips):  # clips: [M, 1, 3, h, w] -> logits [M, K, h, w]
+            return self._task(self.forecaster(self._encode_context(clips, meter)), meter)
+
+        return stitch_windows(self._by_windows(forecast, win), layout)
 
 
 class ForesightPipeline(Pipeline):
@@ -241,17 +268,20 @@ class ForesightPipeline(Pipeline):
         # clips: [M, T, 3, h, w] -> [M, T, hw, 4C], frame by frame as ForesightForecaster.features
         return torch.stack([self._features(clips[:, t], meter) for t in range(clips.shape[1])], 1)
 
-    def _read_out(self, feats: torch.Tensor, layout, meter: StageMeter) -> torch.Tensor:
+    def _read_out(self, feats: torch.Tensor, meter: StageMeter) -> torch.Tensor:
+        # feats: [M, T, hw, 4C] -> logits [M, K, h, w]
         with meter("predictor"):
             pred = self.forecaster(feats)
         with meter("dpt_head"):
-            logits = self.head(pred, self.grid, self.window)
-        return stitch_windows(logits, layout)
+            return self.head(pred, self.grid, self.window)
 
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"], self.window)
-        feats = self._context_features(win, meter)  # [B*nw, T, hw, 4C]
-        return self._read_out(feats, layout, meter)
+
+        def forecast(clips):  # clips: [M, T, 3, h, w] -> logits [M, K, h, w]
+            return self._read_out(self._context_features(clips, meter), meter)
+
+        return stitch_windows(self._by_windows(forecast, win), layout)
 
 
 class ForesightCachedPipeline(ForesightPipeline):
@@ -272,8 +302,11 @@ class ForesightCachedPipeline(ForesightPipeline):
         from df3.data.windows import split_windows
 
         win, layout = split_windows(inputs["frame"], self.window)
-        feats = self._features(win, meter)  # [B*nw, hw, 4C]
-        return self._read_out(torch.cat([self.cache, feats[:, None]], 1), layout, meter)
+
+        def forecast(images, cache):  # images: [M, 3, h, w], cache: [M, T-1, hw, 4C] -> logits [M, K, h, w]
+            return self._read_out(torch.cat([cache, self._features(images, meter)[:, None]], 1), meter)
+
+        return stitch_windows(self._by_windows(forecast, win, self.cache), layout)
 
 
 PIPELINES: dict[str, type[Pipeline]] = {
@@ -283,6 +316,14 @@ PIPELINES: dict[str, type[Pipeline]] = {
     "foresight": ForesightPipeline,
     "foresight_cached": ForesightCachedPipeline,
 }
+
+
+def window_batch(cfg: Mapping) -> int | None:
+    """``bench.window_batch``: windows per pass through the whole method (None: all of them at once)."""
+    value = cfg.get("window_batch")
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ValueError(f"bench.window_batch={value!r}; expected null (all windows at once) or a positive int")
+    return value
 
 
 def selected_methods(cfg: Mapping) -> dict[str, dict]:

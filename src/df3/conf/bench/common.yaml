@@ -18,6 +18,8 @@ action: "off"              # model.action of the DF³ methods (docs/actions.md; 
 candidates: {ks: [1, 2, 4], steps: [1, 3]}   # that table's candidate counts K and forecast steps (t+1, t+3)
 measure: [flops, params, latency, memory]
 batch_size: 1
+window_batch: null         # windows per pass through a whole method (encode, forecast, read-out), then stitched:
+                           # null = all of an image's windows batched; 1 = one window's working memory at a time
 repeats: 10                # timed rounds (round-robin over methods) after `warmup` untimed ones
 warmup: 2
 device: auto               # auto = cuda if available, else cpu
