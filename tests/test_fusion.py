@@ -49,58 +49,6 @@ def test_warp_branch_applies_its_predicted_flow():
     assert torch.allclose(moved[:, :, 1:], last.unflatten(1, (4, 6))[:, :, :-1], atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["warp", "warp_xcorr"])
-def test_proposals_are_f_T_moved_by_the_flow_and_train_it(name):
-    """ContextFusion.proposals (loss.lambda_flow) collects warp(f_T, flow) per forward, and the proposal term alone
-    moves the flow: its gradient reaches MLP_flow, which the final forecast's residual would otherwise share."""
-    torch.manual_seed(0)
-    fusion = build_fusion({"name": name, "radii": [1, 2]} if name == "warp_xcorr" else {"name": name}, 16, (4, 6), 1, 4)
-    with torch.no_grad():
-        fusion.warp.mlp_flow.fc2.bias.copy_(torch.tensor([1.0, 0.0]))
-    ctx, q = torch.randn(2, 4, 25, 16), torch.randn(2, 24, 16)
-    with fusion.proposals() as proposals:
-        fusion(q, torch.randn(2, 1, 16), ctx)
-        fusion(q, torch.randn(2, 1, 16), ctx)
-    assert len(proposals) == 2 and fusion.warp.sink is None  # collected in call order, then closed
-    moved = proposals[0]["warped"].unflatten(1, (4, 6))
-    assert torch.allclose(moved[:, :, 1:], ctx[:, -1, 1:].unflatten(1, (4, 6))[:, :, :-1], atol=1e-5)
-    loss = FeatureLoss(1).proposal(proposals[0], torch.randn(2, 25, 16))
-    loss.backward()
-    assert fusion.warp.mlp_flow.fc2.weight.grad.abs().sum() > 0
-    with pytest.raises(ValueError, match="fusion 'concat' has no flow branch"):
-        with build_fusion({"name": "concat"}, 16, (4, 6), 1, 4).proposals():
-            pass
-
-
-def test_kernel_warp_moves_by_its_offsets_and_starts_at_copy_last():
-    """kernel_radius R: a one-hot kernel on offset (dx, dy) is the warp by that integer flow; the untrained kernel
-    is copy-last; match_index recovers a known shift of the map; the kernel's cross-entropy trains MLP_flow."""
-    from df3.fusion.warp import kernel_flow, kernel_offsets, kernel_warp, match_index
-
-    g = torch.Generator().manual_seed(0)
-    fmap = torch.randn(2, 8, 6, 7, generator=g)
-    offsets = kernel_offsets(2)
-    assert len(offsets) == 25 and offsets[12] == (0, 0)
-    for k in (3, 12, 17):
-        weights = torch.zeros(2, 25, 6, 7)
-        weights[:, k] = 1
-        flow = kernel_flow(weights, 2)
-        assert torch.equal(flow[0, :, 0, 0], torch.tensor(offsets[k], dtype=torch.float))
-        assert torch.allclose(kernel_warp(fmap, weights, 2), warp(fmap, flow), atol=1e-5)
-    shifted = warp(fmap, torch.tensor([1.0, -1.0])[None, :, None, None].expand(2, 2, 6, 7))  # one right, one up
-    index = match_index(shifted, fmap, 2)
-    assert (index[:, :-2, 2:] == offsets.index((1, -1))).all()  # away from the border (replicated there: ties)
-    torch.manual_seed(0)
-    fusion = build_fusion({"name": "warp_xcorr", "radii": [1, 2], "kernel_radius": 2}, 16, (4, 6), 1, 4)
-    ctx, q = torch.randn(2, 4, 25, 16), torch.randn(2, 24, 16)
-    with fusion.proposals() as proposals:
-        patch, _ = fusion(q, torch.randn(2, 1, 16), ctx)
-    assert torch.allclose(proposals[0]["warped"], ctx[:, -1, 1:], atol=0.05)  # p(centre) = 0.99: copy-last
-    loss = FeatureLoss(1).proposal(proposals[0], torch.randn(2, 25, 16))
-    loss.backward()
-    assert loss > 0 and fusion.warp.mlp_flow.fc2.weight.grad.abs().sum() > 0
-
-
 # --- cross-correlation -----------------------------------------------------------------------------------
 
 

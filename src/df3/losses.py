@@ -12,8 +12,6 @@ against MO-mIoU, README), so Table II carries a ``loss.lambda_nce=0`` row (exper
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -32,10 +30,6 @@ class FeatureLoss(nn.Module):
         huber_delta: where the Huber loss turns from quadratic to linear.
         lambda_task: weight of ``task_distillation`` (df3's extension, 0 = the paper's feature-only objective),
             added by the training loop, which holds the frozen segmenter (``stage.segmenter_ckpt``).
-        lambda_flow: weight of ``proposal`` (df3's extension, 0 = the paper): a term on the flow branch's own
-            proposal, before any residual (bilinear flow: the feature terms of f_T warped by it; kernel mode: the
-            kernel's cross-entropy against the latent match). Added by the training loop, which collects the
-            proposals (``ContextFusion.proposals``).
         supervise: ``last`` (the forecast of frame T+1 only: ``forecaster(context)``), ``all`` (the paper's Eq. 8,
             every context step t = 1..T forecasting frame t+1: ``forecaster.forward_all(frames)``) or ``rollout`' (df3's extension: the K target frames of
             ``data.num_targets`` forecast autoregressively, ``forecaster.rollout(context, K)``, gradients through
@@ -47,7 +41,7 @@ class FeatureLoss(nn.Module):
 
     def __init__(self, num_prefix_tokens: int, lambda_huber: float = 0.5, lambda_nce: float = 0.5,
                  nce_temperature: float = 0.1, huber_delta: float = 1.0, supervise: str = "last",
-                 lambda_task: float = 0.0, lambda_flow: float = 0.0):
+                 lambda_task: float = 0.0):
         super().__init__()
         if supervise not in SUPERVISE:
             raise ValueError(f"loss.supervise={supervise!r}; expected one of {SUPERVISE}")
@@ -60,9 +54,6 @@ class FeatureLoss(nn.Module):
         if lambda_task < 0:
             raise ValueError(f"loss.lambda_task={lambda_task}: expected >= 0")
         self.lambda_task = float(lambda_task)
-        if lambda_flow < 0:
-            raise ValueError(f"loss.lambda_flow={lambda_flow}: expected >= 0")
-        self.lambda_flow = float(lambda_flow)
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
         # pred, target: [B, N, C] or [B, K, N, C] (K supervised steps, flattened into the batch)
@@ -78,28 +69,6 @@ class FeatureLoss(nn.Module):
         nce = self.info_nce(pred[:, P:], target[:, P:])
         loss = cos + self.lambda_huber * huber + self.lambda_nce * nce
         return {"loss": loss, "cos": cos, "huber": huber, "nce": nce}
-
-    def proposal(self, proposal: Mapping, target: torch.Tensor) -> torch.Tensor:
-        """The flow branch's proposal against the target (``loss.lambda_flow``).
-
-        proposal: ``WarpBranch.propose``'s dict for M forecasts; target: [M, N, C] true L1 tokens (prefix first).
-        Bilinear flow: (1 - cos) + lambda_huber * Huber of the warped f_T against the target's patch tokens. Kernel
-        mode: cross-entropy of the kernel's logits against ``match_index``, the offset whose f_T token is most
-        similar to the target's at each cell (one real token, not the blend a feature loss would reward)."""
-        patches = target[:, self.num_prefix_tokens:]
-        warped = proposal["warped"]
-        if warped.shape != patches.shape:
-            raise ValueError(f"FeatureLoss.proposal: proposals {tuple(warped.shape)} and target patches "
-                             f"{tuple(patches.shape)} differ")
-        if "logits" in proposal:
-            from df3.fusion.layers import to_map
-            from df3.fusion.warp import match_index
-
-            grid, radius = proposal["grid"], proposal["radius"]
-            index = match_index(to_map(patches, grid), to_map(proposal["last"], grid), radius)  # [M, h, w]
-            return F.cross_entropy(proposal["logits"].flatten(0, 1), index.flatten())
-        cos = (1 - F.cosine_similarity(warped, patches, dim=-1)).mean()
-        return cos + self.lambda_huber * F.huber_loss(warped, patches, delta=self.huber_delta)
 
     @staticmethod
     def task_distillation(student: torch.Tensor, teacher: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:

@@ -55,7 +55,6 @@ class FeatureLossSchema:
     nce_temperature: float = MISSING
     huber_delta: float = MISSING
     lambda_task: float = MISSING
-    lambda_flow: float = 0.0                  # 0 in configs stored before it existed
     supervise: str = MISSING                  # last | all | rollout
 
 

@@ -22,9 +22,6 @@ gamma times the hidden layer is that product, learned.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
-
 import torch
 from torch import nn
 
@@ -82,20 +79,6 @@ class ContextFusion(nn.Module):
             patch = self.fuse_patch(q_patch, context, film=self.action(action))
         prefix = self.prefix(q_prefix, context[:, -1, :P], context[:, -2, :P])
         return patch, prefix
-
-    @contextmanager
-    def proposals(self) -> Iterator[list[torch.Tensor]]:
-        """Within the block, each forward appends its flow branch's proposal, f_T warped by the predicted flow
-        [M, hw, C], to the list it yields, in call order (``loss.lambda_flow``; a rollout's steps one by one)."""
-        branch = getattr(self, "warp", None)
-        if branch is None:
-            raise ValueError(f"fusion {self.name!r} has no flow branch to supervise (loss.lambda_flow needs "
-                             "fusion=warp or fusion=warp_xcorr)")
-        branch.sink = []
-        try:
-            yield branch.sink
-        finally:
-            branch.sink = None
 
     def patches(self, context: torch.Tensor) -> torch.Tensor:
         # context: [B, T, N, C] -> patch tokens of every frame [B, T, hw, C]

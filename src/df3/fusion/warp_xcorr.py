@@ -7,8 +7,6 @@ i.e. at f_T warped by a zero flow minus q: an untrained forecaster is copy-last 
 ``flow_from_xcorr`` (df3's extension; false = the paper's Delta p = MLP_flow(q)): the flow also reads the
 correlation branch's match offsets and starts at the constant-velocity prior, so an untrained forecaster is
 "keep moving as from T-1 to T" instead of copy-last.
-``kernel_radius`` (df3's extension; 0 = the paper's bilinear flow): the warp branch predicts a per-cell kernel over
-f_T's (2R+1)^2 neighbourhood instead of a flow (df3.fusion.warp).
 """
 
 from __future__ import annotations
@@ -33,11 +31,11 @@ class WarpXcorrFusion(ContextFusion):
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
                  radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0,
                  flow_from_xcorr: bool = False, shortcut: bool = True, action_dim: int = 0,
-                 action_scale=(2.0, 0.1), kernel_radius: int = 0):
+                 action_scale=(2.0, 0.1)):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.flow_from_xcorr = bool(flow_from_xcorr)
         self.warp = WarpBranch(dim, self.grid, self.hidden_dim, 2 * len(radii) if flow_from_xcorr else 0,
-                               shortcut=self.shortcut, kernel_radius=kernel_radius)
+                               shortcut=self.shortcut)
         self.xcorr = XcorrBranch(dim, self.grid, self.hidden_dim, radii, tau)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import filecmp
 from collections.abc import Mapping
-from contextlib import nullcontext
 from pathlib import Path
 
 import torch
@@ -60,15 +59,6 @@ def same_backbone(stored: Mapping, current: Mapping) -> bool:
     return not Path(a).exists() and Path(a).name == Path(b).name
 
 
-def joined_proposals(proposals: list[dict]) -> dict:
-    """The flow branch's proposals of a rollout's steps (``ContextFusion.proposals``), joined b-major like the
-    flattened targets [B' * K, ...]; one proposal is returned as it is."""
-    if len(proposals) == 1:
-        return proposals[0]
-    return {k: torch.stack([p[k] for p in proposals], 1).flatten(0, 1) if torch.is_tensor(v) else v
-            for k, v in proposals[0].items()}
-
-
 def patch_cosine(pred: torch.Tensor, target: torch.Tensor, num_prefix: int) -> torch.Tensor:
     """Mean cosine similarity of patch tokens. pred, target: [B, N, C] -> [B]."""
     return F.cosine_similarity(pred[:, num_prefix:], target[:, num_prefix:], dim=-1).mean(-1)
@@ -106,9 +96,6 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         if self.loss.lambda_task and self.segmenter is None:
             raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
                              "segmenter: set stage.segmenter_ckpt")
-        if self.loss.lambda_flow and getattr(forecaster.fusion, "warp", None) is None:
-            raise ValueError(f"loss.lambda_flow={self.loss.lambda_flow} supervises the flow branch's proposal, but "
-                             f"fusion={forecaster.fusion.name!r} has none: use fusion=warp or fusion=warp_xcorr")
         if (self.loss.supervise == "rollout") != (num_targets > 1):
             raise ValueError(f"loss.supervise={self.loss.supervise!r} with data.num_targets={num_targets}: a rollout "
                              "trains on K > 1 target frames, the other modes on exactly one")
@@ -170,19 +157,15 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         actions = self.batch_actions(batch, layout.num_windows)  # [B', T - 1 + K, A] or None
         kv = self.context_kv(batch, context, layout.num_windows)  # cached per-frame keys/values, or None
         T, K = context.shape[1], target.shape[1]
-        with self.forecaster.fusion.proposals() if self.loss.lambda_flow else nullcontext() as proposals:
-            if self.loss.supervise == "all":
-                pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
-                                                         None if actions is None else actions[:, :T], kv)
-            elif self.loss.supervise == "rollout":
-                pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv)
-                true = target
-            else:
-                pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1], kv), target[:, 0]
+        if self.loss.supervise == "all":
+            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
+                                                     None if actions is None else actions[:, :T], kv)
+        elif self.loss.supervise == "rollout":
+            pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv)
+            true = target
+        else:
+            pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1], kv), target[:, 0]
         losses = self.loss(pred, true)
-        if self.loss.lambda_flow:  # proposals: one of B'*T forecasts (all), one per step of B' (rollout, last)
-            losses["flow"] = self.loss.proposal(joined_proposals(proposals), true.flatten(0, 1) if true.dim() == 4 else true)
-            losses["loss"] = losses["loss"] + self.loss.lambda_flow * losses["flow"]
         if self.loss.lambda_task:
             losses["task"] = self.task_distillation(pred, true)
             losses["loss"] = losses["loss"] + self.loss.lambda_task * losses["task"]

@@ -3,5 +3,3 @@ name: warp
 hidden_dim: null      # width of the fusion MLPs; null = embed_dim // 2
 gate_init: 4.0        # sigmoid(4) = 0.98: the residual starts open (untrained = copy-last)
 shortcut: true        # false: no f_T shortcut, patch = q + residual as the paper writes it (Table II's second reading)
-kernel_radius: 0      # df3 extension: > 0 = the warp branch picks among f_T's (2R+1)^2 neighbours per cell
-                      # (a kernel, self-supervised by loss.lambda_flow) instead of a bilinear flow; 0 = the paper

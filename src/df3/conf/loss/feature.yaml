@@ -12,8 +12,6 @@ lambda_nce: 0.5
 nce_temperature: 0.1
 huber_delta: 1.0
 lambda_task: 0.0      # df3 extension: + KL of the frozen segmenter's read-out, forecast vs true target (label-free); 0 = paper
-lambda_flow: 0.0      # df3 extension: + the same feature terms on the flow branch's proposal, f_T warped by the predicted
-                      # flow alone, against the target (fusions with a flow branch: warp, warp_xcorr); 0 = paper
 supervise: last       # last: forecaster(context) vs frame T+1 only; all (the paper's Eq. 8, experiment=paper_table1):
                       # forecaster.forward_all(frames), every context step t -> t+1; rollout (df3): K = data.num_targets
                       # autoregressive steps, as the mid-term protocol
