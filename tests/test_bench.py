@@ -128,11 +128,13 @@ def test_small_preset_entry_point_writes_the_report(tmp_path, monkeypatch):
 
     out = tmp_path / "bench.json"
     argv = ["df3-bench", "bench=small", *TINY_OVERRIDES, "bench.only=[df3_warp_xcorr,foresight]", "bench.repeats=2",
-            "bench.warmup=0", "bench.memory_jobs=2", f"bench.output={out}", f"hydra.run.dir={tmp_path / 'run'}"]
+            "bench.warmup=0", "bench.memory_jobs=2", "bench.window_batch=1", f"bench.output={out}",
+            f"hydra.run.dir={tmp_path / 'run'}"]
     monkeypatch.setattr(sys, "argv", argv)
     main()
     report = json.loads(out.read_text())
-    assert (tmp_path / "bench.md").read_text().startswith("# df3-bench")
+    md = (tmp_path / "bench.md").read_text()
+    assert md.startswith("# df3-bench") and "(1 at a time, bench.window_batch)" in md and report["window_batch"] == 1
     for key in ("device", "preset", "methods", "ratios_vs", "ratios", "targets", "memory_measure"):
         assert report[key], key
     assert report["preset"] == "small" and report["ratios_vs"] == "foresight"

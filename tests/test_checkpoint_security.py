@@ -189,6 +189,14 @@ def test_checkpoints_from_before_the_version_key_load_and_newer_ones_are_named(r
         load_forecasting(new)
 
 
+def test_a_stored_key_this_df3_does_not_know_is_named(runs, tmp_path):
+    """A checkpoint written by another df3 (here its loss node has a key this version lacks) gets an error naming
+    the part and the key, not Hydra's bare instantiation traceback."""
+    other = craft(runs["fc"], tmp_path / "other.ckpt", "loss.lambda_other", 0.0)
+    with pytest.raises(ValueError, match=r"does not build its 'loss' with this df3: .*lambda_other.*another version"):
+        load_forecasting(other, horizon="short")
+
+
 def test_a_version_2_checkpoint_is_upgraded_to_the_module_node_and_loads_the_same(runs, tmp_path):
     """Before version 3 the stored config named the module by a string and kept the optimiser as stage.optim."""
     ckpt = torch.load(runs["fc"], weights_only=True)

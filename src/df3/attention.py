@@ -281,11 +281,27 @@ def _frames(num_frames: int, length: int) -> list[slice]:
     return [slice(t * n, (t + 1) * n) for t in range(num_frames)]
 
 
+def _by_frames(frames: list[slice], length: int, dim: int, fn):
+    """``fn(f)`` for each frame's token range ``f``, written into tensors of ``length`` tokens along ``dim`` as they
+    come, so that one frame's outputs are held beside the result, not all T frames' (as a torch.cat of them would).
+    fn returns a tensor or a tuple of tensors -> the same, joined."""
+    out = None
+    for f in frames:
+        part = fn(f)
+        part = part if isinstance(part, tuple) else (part,)
+        if out is None:
+            out = tuple(p.new_empty(*p.shape[:dim], length, *p.shape[dim + 1:]) for p in part)
+        for o, p in zip(out, part):
+            o[(slice(None),) * dim + (f,)] = p
+        del part
+    return out
+
+
 def _project_frames(ops: BlockOps, ctx: torch.Tensor, rope: Rope | None, frames: list[slice]):
     # ctx: [B, T*N, C] -> q, k, v [B, H, T*N, D], projected frame by frame (the projections are per token, so
     # the working memory is one frame's; each of q, k, v comes out as its own tensor, not a view of a fused qkv)
-    parts = [_project(ops, ctx[:, f], None if rope is None else rope.index(f))[1:] for f in frames]
-    return tuple(torch.cat(z, 2) for z in zip(*parts))
+    return _by_frames(frames, ctx.shape[1], 2,
+                      lambda f: _project(ops, ctx[:, f], None if rope is None else rope.index(f))[1:])
 
 
 def context_block(
@@ -307,14 +323,15 @@ def context_block(
     if context_attention == "joint":
         o = F.scaled_dot_product_attention(q, k, v)
     elif context_attention == "frame":
-        o = torch.cat([F.scaled_dot_product_attention(q[:, :, f], k[:, :, f], v[:, :, f]) for f in frames], 2)
+        (o,) = _by_frames(frames, ctx.shape[1], 2,
+                          lambda f: F.scaled_dot_product_attention(q[:, :, f], k[:, :, f], v[:, :, f]))
     elif context_attention == "causal":  # one unmasked call per frame over the frames up to it
-        o = torch.cat([F.scaled_dot_product_attention(q[:, :, f], k[:, :, :f.stop], v[:, :, :f.stop])
-                       for f in frames], 2)
+        (o,) = _by_frames(frames, ctx.shape[1], 2,
+                          lambda f: F.scaled_dot_product_attention(q[:, :, f], k[:, :, :f.stop], v[:, :, :f.stop]))
     else:
         raise ValueError(f"context_attention={context_attention!r}; expected 'joint', 'frame' or 'causal'")
     del q
-    out = torch.cat([_finish(ops, ctx[:, f], ops.norm1(ctx[:, f]), o[:, :, f]) for f in frames], 1)
+    (out,) = _by_frames(frames, ctx.shape[1], 1, lambda f: _finish(ops, ctx[:, f], ops.norm1(ctx[:, f]), o[:, :, f]))
     return out, ContextKV(k, v)
 
 

@@ -130,6 +130,7 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
         targets[key] = {"method": t["method"], "metric": t["metric"], "vs": vs, "max": t["max"],
                         "paper": t.get("paper"), "ratio": ratio, "met": None if ratio is None else bool(ratio <= t["max"])}
     report = {"device": describe_device(device), "preset": cfg["preset"], "batch_size": batch,
+              "window_batch": cfg.get("window_batch"),
               "image_size": list(cfg["image_size"]), "window": list(cfg["window"] or cfg["image_size"]),
               "num_context": int(cfg["num_context"]), "measures": measures, "methods": results,
               "ratios_vs": base_name, "ratios": ratios, "comparisons": comparisons, "targets": targets,
@@ -173,7 +174,9 @@ def markdown(report: Mapping) -> str:
     comparisons = report.get("comparisons") or {report["ratios_vs"]: report["ratios"]}
     lines = [f"# df3-bench: preset `{report['preset']}` on {report['device']}", "",
              f"Input {report['image_size'][0]}x{report['image_size'][1]} as {report['window'][0]}x"
-             f"{report['window'][1]} windows, T={report['num_context']} context frames, batch {report['batch_size']}"
+             f"{report['window'][1]} windows"
+             + (f" ({report['window_batch']} at a time, bench.window_batch)" if report.get("window_batch") else "")
+             + f", T={report['num_context']} context frames, batch {report['batch_size']}"
              + (", torch.compile on the terminal-block passes" if report.get("compile") else "")
              + (", TF32 matmuls" if report.get("tf32") else "") + ".", ""]
     for base, ratios in comparisons.items():

@@ -16,6 +16,7 @@ from contextlib import nullcontext
 from copy import deepcopy
 
 import hydra
+from hydra.errors import InstantiationException
 import torch
 
 from df3.config import plain
@@ -33,7 +34,14 @@ class Parts:
 
     def __getitem__(self, name: str):
         if name not in self.built:
-            self.built[name] = PARTS[name](self)
+            try:
+                self.built[name] = PARTS[name](self)
+            except InstantiationException as e:
+                if not self.from_checkpoint:
+                    raise
+                raise ValueError(f"the checkpoint's stored config does not build its {name!r} with this df3: "
+                                 f"{e.__cause__ or e}. It was written by another version of df3 (a key this one "
+                                 "does not know, or lacks): use that version, or retrain") from e
         return self.built[name]
 
 
