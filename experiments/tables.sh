@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
 # make tables: the paper's Tables II and III on the embedded default, from Hydra multiruns and df3-report.
 # Stage 2 as df3-demo trains it (experiment=demo: the synthetic world, the shipped small ViT and shipped stage 1),
-# scored at t+1 on the demo's 48 val snippets. 13 jobs:
-#   table2/  the five fusions (f_T shortcut, the default)                              5 jobs
-#   nce/     the DF³ row with loss.lambda_nce=0.5 (the paper's weight of df3's InfoNCE reading; the demo: 0)  1 job
-#   seeds/   the DF³ row (warp_xcorr, r = {1, 2, 4, 8}) again under seeds 1 and 2      2 jobs (spread of a row)
-#   table3/  warp_xcorr with the radius sets scaled to the 16-cell window              5 jobs
+# scored at t+1 on the demo's 48 val snippets. 14 jobs:
+#   table2/  the paper's five fusions (f_T shortcut, the default) and the demo's DF³ (warp_xcorr_prior: MACF with
+#            df3's constant-velocity flow prior)                                       6 jobs
+#   nce/     the demo's DF³ with loss.lambda_nce=0.5 (the paper's weight of df3's InfoNCE reading; the demo: 0)  1 job
+#   seeds/   the demo's DF³ (r = {1, 2, 4, 8}) again under seeds 1 and 2                2 jobs (spread of a row)
+#   table3/  the demo's DF³ with the radius sets scaled to the 16-cell window           5 jobs
 # On a 2-core CPU the sweeps run in two lanes of one torch thread each (LANES=1: one lane, torch's default threads):
 # a stage-2 step of this size gains little from a second thread, so two one-thread jobs side by side finish in
 # about the time of one two-thread job (experiments/README.md: the measured job times).
@@ -19,12 +20,12 @@ COMMON=(experiment=demo stage=forecasting stage.feature_cache=true stage.context
 start=$(date +%s)
 sweep() { "$BIN/df3-train" -m "${COMMON[@]}" "$@"; }
 lane1() {
-  sweep fusion=concat,attn,warp,xcorr,warp_xcorr hydra.sweep.dir="$D/table2" "${EXTRA[@]}"
-  sweep fusion=warp_xcorr loss.lambda_nce=0.5 hydra.sweep.dir="$D/nce" "${EXTRA[@]}"
+  sweep fusion=concat,attn,warp,xcorr,warp_xcorr,warp_xcorr_prior hydra.sweep.dir="$D/table2" "${EXTRA[@]}"
+  sweep fusion=warp_xcorr_prior loss.lambda_nce=0.5 hydra.sweep.dir="$D/nce" "${EXTRA[@]}"
 }
 lane2() {
-  sweep fusion=warp_xcorr seed=1,2 hydra.sweep.dir="$D/seeds" "${EXTRA[@]}"
-  sweep fusion=warp_xcorr 'fusion.radii=[1],[1,2],[1,2,3],[1,2,3,5],[1,2,3,5,8]' hydra.sweep.dir="$D/table3" "${EXTRA[@]}"
+  sweep fusion=warp_xcorr_prior seed=1,2 hydra.sweep.dir="$D/seeds" "${EXTRA[@]}"
+  sweep fusion=warp_xcorr_prior 'fusion.radii=[1],[1,2],[1,2,3],[1,2,3,5],[1,2,3,5,8]' hydra.sweep.dir="$D/table3" "${EXTRA[@]}"
 }
 EXTRA=("$@")
 if [ "$LANES" -ge 2 ]; then

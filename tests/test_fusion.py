@@ -153,12 +153,16 @@ def test_registry_and_unknown_names():
 @pytest.mark.parametrize("shortcut", [True, False], ids=["shortcut", "no_shortcut"])
 @pytest.mark.parametrize("path", FUSION_CONFIGS, ids=[p.stem for p in FUSION_CONFIGS])
 def test_every_fusion_config_builds_and_trains_one_step(path, shortcut):
-    cfg = OmegaConf.merge(OmegaConf.load(path), {"shortcut": shortcut})  # fusion.shortcut=false: Table II's reading
-    assert cfg.name == path.stem
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):  # as df3-train composes fusion=<file>
+        fusion = compose("train", overrides=[f"fusion={path.stem}"]).fusion
+    cfg = OmegaConf.merge(fusion, {"shortcut": shortcut})  # fusion.shortcut=false: Table II's reading
+    assert cfg.name == path.stem or (cfg.name in FUSIONS and path.stem.startswith(cfg.name + "_"))  # a preset of it
     torch.manual_seed(0)
     bb = tiny_backbone()
     fc = DF3Forecaster(bb, (64, 96), fusion=cfg)
-    assert fc.fusion.name == path.stem
+    assert fc.fusion.name == cfg.name
     g = torch.Generator().manual_seed(0)
     ctx, target = torch.randn(2, 4, fc.num_tokens, 64, generator=g), torch.randn(2, fc.num_tokens, 64, generator=g)
     loss_fn = FeatureLoss(bb.num_prefix_tokens)

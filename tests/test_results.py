@@ -45,3 +45,12 @@ def test_a_row_run_under_several_seeds_is_averaged_and_shows_its_spread():
     # each table varies one thing: Table III holds the radius sets at the default loss (not the λ_nce=0 run)
     assert report_tables(runs)["table3_radius"][1] == [["warp_xcorr", "r={1, 2}", 64.0, 32.0, 1, "–"],
                                                        ["warp_xcorr", "r={1, 2, 4, 8}", 68.0, 34.0, 3, "± 2.0 / ± 1.0"]]
+    # a sweep run at λ_nce = 0 (the demo's recipe, make tables) is Table III at λ_nce = 0, and the prior is its own row
+    demo = [_run("warp_xcorr", 60.0, nce=0.0), _run("warp_xcorr", 58.0, nce=0.0), _run("warp_xcorr", 61.0, nce=0.5)]
+    demo[0]["config"]["fusion"]["radii"], demo[1]["config"]["fusion"]["radii"] = [1, 2, 4, 8], [1, 2]
+    demo[0]["config"]["fusion"]["flow_from_xcorr"] = demo[1]["config"]["fusion"]["flow_from_xcorr"] = True
+    label = "warp_xcorr + constant-velocity prior"
+    assert [r[:3] for r in report_tables(demo)["table3_radius"][1]] == [[label, "r={1, 2}", 58.0],
+                                                                      [label, "r={1, 2, 4, 8}", 60.0]]
+    assert [r[:3] for r in report_tables(demo)["table2_fusion"][1]] == [["warp_xcorr", "yes", "0.5"],
+                                                                      [label, "yes", "0"]]

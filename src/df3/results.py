@@ -150,6 +150,15 @@ def _over_seeds(rows: Sequence[Mapping]) -> list:
     return [miou, mo, len(rows), spread]
 
 
+PRIOR = "+ constant-velocity prior"  # fusion.flow_from_xcorr=true (fusion=warp_xcorr_prior), df3's extension
+
+
+def _fusion_label(run: Mapping) -> str:
+    """A run's fusion as a table row names it: the fusion name, and the constant-velocity prior when it has it."""
+    name = _cfg(run, "fusion", "name", default="") or ""
+    return f"{name} {PRIOR}" if name and _cfg(run, "fusion", "flow_from_xcorr", default=False) else name
+
+
 def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[list]]]:
     """Tables I (main results), II (fusion ablation) and III (radius ablation) from a set of runs."""
     ok = [r for r in runs if "rows" in r]
@@ -173,28 +182,33 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
     # Table II takes the runs at their fusion's default radii, Table III the runs at the default loss and shortcut.
     # Runs of one row under other seeds are averaged, and the row says how many and how far apart they were (the
     # spread a ranking must beat).
-    order = ["concat", "attn", "warp", "xcorr", "warp_xcorr"]
+    order = ["concat", "attn", "warp", "xcorr", "warp_xcorr", f"warp_xcorr {PRIOR}"]
     t2: dict[tuple, list[Mapping]] = {}
     for run in ok:
-        name, row = _cfg(run, "fusion", "name"), _row(run, "df3", "short")
-        if name and row and _radii(run) in (None, _default(name, "radii")):
+        base, name, row = _cfg(run, "fusion", "name"), _fusion_label(run), _row(run, "df3", "short")
+        if base and row and _radii(run) in (None, _default(base, "radii")):
             shortcut, nce = bool(_cfg(run, "fusion", "shortcut", default=True)), _cfg(run, "loss", "lambda_nce")
             t2.setdefault((name, shortcut, nce), []).append(row)
     rank = lambda k: (not k[1], order.index(k[0]) if k[0] in order else 99, -(k[2] or 0))  # noqa: E731
     tables["table2_fusion"] = (["fusion mode", "f_T shortcut", "λ_nce", "mIoU", "MO-mIoU", *SPREAD_HEADER],
                                [[k[0], "yes" if k[1] else "no", "–" if k[2] is None else f"{k[2]:g}",
                                  *_over_seeds(t2[k])] for k in sorted(t2, key=rank)])  # fmt: skip
-    # Table III: radius sets of the cross-correlation, short-term DF³, one row per (fusion, radii).
+    # Table III: radius sets of the cross-correlation, short-term DF³, one row per (fusion, radii), at the λ_nce the
+    # radius sweep ran with (its runs at non-default radii; the loss default if there are none): one thing varies.
+    swept = [_cfg(run, "loss", "lambda_nce") for run in ok
+             if _radii(run) is not None and _radii(run) != _default(_cfg(run, "fusion", "name"), "radii")]
+    sweep_nce = max(set(swept), key=swept.count) if swept else _default_nce()
     t3: dict[tuple, list[Mapping]] = {}
     for run in ok:
-        name, radii, row = _cfg(run, "fusion", "name"), _radii(run), _row(run, "df3", "short")
-        if (radii is not None and row and name in ("xcorr", "warp_xcorr")
-                and bool(_cfg(run, "fusion", "shortcut", default=True)) == _default(name, "shortcut")
-                and _cfg(run, "loss", "lambda_nce") in (None, _default_nce())):
+        base, name, radii, row = _cfg(run, "fusion", "name"), _fusion_label(run), _radii(run), _row(run, "df3", "short")
+        if (radii is not None and row and base in ("xcorr", "warp_xcorr")
+                and bool(_cfg(run, "fusion", "shortcut", default=True)) == _default(base, "shortcut")
+                and _cfg(run, "loss", "lambda_nce") in (None, sweep_nce)):
             t3.setdefault((name, radii), []).append(row)
     tables["table3_radius"] = (["fusion mode", "radius set", "mIoU", "MO-mIoU", *SPREAD_HEADER],
                                [[k[0], "r={" + ", ".join(map(str, k[1])) + "}", *_over_seeds(t3[k])]
-                                for k in sorted(t3, key=lambda k: (k[0] != "warp_xcorr", k[0], len(k[1]), k[1]))])  # fmt: skip
+                                for k in sorted(t3, key=lambda k: (not k[0].startswith("warp_xcorr"), k[0], len(k[1]),
+                                                                   k[1]))])  # fmt: skip
     return tables
 
 

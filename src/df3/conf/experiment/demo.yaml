@@ -9,11 +9,13 @@
 # 3-step rollouts (loss.supervise=rollout data.num_targets=3) costs three times as much and, measured at the same
 # step count, gives the same t+1 and t+3 rows (docs/forecaster.md, *Stage 2's budget*), so the demo spends its
 # minutes on steps. Its context attends within each frame (model.context_attention=frame: at 16x16 cells a joint
-# pass over T x N context tokens costs 1.6x more per step).
+# pass over T x N context tokens costs 1.6x more per step). Its MACF's flow starts at the constant-velocity prior
+# (fusion=warp_xcorr_prior, df3's extension): the paper's flow branch learns almost no motion on this world, and
+# with the prior DF³ closes 20 % / 43 % of the t+1 gap instead of 5 % / 18 % (docs/forecaster.md, *The flow branch*).
 defaults:
   - override /backbone: tiny
   - override /data: synthetic
-  - override /fusion: warp_xcorr
+  - override /fusion: warp_xcorr_prior
 
 seed: 0
 schedule:
