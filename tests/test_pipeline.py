@@ -16,8 +16,8 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from df3.cli.runner import build_datamodule, evaluate, train
-from df3.lit.checkpoint import load_forecasting
 from df3.config import CONF_DIR, plain
+from df3.lit.checkpoint import load_forecasting
 
 BIN = Path(sys.executable).parent
 

@@ -74,10 +74,10 @@ def main() -> None:
             flows["df3_flow"] = captured["flow"].transpose(1, 2).unflatten(2, grid)
             flows["copy_last"] = torch.zeros_like(flows["warp_true"])
             if args.match_radius:
-                grid_of = lambda t: t[:, P:].unflatten(1, grid)  # [B, h, w, C]
+                cells_of = [t[:, P:].unflatten(1, grid) for t in (target, last, context[:, -2])]  # [B, h, w, C]
                 r = [args.match_radius]
-                _, future = local_soft_match(grid_of(target), grid_of(last), r, log_tau)
-                _, history = local_soft_match(grid_of(last), grid_of(context[:, -2]), r, log_tau)
+                _, future = local_soft_match(cells_of[0], cells_of[1], r, log_tau)
+                _, history = local_soft_match(cells_of[1], cells_of[2], r, log_tau)
                 flows["match_future"] = -future[0].permute(0, 3, 1, 2)  # where each cell came from -> flow
                 flows["match_const_vel"] = -history[0].permute(0, 3, 1, 2)
             last_map = last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2)
@@ -92,8 +92,10 @@ def main() -> None:
     scores = {m: [round(float(v), 1) for v in (metrics[m].compute()["miou"], metrics[m].compute()["mo_miou"])]
               for m in rows}
     epe = {m: round(float(torch.cat(e).mean()), 3) for m, e in errors.items()}
-    size = {m: round(float(torch.cat([x for x in e]).median()), 3) for m, e in errors.items()}
-    print(json.dumps({"miou_mo_miou": scores, "mean_epe_vs_true_cells": epe, "median_epe": size}, indent=1))
+    size = {m: round(float(torch.cat(e).median()), 3) for m, e in errors.items()}
+    for name, part in (("mIoU / MO-mIoU", scores), ("mean end-point error vs the true cell flow", epe),
+                       ("median end-point error", size)):
+        print(f"{name}: {json.dumps(part)}")
 
 
 if __name__ == "__main__":

@@ -304,6 +304,14 @@ def _project_frames(ops: BlockOps, ctx: torch.Tensor, rope: Rope | None, frames:
                       lambda f: _project(ops, ctx[:, f], None if rope is None else rope.index(f))[1:])
 
 
+def _attend_by_frame(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, frames: list[slice], causal: bool):
+    # q, k, v: [B, H, T*N, D] -> [B, H, T*N, D]: one unmasked call per frame, over that frame (frame mode) or over
+    # the frames up to it (causal mode)
+    (o,) = _by_frames(frames, q.shape[2], 2, lambda f: F.scaled_dot_product_attention(
+        q[:, :, f], k[:, :, :f.stop] if causal else k[:, :, f], v[:, :, :f.stop] if causal else v[:, :, f]))
+    return o
+
+
 def context_block(
     block: nn.Module, ctx: torch.Tensor, rope: Rope | None, num_frames: int, context_attention: str = "joint"
 ) -> tuple[torch.Tensor, ContextKV]:
@@ -322,12 +330,8 @@ def context_block(
     q, k, v = _project_frames(ops, ctx, rope, frames)
     if context_attention == "joint":
         o = F.scaled_dot_product_attention(q, k, v)
-    elif context_attention == "frame":
-        (o,) = _by_frames(frames, ctx.shape[1], 2,
-                          lambda f: F.scaled_dot_product_attention(q[:, :, f], k[:, :, f], v[:, :, f]))
-    elif context_attention == "causal":  # one unmasked call per frame over the frames up to it
-        (o,) = _by_frames(frames, ctx.shape[1], 2,
-                          lambda f: F.scaled_dot_product_attention(q[:, :, f], k[:, :, :f.stop], v[:, :, :f.stop]))
+    elif context_attention in ("frame", "causal"):
+        o = _attend_by_frame(q, k, v, frames, causal=context_attention == "causal")
     else:
         raise ValueError(f"context_attention={context_attention!r}; expected 'joint', 'frame' or 'causal'")
     del q

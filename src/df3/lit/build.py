@@ -16,8 +16,8 @@ from contextlib import nullcontext
 from copy import deepcopy
 
 import hydra
-from hydra.errors import InstantiationException
 import torch
+from hydra.errors import InstantiationException
 
 from df3.config import plain
 from df3.lit.common import build_backbone, window_of
