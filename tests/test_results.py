@@ -54,3 +54,4 @@ def test_a_row_run_under_several_seeds_is_averaged_and_shows_its_spread():
                                                                       [label, "r={1, 2, 4, 8}", 60.0]]
     assert [r[:3] for r in report_tables(demo)["table2_fusion"][1]] == [["warp_xcorr", "yes", "0.5"],
                                                                       [label, "yes", "0"]]
+    assert [r[1] for r in report_tables(demo)["table1_main"][1]] == [label, label, "warp_xcorr"]

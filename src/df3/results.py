@@ -172,14 +172,15 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
             if not (s or m):
                 continue
             e = eff.get(method, {}) if isinstance(eff, Mapping) else {}
-            t1.append([METHOD_NAMES.get(method, method), _cfg(run, "fusion", "name", default=""),
+            t1.append([METHOD_NAMES.get(method, method), _fusion_label(run),
                        (s or {}).get("miou"), (s or {}).get("mo_miou"), (m or {}).get("miou"), (m or {}).get("mo_miou"),
                        e.get("gflops"), e.get("latency_ms"), e.get("peak_mem_mb"), e.get("params_total")])
     tables["table1_main"] = (["method", "fusion", "short mIoU", "short MO-mIoU", "mid mIoU", "mid MO-mIoU",
                               "GFLOPs", "latency (ms)", "peak mem (MB)", "params"], t1)
     # Table II: fusion modes, short-term DF³; one row per (fusion, f_T shortcut, λ_nce), so that both readings of
     # the ablation (fusion.shortcut) and the loss.lambda_nce=0 row sit in one table. Each table varies one thing:
-    # Table II takes the runs at their fusion's default radii, Table III the runs at the default loss and shortcut.
+    # Table II takes the runs at their fusion's default radii, Table III the runs at the default shortcut and at the
+    # λ_nce of the radius sweep.
     # Runs of one row under other seeds are averaged, and the row says how many and how far apart they were (the
     # spread a ranking must beat).
     order = ["concat", "attn", "warp", "xcorr", "warp_xcorr", f"warp_xcorr {PRIOR}"]
