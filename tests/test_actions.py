@@ -83,7 +83,7 @@ def test_action_off_is_the_model_before_actions():
             assert all(torch.equal(a, b) for a, b in zip(now[attn]["tensors"], other[attn]["tensors"]))
 
 
-@pytest.mark.parametrize("placement", ["queries", "fusion"])
+@pytest.mark.parametrize("placement", ["queries", "fusion", "flow"])
 @pytest.mark.parametrize("context_attention", ["joint", "frame"])
 def test_a_new_action_model_starts_as_the_observation_only_model(placement, context_attention):
     bb = tiny_backbone("dinov3", context_layer=2)
@@ -119,6 +119,8 @@ def test_action_errors_name_the_key():
         DF3Forecaster(bb, (64, 64), fusion=FUSION, action="sideways")
     with pytest.raises(ValueError, match="fusion=concat has no flow branch.*model.action=queries"):
         DF3Forecaster(bb, (64, 64), fusion={"name": "concat"}, action="fusion")
+    with pytest.raises(ValueError, match="model.action=flow .*fusion=xcorr has no flow branch"):
+        DF3Forecaster(bb, (64, 64), fusion={"name": "xcorr"}, action="flow")
     with pytest.raises(ValueError, match="model.action=off.*candidate"):
         off.rollout_candidates(ctx, torch.zeros(1, 2, 1, 2))
 
@@ -164,10 +166,36 @@ def test_a_larger_displacement_shifts_the_forecast_further():
     assert shifts == pytest.approx([2 * F.gelu(torch.tensor(d / 2)).item() for d in (0.0, 1.0, 2.0, 4.0)], abs=0.011)
 
 
+def test_the_ego_flow_field_moves_the_forecast_by_the_action_times_the_field():
+    """model.action=flow on the same constructed world: every learned flow and residual zero, the gate open, and
+    the field 0.5 cells per unit of displacement / action_scale in x at every cell: the forecast is f_T moved by
+    displacement / 2 m x 0.5 cells, exactly the flow the field and the action give, and by none at a stop."""
+    bb = tiny_backbone("dinov3", context_layer=2)
+    torch.manual_seed(0)
+    fc = DF3Forecaster(bb, (64, 256), fusion={"name": "warp", "gate_init": 30.0}, action="flow").eval()
+    h, w = fc.grid
+    with torch.no_grad():
+        for layer in (fc.fusion.warp.mlp_flow.fc1, fc.fusion.warp.mlp_flow.fc2):
+            layer.weight.zero_()
+            layer.bias.zero_()
+        fc.fusion.action.field[0, :, 0] = 0.5 / fc.fusion.action.GAIN  # dx per unit of displacement / 2 m
+    canvas = F.avg_pool2d(torch.randn(1, 64, h, w + 8), (1, 3), 1, (0, 1))
+    frames = torch.stack([canvas[..., 4 - t: 4 - t + w] for t in range(4)], 1)
+    ctx = torch.cat([torch.randn(1, 4, fc.num_prefix, 64), frames.flatten(3).transpose(2, 3)], 2)
+    last = frames[:, -1]  # [1, C, h, w]
+    for displacement in (0.0, 1.0, 3.0):
+        with torch.no_grad():
+            patch = fc(ctx, torch.tensor([[displacement, 0.0]]))[:, fc.num_prefix:].transpose(1, 2).unflatten(2, (h, w))
+        dx = displacement / 2.0 * 0.5
+        expected = warp(last, torch.tensor([dx, 0.0]).view(1, 2, 1, 1).expand(1, 2, h, w))
+        assert torch.allclose(patch, expected, atol=1e-4)  # the gate is sigmoid(30): open to float precision
+    assert not torch.allclose(expected, last, atol=1e-2)  # and 0.75 cells is a visible shift
+
+
 # --------------------------------------------------------------------------------------------------------
 # imagine before acting
 # --------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("placement", ["queries", "fusion"])
+@pytest.mark.parametrize("placement", ["queries", "fusion", "flow"])
 @pytest.mark.parametrize("context_attention", ["joint", "frame"])
 def test_k_candidate_scoring_equals_k_separate_forecasts(placement, context_attention):
     bb = tiny_backbone("dinov3", context_layer=2)

@@ -47,7 +47,7 @@ def main() -> None:
 
     def keep_flow(branch, inputs, kwargs, out):  # the flow the warp branch applied: [B, hw, 2]
         q, motion = inputs[0], inputs[2] if len(inputs) > 2 else kwargs.get("motion")
-        captured["flow"] = branch.flow(q, motion, kwargs.get("film"))
+        captured["flow"] = branch.flow(q, motion, kwargs.get("film"), kwargs.get("ego_flow"))
 
     module.forecaster.fusion.warp.register_forward_hook(keep_flow, with_kwargs=True)
     matches = ["match_future", "match_const_vel"] if args.match_radius else []

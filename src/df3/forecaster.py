@@ -13,9 +13,10 @@ numbers quoted in docs/forecaster.md (df3.bench.forecaster).
 Action conditioning (``model.action``, df3's extension; docs/actions.md): ``off`` is the paper's observation-only
 model, exactly; ``queries`` adds an embedding of the step's action (displacement m, heading change rad:
 df3.data.vehicle) to every prediction query before the terminal blocks; ``fusion`` FiLM-modulates the fusion's
-flow branch and gate with it (df3.fusion.base). Either way the action enters after the context pass, so K
+flow branch and gate with it; ``flow`` adds to the fusion's flow the ego flow the action implies, a learned field
+per cell times the action (df3.fusion.layers.EgoFlowField). Each way the action enters after the context pass, so K
 candidate actions share one context pass (``rollout_candidates``, ``forecast_candidates``), and a new action model
-starts as the observation-only one (the embedding's last layer is zero). Every entry point takes one action per
+starts as the observation-only one (the embedding's last layer, or the field, is zero). Every entry point takes one action per
 forecast step: ``forward(context, action [B, A])``, ``rollout(context, steps, actions [B, steps, A])``,
 ``forward_all(frames, actions [B, T, A])``, ``forecast_stream(state, action [B, A])``.
 """
@@ -35,7 +36,7 @@ from df3.fusion import build_fusion
 from df3.fusion.layers import ActionEmbedding
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
-ACTION_PLACEMENTS = ("off", "queries", "fusion")  # model.action: where the action of a forecast step enters
+ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow")  # model.action: where the action of a forecast step enters
 
 
 def action_placement(value) -> str:
@@ -44,7 +45,7 @@ def action_placement(value) -> str:
     if name not in ACTION_PLACEMENTS:
         raise ValueError(f"model.action={value!r}; expected one of {ACTION_PLACEMENTS} (off: observation only, the "
                          "paper; queries: an action embedding on the prediction queries; fusion: FiLM of the "
-                         "fusion's flow branch and gate)")
+                         "fusion's flow branch and gate; flow: an ego-flow field added to the fusion's flow)")
     return name
 
 
@@ -105,7 +106,7 @@ class DF3Forecaster(nn.Module):
             False (default), True (torch.compile's defaults) or a dict of torch.compile keyword arguments,
             e.g. ``{mode: max-autotune}``. The same results; what it gains is measured on a GPU only.
         action: where the action of each forecast step enters: ``off`` (default: observation only, the paper's
-            model and its state dict exactly), ``queries`` or ``fusion`` (module doc; ``ACTION_PLACEMENTS``).
+            model and its state dict exactly), ``queries``, ``fusion`` or ``flow`` (module doc; ``ACTION_PLACEMENTS``).
         action_scale: what one unit of each action component is for the embedding (metres, radians).
         action_hidden_dim: width of the action embedding's hidden layer.
     """
@@ -131,9 +132,9 @@ class DF3Forecaster(nn.Module):
         self.prediction_queries = nn.Parameter(torch.empty(self.num_tokens, dim))
         nn.init.trunc_normal_(self.prediction_queries, std=query_init_std, a=-2 * query_init_std,
                               b=2 * query_init_std)
-        action_dim = ACTION_DIM if self.action == "fusion" else 0
+        action_dim = ACTION_DIM if self.action in ("fusion", "flow") else 0
         self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context, action_dim,
-                                   action_scale)
+                                   action_scale, "field" if self.action == "flow" else "film")
         if self.action == "queries":  # built after everything else: the other parameters draw as with action=off
             self.action_embedding = ActionEmbedding(ACTION_DIM, int(action_hidden_dim), dim, action_scale)
         self.compile_options = compile_options(compile, "model.compile")
@@ -245,7 +246,7 @@ class DF3Forecaster(nn.Module):
     def _readout(self, q: torch.Tensor, context: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         # q: [B, N, C] query outputs; context: [B, T, N, C]; action: [B, A] or None -> forecast L1 tokens [B, N, C]
         P = self.num_prefix
-        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action == "fusion" else None)
+        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action in ("fusion", "flow") else None)
         return torch.cat([prefix, patch], 1)
 
     # --- forecasting -------------------------------------------------------------------------------------

@@ -129,7 +129,7 @@ class EoMTReadOutPipeline(Pipeline):
 
 class DF3Pipeline(EoMTReadOutPipeline):
     """DF³: encode all T context frames, forecast L1 tokens inside the terminal blocks + fusion, task pass.
-    With ``action`` (queries, fusion) the forecast takes the step's action (zeros: cost does not depend on it)."""
+    With ``action`` (queries, fusion, flow) the forecast takes the step's action (zeros: cost does not depend on it)."""
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)

@@ -15,12 +15,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("checkpoint", nargs="?", help="a forecasting checkpoint trained on the synthetic world")
     parser.add_argument("--labels", type=int, default=0, metavar="N",
                         help="instead: the label ceilings (label_ceilings) of the default world on N val snippets")
+    parser.add_argument("--patch", type=int, default=8,
+                        help="with --labels: the cell size in pixels (8: the shipped ViT's 16x16 cells)")
     parser.add_argument("--split", default="val")
     parser.add_argument("--horizon", default="both", choices=["short", "mid", "both"])
     parser.add_argument("--json", default=None, help="write the rows here")
     args = parser.parse_args(argv)
     if args.labels:
-        results = [label_ceilings(default_config(), args.split, args.labels, steps=k) for k in (1, 3)]
+        results = [label_ceilings(default_config(), args.split, args.labels, args.patch, steps=k) for k in (1, 3)]
         print("\n\n".join(format_label_ceilings(r) for r in results))
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=2))

@@ -22,15 +22,18 @@ def fusion_names() -> list[str]:
     return sorted(FUSIONS)
 
 
-BUILDER_KEYS = ("self", "dim", "grid", "num_prefix", "num_context", "action_dim", "action_scale")  # not config
+BUILDER_KEYS = ("self", "dim", "grid", "num_prefix", "num_context", "action_dim", "action_scale",
+                "action_mode")  # set by the forecaster, not config
 
 
 def build_fusion(cfg: Mapping | None, dim: int, grid: tuple[int, int], num_prefix: int,
-                 num_context: int = 4, action_dim: int = 0, action_scale=(2.0, 0.1)) -> ContextFusion:
+                 num_context: int = 4, action_dim: int = 0, action_scale=(2.0, 0.1),
+                 action_mode: str = "film") -> ContextFusion:
     """Build a fusion from ``{"name": ..., **hyper-parameters}`` (a dict or a DictConfig; None = warp_xcorr).
 
-    ``action_dim`` > 0 (the forecaster's ``model.action=fusion``): the variant conditions on the action of the step
-    it forecasts; only variants with a flow branch can (``supports_action``)."""
+    ``action_dim`` > 0 (the forecaster's ``model.action=fusion`` or ``flow``): the variant conditions on the action
+    of the step it forecasts, by FiLM (``action_mode="film"``) or an ego-flow field (``"field"``); only variants
+    with a flow branch can (``supports_action``)."""
     cfg = plain(DEFAULT_FUSION if cfg is None else cfg)
     name = cfg.pop("name", None)
     if name not in FUSIONS:
@@ -43,7 +46,9 @@ def build_fusion(cfg: Mapping | None, dim: int, grid: tuple[int, int], num_prefi
     if action_dim:
         if not cls.supports_action:
             able = sorted(n for n, c in FUSIONS.items() if c.supports_action)
-            raise ValueError(f"model.action=fusion conditions a fusion's flow branch and gate, but fusion={name} has no "
+            placement = "flow" if action_mode == "field" else "fusion"
+            raise ValueError(f"model.action={placement} conditions a fusion's flow branch, but fusion={name} has no "
                              f"flow branch; use fusion={' or fusion='.join(able)}, or model.action=queries")
-        cfg.update(action_dim=int(action_dim), action_scale=tuple(float(s) for s in action_scale))
+        cfg.update(action_dim=int(action_dim), action_scale=tuple(float(s) for s in action_scale),
+                   action_mode=action_mode)
     return cls(dim, tuple(grid), num_prefix, num_context, **cfg)

@@ -17,7 +17,8 @@ flow branch (``supports_action``) takes the action of the step it forecasts, ``f
 FiLM-modulates the flow MLP's hidden layer and the gate's logits with it (``ActionFiLM``, zero at init, built
 last so that every other parameter is drawn as in the observation-only variant). The flow of ego motion is, to
 first order, the camera's displacement times a per-cell field that depends on the scene's depth: the FiLM's
-gamma times the hidden layer is that product, learned.
+gamma times the hidden layer is that product, learned. ``model.action=flow`` states that product directly: a
+learned field per cell and action component (``EgoFlowField``, zero at init) times the action, added to the flow.
 """
 
 from __future__ import annotations
@@ -74,7 +75,7 @@ class ContextFusion(nn.Module):
             patch = self.fuse_patch(q_patch, context)
         elif getattr(self, "action", None) is None:
             raise ValueError(f"fusion {self.name!r} was built without action conditioning (model.action=fusion "
-                             "builds it), but forward got an action")
+                             "or flow builds it), but forward got an action")
         else:
             patch = self.fuse_patch(q_patch, context, film=self.action(action))
         prefix = self.prefix(q_prefix, context[:, -1, :P], context[:, -2, :P])

@@ -105,3 +105,31 @@ class ActionFiLM(nn.Module):
         # action: [B, A] -> {name: (gamma [B, 1, width], beta [B, 1, width])}
         parts = self.embed(action)[:, None].split([w for w in self.widths.values() for _ in (0, 1)], -1)
         return {name: (parts[2 * i], parts[2 * i + 1]) for i, name in enumerate(self.widths)}
+
+
+class EgoFlowField(nn.Module):
+    """model.action=flow: the flow a step's ego motion induces, as a learned field per cell per action component.
+
+    For a camera fixed on the vehicle, the first-order image flow of a static scene under a small ego motion is
+    the motion times a per-cell field that depends on where the cell looks (on the ground plane, exactly its
+    row and column): ``ego_flow(cell) = sum_a (a / scale_a) * F_a(cell)``. Zero at init (the conditioned model
+    starts as the observation-only one, exactly), and read as ``GAIN * F`` so that Adam, whose steps are about the
+    learning rate in the raw parameter, can reach flows of a few cells in a few hundred steps: at 10 the field
+    learned a quarter of the per-metre flow a least-squares fit to the world's true ego flow has; 200 was the best
+    of 10, 50, 200, 500, 1000 at t+3 on the embedded default (docs/actions.md, *The ego-flow field*).
+    """
+
+    GAIN = 200.0
+
+    def __init__(self, action_dim: int, grid: Sequence[int], scale: Sequence[float]):
+        super().__init__()
+        if len(scale) != action_dim or min(float(s) for s in scale) <= 0:
+            raise ValueError(f"model.action_scale={list(scale)}: expected {action_dim} positive values (one per "
+                             "action component)")
+        self.register_buffer("scale", torch.tensor([float(s) for s in scale]), persistent=False)
+        self.field = nn.Parameter(torch.zeros(action_dim, int(grid[0]) * int(grid[1]), 2))
+
+    def forward(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        # action: [B, A] -> {"ego_flow": [B, hw, 2]} in patches, (dx, dy) at the destination cell
+        a = action / self.scale.to(action)
+        return {"ego_flow": torch.einsum("ba,anc->bnc", a, self.GAIN * self.field.to(a))}

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from df3.fusion.base import ContextFusion, register_fusion
-from df3.fusion.layers import MLP, ActionFiLM, Gate, to_map, to_tokens
+from df3.fusion.layers import MLP, ActionFiLM, EgoFlowField, Gate, to_map, to_tokens
 
 
 def _normalise(coord: torch.Tensor, size: int) -> torch.Tensor:
@@ -39,6 +39,9 @@ class WarpBranch(nn.Module):
     ``motion_dim`` > 0 (df3's extension, off in the paper's formulation): the flow also reads the cross-correlation's
     historical match offsets, Delta p = P(d_hist) + MLP_flow([q_patch, d_hist]), with P starting at the
     constant-velocity prior -mean over radii of d_hist (content keeps moving as it moved from T-1 to T).
+
+    ``ego_flow`` [B, hw, 2] (model.action=flow): the flow the step's action implies for a static scene
+    (``EgoFlowField``), added to Delta p.
     """
 
     def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0, shortcut: bool = True):
@@ -52,26 +55,37 @@ class WarpBranch(nn.Module):
             with torch.no_grad():
                 self.prior.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
 
-    def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None, film=None) -> torch.Tensor:
-        # q_patch: [B, hw, C], motion: [B, hw, 2R] or None, film: MLP_flow's (gamma, beta) [B, 1, hidden] or None
-        # -> flow [B, hw, 2] = (dx, dy) in patches
+    def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None, film=None,
+             ego_flow: torch.Tensor | None = None) -> torch.Tensor:
+        # q_patch: [B, hw, C], motion: [B, hw, 2R] or None, film: MLP_flow's (gamma, beta) [B, 1, hidden] or None,
+        # ego_flow: [B, hw, 2] or None -> flow [B, hw, 2] = (dx, dy) in patches
         if self.prior is None:
-            return self.mlp_flow(q_patch, film=film)
-        return self.prior(motion) + self.mlp_flow(q_patch, motion, film=film)
+            flow = self.mlp_flow(q_patch, film=film)
+        else:
+            flow = self.prior(motion) + self.mlp_flow(q_patch, motion, film=film)
+        return flow if ego_flow is None else flow + ego_flow
 
     def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None,
-                film=None) -> torch.Tensor:
+                film=None, ego_flow: torch.Tensor | None = None) -> torch.Tensor:
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]
-        flow = self.flow(q_patch, motion, film)
+        flow = self.flow(q_patch, motion, film, ego_flow)
         warped = to_tokens(warp(to_map(last, self.grid), to_map(flow, self.grid)))
         offset = warped - q_patch
         return offset + self.mlp_warp(offset) if self.shortcut else self.mlp_warp(offset)
 
 
-def action_film(fusion: ContextFusion, action_dim: int, action_scale) -> ActionFiLM | None:
-    """The FiLM of a warp fusion's flow MLP (hidden layer) and gate (logits), or None without actions."""
+def action_film(fusion: ContextFusion, action_dim: int, action_scale,
+                action_mode: str = "film") -> ActionFiLM | EgoFlowField | None:
+    """How a warp fusion reads the step's action, or None without actions: ``film`` (model.action=fusion) the FiLM
+    of its flow MLP (hidden layer) and gate (logits); ``field`` (model.action=flow) an ego-flow field added to
+    its flow."""
     if not action_dim:
         return None
+    if action_mode == "field":
+        return EgoFlowField(action_dim, fusion.grid, action_scale)
+    if action_mode != "film":
+        raise ValueError(f"action_mode={action_mode!r}: expected 'film' (model.action=fusion) or 'field' "
+                         "(model.action=flow)")
     return ActionFiLM(action_dim, fusion.hidden_dim, {"flow": fusion.hidden_dim, "gate": fusion.dim}, action_scale)
 
 
@@ -83,16 +97,16 @@ class WarpFusion(ContextFusion):
     supports_action = True
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0,
-                 shortcut: bool = True, action_dim: int = 0, action_scale=(2.0, 0.1)):
+                 shortcut: bool = True, action_dim: int = 0, action_scale=(2.0, 0.1), action_mode: str = "film"):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.warp = WarpBranch(dim, self.grid, self.hidden_dim, shortcut=self.shortcut)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim], self.hidden_dim, dim, zero_init=True)
-        self.action = action_film(self, action_dim, action_scale)
+        self.action = action_film(self, action_dim, action_scale, action_mode)
 
     def fuse_patch(self, q_patch, context, film=None):
         # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None -> [B, hw, C]
         film = film or {}
-        m_warp = self.warp(q_patch, self.patches(context)[:, -1], film=film.get("flow"))
+        m_warp = self.warp(q_patch, self.patches(context)[:, -1], film=film.get("flow"), ego_flow=film.get("ego_flow"))
         fused = m_warp + self.mlp_fuse(m_warp) if self.shortcut else self.mlp_fuse(m_warp)
         return q_patch + self.gate(q_patch, film.get("gate")) * fused

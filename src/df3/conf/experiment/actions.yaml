@@ -1,13 +1,13 @@
 # @package _global_
-# Action-conditioned stage 2 on the embedded default (docs/actions.md): model.action=queries (below) and the demo's recipe (experiment=demo: shipped
+# Action-conditioned stage 2 on the embedded default (docs/actions.md): model.action=flow (below) and the demo's recipe (experiment=demo: shipped
 # small ViT, its stage-2 schedule and loss, frame-local context attention) with the ego's action of every step read
-# from the world's vehicle files. Pick the placement with model.action=off|queries|fusion, e.g.
+# from the world's vehicle files. Pick the placement with model.action=off|queries|fusion|flow, e.g.
 #   df3-train experiment=actions stage=forecasting model.action=fusion stage.segmenter_ckpt=<stage-1 .ckpt>
-# df3-actions (python -m df3.cli.actions) trains all three from the shipped stage 1 and measures them.
+# df3-actions (python -m df3.cli.actions) trains every placement (actions.placements) from the shipped stage 1 and measures them.
 defaults:
   - /experiment/demo
 
 data:
   actions: true
 model:
-  action: queries         # the better of the two placements measured on the embedded default (docs/actions.md, Results)
+  action: flow            # the best of the placements measured on the embedded default (docs/actions.md, Results)

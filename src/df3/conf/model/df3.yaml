@@ -7,6 +7,7 @@ query_init_std: 0.02        # truncated-normal std of the prediction queries
 compile: false              # torch.compile the terminal-block passes: true, or torch.compile kwargs, e.g. {mode: max-autotune}
 action: "off"               # df3 extension (docs/actions.md): where the ego's action per forecast step enters. off: observation only
                             # (the paper's model, exactly); queries: an action embedding added to the prediction queries; fusion:
-                            # FiLM of the fusion's flow branch and gate. Not off needs data.actions=true (the vehicle files)
+                            # FiLM of the fusion's flow branch and gate; flow: an ego-flow field (per cell, times the action) added to the
+                            # fusion's flow. Not off needs data.actions=true (the vehicle files)
 action_scale: [2.0, 0.1]    # one unit of the action embedding's input: metres of displacement, radians of heading change per step
 action_hidden_dim: 64       # width of the action embedding's hidden layer
