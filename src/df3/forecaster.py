@@ -37,6 +37,7 @@ from df3.fusion.layers import ActionEmbedding
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
 ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow")  # model.action: where the action of a forecast step enters
+FUSION_ACTION_MODES = {"fusion": "film", "flow": "field"}  # the placements the fusion reads, and how (build_fusion)
 
 
 def action_placement(value) -> str:
@@ -132,9 +133,9 @@ class DF3Forecaster(nn.Module):
         self.prediction_queries = nn.Parameter(torch.empty(self.num_tokens, dim))
         nn.init.trunc_normal_(self.prediction_queries, std=query_init_std, a=-2 * query_init_std,
                               b=2 * query_init_std)
-        action_dim = ACTION_DIM if self.action in ("fusion", "flow") else 0
-        self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context, action_dim,
-                                   action_scale, "field" if self.action == "flow" else "film")
+        self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context,
+                                   ACTION_DIM if self.action in FUSION_ACTION_MODES else 0, action_scale,
+                                   FUSION_ACTION_MODES.get(self.action, "film"))
         if self.action == "queries":  # built after everything else: the other parameters draw as with action=off
             self.action_embedding = ActionEmbedding(ACTION_DIM, int(action_hidden_dim), dim, action_scale)
         self.compile_options = compile_options(compile, "model.compile")
@@ -246,7 +247,7 @@ class DF3Forecaster(nn.Module):
     def _readout(self, q: torch.Tensor, context: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
         # q: [B, N, C] query outputs; context: [B, T, N, C]; action: [B, A] or None -> forecast L1 tokens [B, N, C]
         P = self.num_prefix
-        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action in ("fusion", "flow") else None)
+        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action in FUSION_ACTION_MODES else None)
         return torch.cat([prefix, patch], 1)
 
     # --- forecasting -------------------------------------------------------------------------------------

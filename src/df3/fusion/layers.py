@@ -64,6 +64,14 @@ class Gate(nn.Module):
         return torch.sigmoid(logits)
 
 
+def action_scale(action_dim: int, scale: Sequence[float]) -> torch.Tensor:
+    """``model.action_scale`` checked: one positive value per action component -> [A]."""
+    if len(scale) != action_dim or min(float(s) for s in scale) <= 0:
+        raise ValueError(f"model.action_scale={list(scale)}: expected {action_dim} positive values (one per "
+                         "action component)")
+    return torch.tensor([float(s) for s in scale])
+
+
 class ActionEmbedding(nn.Module):
     """One action per forecast step [B, A] (displacement m, heading change rad: df3.data.vehicle) -> [B, out_dim].
 
@@ -74,10 +82,7 @@ class ActionEmbedding(nn.Module):
 
     def __init__(self, action_dim: int, hidden_dim: int, out_dim: int, scale: Sequence[float]):
         super().__init__()
-        if len(scale) != action_dim or min(float(s) for s in scale) <= 0:
-            raise ValueError(f"model.action_scale={list(scale)}: expected {action_dim} positive values (one per "
-                             "action component)")
-        self.register_buffer("scale", torch.tensor([float(s) for s in scale]), persistent=False)
+        self.register_buffer("scale", action_scale(action_dim, scale), persistent=False)
         self.fc1 = nn.Linear(action_dim, hidden_dim)
         self.act = nn.GELU()
         self.fc2 = nn.Linear(hidden_dim, out_dim)
@@ -123,10 +128,7 @@ class EgoFlowField(nn.Module):
 
     def __init__(self, action_dim: int, grid: Sequence[int], scale: Sequence[float]):
         super().__init__()
-        if len(scale) != action_dim or min(float(s) for s in scale) <= 0:
-            raise ValueError(f"model.action_scale={list(scale)}: expected {action_dim} positive values (one per "
-                             "action component)")
-        self.register_buffer("scale", torch.tensor([float(s) for s in scale]), persistent=False)
+        self.register_buffer("scale", action_scale(action_dim, scale), persistent=False)
         self.field = nn.Parameter(torch.zeros(action_dim, int(grid[0]) * int(grid[1]), 2))
 
     def forward(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
