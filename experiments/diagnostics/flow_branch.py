@@ -15,16 +15,15 @@ import json
 import math
 
 import torch
+from common import load_val
 from torch.utils.data import DataLoader
 
-from df3.ceiling import cell_flows, snippet_index
+from df3.ceiling import cell_flows
 from df3.data import synthetic
-from df3.data.cityscapes import CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
 from df3.fusion.warp import warp
 from df3.fusion.xcorr import local_soft_match
-from df3.lit.checkpoint import load_forecasting
 from df3.metrics import SegmentationMetrics
 
 
@@ -33,16 +32,8 @@ def main() -> None:
     parser.add_argument("checkpoint")
     parser.add_argument("--match-radius", type=int, default=0)
     args = parser.parse_args()
-    module, _ = load_forecasting(args.checkpoint)
-    module.eval()
-    cfg = module.run_config["data"]
-    world = synthetic.SyntheticCityConfig.from_dict(cfg["synthetic"])
-    snippets = snippet_index(world)
-    ds = CityscapesSequences(cfg["root"], "val", "eval", horizon="short", image_size=cfg["image_size"],
-                             num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False,
-                             actions=bool(cfg.get("actions")))
+    module, world, snippets, ds, grid = load_val(args.checkpoint, "short")
     patch, P = module.backbone.patch_size, module.backbone.num_prefix_tokens
-    grid = (ds.image_size[0] // patch, ds.image_size[1] // patch)
     captured = {}
 
     def keep_flow(branch, inputs, kwargs, out):  # the flow the warp branch applied: [B, hw, 2]
