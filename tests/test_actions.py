@@ -195,12 +195,14 @@ def test_the_ego_flow_field_moves_the_forecast_by_the_action_times_the_field():
 # --------------------------------------------------------------------------------------------------------
 # imagine before acting
 # --------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("placement", ["queries", "fusion", "flow"])
+@pytest.mark.parametrize("placement,rollout_warp", [("queries", "chain"), ("fusion", "chain"), ("flow", "chain"),
+                                                    ("flow", "anchor")])
 @pytest.mark.parametrize("context_attention", ["joint", "frame"])
-def test_k_candidate_scoring_equals_k_separate_forecasts(placement, context_attention):
+def test_k_candidate_scoring_equals_k_separate_forecasts(placement, rollout_warp, context_attention):
     bb = tiny_backbone("dinov3", context_layer=2)
     torch.manual_seed(3)
-    fc = DF3Forecaster(bb, (64, 64), fusion=FUSION, context_attention=context_attention, action=placement).eval()
+    fc = DF3Forecaster(bb, (64, 64), fusion=FUSION, context_attention=context_attention, action=placement,
+                       rollout_warp=rollout_warp).eval()
     with torch.no_grad():
         for p in fc.trainable_parameters():
             p.add_(0.05 * torch.randn_like(p))

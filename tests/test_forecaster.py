@@ -132,6 +132,39 @@ def test_rollout_is_autoregressive_and_leaves_its_input_alone():
     assert torch.allclose(out[:, 1], f2, atol=1e-5)
 
 
+def test_an_anchored_rollout_warps_the_observed_frame_and_equals_chain_at_t1():
+    """model.rollout_warp=anchor: the same weights give the same first step; later steps differ from the chained
+    rollout only in what the warp samples (the observed f_T, by the composed flow)."""
+    from df3.fusion.warp import WarpAnchor
+
+    chain = forecaster(fusion={"name": "warp_xcorr", "radii": [1, 2], "flow_from_xcorr": True})
+    anchored = forecaster(fusion={"name": "warp_xcorr", "radii": [1, 2], "flow_from_xcorr": True})
+    anchored.rollout_warp = "anchor"
+    ctx = context_of(chain)
+    with torch.no_grad():
+        a, c = anchored.rollout(ctx, 3), chain.rollout(ctx, 3)
+        assert torch.allclose(a[:, 0], c[:, 0], atol=1e-6) and not torch.allclose(a[:, 1], c[:, 1], atol=1e-3)
+        # step 2 by hand: the chained model's pass on [context[1:], step 1], its warp given the rollout's anchor
+        anchor = WarpAnchor()
+        anchored.fusion.warp(*_warp_inputs(anchored, ctx), anchor=anchor)  # step 1 fills the anchor
+        second = torch.cat([ctx[:, 1:], a[:, :1]], 1)
+        q, _ = anchored.structured_pass(second)
+        by_hand = anchored._readout(q, second, anchor=anchor)
+    assert torch.allclose(by_hand, a[:, 1], atol=1e-5)
+    with pytest.raises(ValueError, match="rollout_warp=anchor: fusion='concat' has no warp branch"):
+        DF3Forecaster(chain.backbone, chain.image_size, fusion={"name": "concat"}, rollout_warp="anchor")
+    with pytest.raises(ValueError, match="model.rollout_warp='last'"):
+        DF3Forecaster(chain.backbone, chain.image_size, rollout_warp="last")
+
+
+def _warp_inputs(fc: DF3Forecaster, ctx: torch.Tensor) -> tuple:
+    """What step 1's warp branch reads from a context: (queries' patch outputs, f_T patches, match offsets)."""
+    q, _ = fc.structured_pass(ctx)
+    P = fc.num_prefix
+    frames = ctx[:, :, P:]
+    return q[:, P:], frames[:, -1], fc.fusion.xcorr(frames[:, -1], frames[:, -2])[1]
+
+
 @pytest.mark.parametrize("context_attention", ["joint", "frame", "causal"])
 def test_forward_all_is_causal_and_exact_in_frame_and_causal_mode(context_attention):
     fc = forecaster(context_attention)

@@ -34,8 +34,10 @@ from df3.backbone import FrozenViT, param_count
 from df3.data.vehicle import ACTION_DIM, ACTION_NAMES
 from df3.fusion import build_fusion
 from df3.fusion.layers import ActionEmbedding
+from df3.fusion.warp import WarpAnchor
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
+ROLLOUT_WARPS = ("chain", "anchor")  # model.rollout_warp: what a rollout step's warp samples (DF3Forecaster)
 ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow")  # model.action: where the action of a forecast step enters
 FUSION_ACTION_MODES = {"fusion": "film", "flow": "field"}  # the placements the fusion reads, and how (build_fusion)
 
@@ -110,14 +112,23 @@ class DF3Forecaster(nn.Module):
             model and its state dict exactly), ``queries``, ``fusion`` or ``flow`` (module doc; ``ACTION_PLACEMENTS``).
         action_scale: what one unit of each action component is for the embedding (metres, radians).
         action_hidden_dim: width of the action embedding's hidden layer.
+        rollout_warp: what the warp of rollout step k > 1 samples: ``chain`` (default, the paper's autoregression:
+            the frame forecast at step k - 1, by that step's flow) or ``anchor`` (df3's extension: the last
+            observed frame, by the flows of steps 1..k composed, ``WarpAnchor``; one bilinear resample of an
+            observed frame per forecast instead of one per step). The same model at t+1; needs a fusion with a
+            warp branch (warp, warp_xcorr).
     """
 
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
                  fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02,
                  compile: bool | Mapping = False, action: str = "off", action_scale: tuple[float, ...] = (2.0, 0.1),
-                 action_hidden_dim: int = 64):
+                 action_hidden_dim: int = 64, rollout_warp: str = "chain"):
         super().__init__()
         self.action = action_placement(action)
+        if rollout_warp not in ROLLOUT_WARPS:
+            raise ValueError(f"model.rollout_warp={rollout_warp!r}; expected one of {ROLLOUT_WARPS} (chain: each "
+                             "step warps the previous forecast; anchor: the last observed frame by the composed flow)")
+        self.rollout_warp = rollout_warp
         if context_attention not in CONTEXT_ATTENTION:
             raise ValueError(f"model.context_attention={context_attention!r}; expected one of {CONTEXT_ATTENTION}")
         if num_context < 2:
@@ -136,6 +147,9 @@ class DF3Forecaster(nn.Module):
         self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context,
                                    ACTION_DIM if self.action in FUSION_ACTION_MODES else 0, action_scale,
                                    FUSION_ACTION_MODES.get(self.action, "film"))
+        if self.rollout_warp == "anchor" and not self.fusion.supports_anchor:
+            raise ValueError(f"model.rollout_warp=anchor: fusion={self.fusion.name!r} has no warp branch to anchor "
+                             "(use warp or warp_xcorr, or model.rollout_warp=chain)")
         if self.action == "queries":  # built after everything else: the other parameters draw as with action=off
             self.action_embedding = ActionEmbedding(ACTION_DIM, int(action_hidden_dim), dim, action_scale)
         self.compile_options = compile_options(compile, "model.compile")
@@ -244,10 +258,13 @@ class DF3Forecaster(nn.Module):
         kvs = self.context_kvs(context.flatten(1, 2), context.shape[1], self.context_attention, states)
         return self.query_pass(kvs, context.shape[0], action), states
 
-    def _readout(self, q: torch.Tensor, context: torch.Tensor, action: torch.Tensor | None = None) -> torch.Tensor:
-        # q: [B, N, C] query outputs; context: [B, T, N, C]; action: [B, A] or None -> forecast L1 tokens [B, N, C]
+    def _readout(self, q: torch.Tensor, context: torch.Tensor, action: torch.Tensor | None = None,
+                 anchor: WarpAnchor | None = None) -> torch.Tensor:
+        # q: [B, N, C] query outputs; context: [B, T, N, C]; action: [B, A] or None; anchor: the rollout's warp state
+        # (model.rollout_warp=anchor) or None -> forecast L1 tokens [B, N, C]
         P = self.num_prefix
-        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action in FUSION_ACTION_MODES else None)
+        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action in FUSION_ACTION_MODES else None,
+                                    anchor)
         return torch.cat([prefix, patch], 1)
 
     # --- forecasting -------------------------------------------------------------------------------------
@@ -295,9 +312,14 @@ class DF3Forecaster(nn.Module):
             self.stream_push(state, context[:, t])
         return self.rollout_stream(state, steps, actions)
 
+    def new_anchor(self) -> WarpAnchor | None:
+        """An empty warp state for one rollout (model.rollout_warp=anchor), or None (chain)."""
+        return WarpAnchor() if self.rollout_warp == "anchor" else None
+
     def rollout_stream(self, state: StreamingContext, steps: int, actions: torch.Tensor | None = None) -> torch.Tensor:
         """``rollout`` from the stream's last T frames -> [B, steps, N, C], on a copy of the stream: the stream
-        keeps only the frames pushed into it. ``actions`` [B, steps, A] (when conditioned)."""
+        keeps only the frames pushed into it. ``actions`` [B, steps, A] (when conditioned). With
+        model.rollout_warp=anchor every step's warp samples the stream's last frame by the composed flow."""
         if not state.ready:
             raise ValueError(f"rollout_stream: the stream holds {len(state.frames)} frame(s), the forecaster "
                              f"needs model.num_context={self.num_context}")
@@ -305,9 +327,9 @@ class DF3Forecaster(nn.Module):
             raise ValueError(f"rollout steps={steps}: expected >= 1")
         self._check_action(actions, (state.frames[-1].shape[0], steps), "rollout_stream(state, steps, actions)")
         branch = replace(state, frames=list(state.frames), kv=list(state.kv))
-        forecasts = []
+        forecasts, anchor = [], self.new_anchor()
         for step in range(steps):
-            forecasts.append(self.forecast_stream(branch, None if actions is None else actions[:, step]))
+            forecasts.append(self._forecast(branch, None if actions is None else actions[:, step], anchor))
             if step < steps - 1:
                 self.stream_push(branch, forecasts[-1])
         return torch.stack(forecasts, 1)
@@ -352,13 +374,14 @@ class DF3Forecaster(nn.Module):
             kvs = list(self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention))
         rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731  [B, ...] -> [B*K, ...]
         q = self.query_pass([ContextKV(rep(kv.k), rep(kv.v)) for kv in kvs], B * K, flat[:, 0])
-        forecasts = [self._readout(q, rep(context), flat[:, 0])]
+        anchor = self.new_anchor()
+        forecasts = [self._readout(q, rep(context), flat[:, 0], anchor)]
         if steps > 1:
             branch = StreamingContext(self.num_context, self.context_attention, [rep(f) for f in state.frames],
                                       [[ContextKV(rep(kv.k), rep(kv.v)) for kv in frame] for frame in state.kv])
             for step in range(1, steps):
                 self.stream_push(branch, forecasts[-1])
-                forecasts.append(self.forecast_stream(branch, flat[:, step]))
+                forecasts.append(self._forecast(branch, flat[:, step], anchor))
         return torch.stack(forecasts, 1).unflatten(0, (B, K))
 
     def forward_all(self, frames: torch.Tensor, actions: torch.Tensor | None = None,
@@ -417,6 +440,11 @@ class DF3Forecaster(nn.Module):
     def forecast_stream(self, state: StreamingContext, action: torch.Tensor | None = None) -> torch.Tensor:
         """Forecast the frame after the stream's last T frames -> [B, N, C]; equals ``forward(state.context())``
         (``action`` [B, A]: the step's, when conditioned)."""
+        return self._forecast(state, action)
+
+    def _forecast(self, state: StreamingContext, action: torch.Tensor | None = None,
+                  anchor: WarpAnchor | None = None) -> torch.Tensor:
+        """``forecast_stream`` as one step of a rollout whose warp state is ``anchor`` (None: warp the last frame)."""
         if not state.ready:
             raise ValueError(f"forecast_stream: the stream holds {len(state.frames)} frame(s), the forecaster "
                              f"needs model.num_context={self.num_context}")
@@ -426,7 +454,7 @@ class DF3Forecaster(nn.Module):
             kvs = state.joined_kv()
         else:
             kvs = self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention)
-        return self._readout(self.query_pass(kvs, context.shape[0], action), context, action)
+        return self._readout(self.query_pass(kvs, context.shape[0], action), context, action, anchor)
 
     # --- parameters --------------------------------------------------------------------------------------
     def trainable_parameters(self) -> list[nn.Parameter]:
@@ -438,5 +466,5 @@ class DF3Forecaster(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"grid={self.grid}, num_context={self.num_context}, context_attention={self.context_attention}, "
-                f"fusion={self.fusion.name}, action={self.action}, trainable={self.num_trainable_parameters()}, "
+                f"fusion={self.fusion.name}, action={self.action}, rollout_warp={self.rollout_warp}, trainable={self.num_trainable_parameters()}, "
                 f"backbone={param_count(self.backbone)}")

@@ -55,6 +55,7 @@ class ContextFusion(nn.Module):
 
     name: str = "base"
     supports_action: bool = False  # model.action=fusion: the variant conditions its flow branch and gate
+    supports_anchor: bool = False  # model.rollout_warp=anchor: the variant's warp can sample a rollout's observed frame
 
     def __init__(self, dim: int, grid: tuple[int, int], num_prefix: int, num_context: int,
                  hidden_dim: int | None = None, shortcut: bool = True):
@@ -67,17 +68,23 @@ class ContextFusion(nn.Module):
         self.prefix = PrefixExtrapolator(dim, self.hidden_dim)
 
     def forward(self, q_patch: torch.Tensor, q_prefix: torch.Tensor, context: torch.Tensor,
-                action: torch.Tensor | None = None):
-        # q_patch: [B, hw, C]; q_prefix: [B, P, C]; context: [B, T, N, C]; action: [B, A] or None
-        # -> patch [B, hw, C], prefix [B, P, C]
+                action: torch.Tensor | None = None, anchor=None):
+        # q_patch: [B, hw, C]; q_prefix: [B, P, C]; context: [B, T, N, C]; action: [B, A] or None; anchor: a
+        # rollout's df3.fusion.warp.WarpAnchor (model.rollout_warp=anchor) or None -> patch [B, hw, C], prefix [B, P, C]
         P = self.num_prefix
+        extra = {}
+        if anchor is not None:
+            if not self.supports_anchor:
+                raise ValueError(f"fusion {self.name!r} has no warp branch to anchor (model.rollout_warp=anchor needs "
+                                 "warp or warp_xcorr)")
+            extra["anchor"] = anchor
         if action is None:
-            patch = self.fuse_patch(q_patch, context)
+            patch = self.fuse_patch(q_patch, context, **extra)
         elif getattr(self, "action", None) is None:
             raise ValueError(f"fusion {self.name!r} was built without action conditioning (model.action=fusion "
                              "or flow builds it), but forward got an action")
         else:
-            patch = self.fuse_patch(q_patch, context, film=self.action(action))
+            patch = self.fuse_patch(q_patch, context, film=self.action(action), **extra)
         prefix = self.prefix(q_prefix, context[:, -1, :P], context[:, -2, :P])
         return patch, prefix
 

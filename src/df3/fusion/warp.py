@@ -8,6 +8,10 @@ constant flow of one patch to the right (dx = +1) moves the map one patch to the
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -30,6 +34,23 @@ def warp(fmap: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     return F.grid_sample(fmap, grid.to(fmap.dtype), mode="bilinear", padding_mode="border", align_corners=True)
 
 
+@dataclass
+class WarpAnchor:
+    """A rollout's warp state (``model.rollout_warp=anchor``, df3's extension): the last *observed* frame's patch
+    tokens [B, hw, C] and the flow composed from it to the frame forecast last [B, hw, 2]. Empty at the first step;
+    the warp branch fills and updates it in place, so that step k samples the observed frame once, by the motion of
+    k steps, instead of resampling its own previous forecast (a bilinear resample per step blurs a rollout)."""
+
+    tokens: torch.Tensor | None = None
+    flow: torch.Tensor | None = None
+
+    def compose(self, step_flow: torch.Tensor, grid: tuple[int, int]) -> torch.Tensor:
+        """The flow from the anchor frame to this step's: total(x) = step(x) + before(x - step(x)), [B, hw, 2]."""
+        if self.flow is None:
+            return step_flow
+        return step_flow + to_tokens(warp(to_map(self.flow, grid), to_map(step_flow, grid)))
+
+
 class WarpBranch(nn.Module):
     """Delta p = MLP_flow(q_patch); M_warp = MLP_warp(warp(f_T, Delta p) - q_patch), MLP_warp(x) = x + mlp(x).
 
@@ -42,7 +63,12 @@ class WarpBranch(nn.Module):
 
     ``ego_flow`` [B, hw, 2] (model.action=flow): the flow the step's action implies for a static scene
     (``EgoFlowField``), added to Delta p.
+
+    ``recorded``: a list while ``record_flows`` runs, to which every forward appends the flow it applied [B, hw, 2]
+    (what ``loss.lambda_flow`` supervises); None otherwise.
     """
+
+    recorded: list[torch.Tensor] | None = None
 
     def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0, shortcut: bool = True):
         super().__init__()
@@ -66,12 +92,35 @@ class WarpBranch(nn.Module):
         return flow if ego_flow is None else flow + ego_flow
 
     def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None,
-                film=None, ego_flow: torch.Tensor | None = None) -> torch.Tensor:
-        # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]
+                film=None, ego_flow: torch.Tensor | None = None, anchor: WarpAnchor | None = None) -> torch.Tensor:
+        # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]. anchor (model.rollout_warp=anchor):
+        # warp the anchor's observed frame by the composed flow instead of `last`, and update the anchor
         flow = self.flow(q_patch, motion, film, ego_flow)
+        if self.recorded is not None:
+            self.recorded.append(flow)
+        if anchor is not None:
+            if anchor.tokens is None:
+                anchor.tokens = last
+            anchor.flow = anchor.compose(flow, self.grid)
+            last, flow = anchor.tokens, anchor.flow
         warped = to_tokens(warp(to_map(last, self.grid), to_map(flow, self.grid)))
         offset = warped - q_patch
         return offset + self.mlp_warp(offset) if self.shortcut else self.mlp_warp(offset)
+
+
+@contextlib.contextmanager
+def record_flows(module: nn.Module) -> Iterator[list[torch.Tensor]]:
+    """Within the block, every ``WarpBranch`` of ``module`` appends the flow it applies, in call order, to the
+    yielded list ([B, hw, 2] each, with their graph). A module without a warp branch records nothing."""
+    branches = [m for m in module.modules() if isinstance(m, WarpBranch)]
+    flows: list[torch.Tensor] = []
+    for branch in branches:
+        branch.recorded = flows
+    try:
+        yield flows
+    finally:
+        for branch in branches:
+            branch.recorded = None
 
 
 def action_film(fusion: ContextFusion, action_dim: int, action_scale,
@@ -95,6 +144,7 @@ class WarpFusion(ContextFusion):
     mlp(x), and MLP_warp without its identity path)."""
 
     supports_action = True
+    supports_anchor = True
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0,
                  shortcut: bool = True, action_dim: int = 0, action_scale=(2.0, 0.1), action_mode: str = "film"):
@@ -104,9 +154,11 @@ class WarpFusion(ContextFusion):
         self.mlp_fuse = MLP([dim], self.hidden_dim, dim, zero_init=True)
         self.action = action_film(self, action_dim, action_scale, action_mode)
 
-    def fuse_patch(self, q_patch, context, film=None):
-        # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None -> [B, hw, C]
+    def fuse_patch(self, q_patch, context, film=None, anchor=None):
+        # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None; anchor: WarpAnchor or None
+        # -> [B, hw, C]
         film = film or {}
-        m_warp = self.warp(q_patch, self.patches(context)[:, -1], film=film.get("flow"), ego_flow=film.get("ego_flow"))
+        m_warp = self.warp(q_patch, self.patches(context)[:, -1], film=film.get("flow"), ego_flow=film.get("ego_flow"),
+                           anchor=anchor)
         fused = m_warp + self.mlp_fuse(m_warp) if self.shortcut else self.mlp_fuse(m_warp)
         return q_patch + self.gate(q_patch, film.get("gate")) * fused

@@ -27,6 +27,7 @@ class WarpXcorrFusion(ContextFusion):
     logits (model.action=fusion) or adds its ego-flow field to the flow (model.action=flow; df3.fusion.base)."""
 
     supports_action = True
+    supports_anchor = True
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
                  radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0,
@@ -41,12 +42,13 @@ class WarpXcorrFusion(ContextFusion):
         self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)
         self.action = action_film(self, action_dim, action_scale, action_mode)
 
-    def fuse_patch(self, q_patch, context, film=None):
-        # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None -> [B, hw, C]
+    def fuse_patch(self, q_patch, context, film=None, anchor=None):
+        # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None; anchor: WarpAnchor or None
+        # (model.rollout_warp=anchor: the warp samples the rollout's observed frame) -> [B, hw, C]
         film = film or {}
         frames = self.patches(context)
         m_xcorr, offsets = self.xcorr(frames[:, -1], frames[:, -2])
         m_warp = self.warp(q_patch, frames[:, -1], offsets if self.flow_from_xcorr else None, film=film.get("flow"),
-                           ego_flow=film.get("ego_flow"))
+                           ego_flow=film.get("ego_flow"), anchor=anchor)
         fused = self.mlp_fuse(m_warp, m_xcorr)
         return q_patch + self.gate(q_patch, film.get("gate")) * (m_warp + fused if self.shortcut else fused)

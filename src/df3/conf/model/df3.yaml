@@ -11,3 +11,6 @@ action: "off"               # df3 extension (docs/actions.md): where the ego's a
                             # fusion's flow. Not off needs data.actions=true (the vehicle files)
 action_scale: [2.0, 0.1]    # one unit of the action embedding's input: metres of displacement, radians of heading change per step
 action_hidden_dim: 64       # width of the action embedding's hidden layer
+rollout_warp: chain         # df3 extension: what rollout step k > 1 warps. chain: the step-(k-1) forecast (the paper's autoregression);
+                            # anchor: the last observed frame, by the flows of steps 1..k composed (one resample, not k;
+                            # needs fusion warp or warp_xcorr; docs/forecaster.md, *The rollout*)
