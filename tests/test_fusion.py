@@ -233,48 +233,6 @@ def test_flow_from_xcorr_starts_at_the_constant_velocity_prior():
     assert torch.allclose(flow[:, :, 1:], torch.tensor([1.0, 0.0]).expand_as(flow[:, :, 1:]), atol=1e-3)
 
 
-# --- the flow objective (loss.lambda_flow) ----------------------------------------------------------------
-
-
-def test_match_flow_measures_a_known_motion_and_trusts_only_distinct_cells():
-    """The teacher of loss.lambda_flow: a known motion of the content from f_T to f_{T+1} comes out as the warp's
-    flow (destination convention), and a uniform window gets no confidence."""
-    from df3.fusion.xcorr import match_flow
-
-    tokens = lambda m: m.flatten(2).transpose(1, 2)  # noqa: E731
-    last, before = _shifted_pair((1, -2), c=32)  # content moved by (dy, dx) = (+1, -2) from `before` to `last`
-    flow, confidence = match_flow(tokens(last), tokens(before), (12, 12), radius=2, tau=0.01)
-    flow, confidence = flow.unflatten(1, (12, 12)), confidence.unflatten(1, (12, 12))
-    inner = flow[:, 1:, :-2]  # cells whose source lies inside the grid
-    assert torch.allclose(inner, torch.tensor([-2.0, 1.0]).expand_as(inner), atol=1e-3)
-    moved = warp(before, flow.permute(0, 3, 1, 2))  # warping by the measured flow gives the later frame
-    assert torch.allclose(moved[:, :, 1:, :-2], last[:, :, 1:, :-2], atol=1e-3)
-    assert (confidence[:, 1:, :-2] > 0.5).all()
-    uniform = torch.ones(1, 144, 32)
-    _, none = match_flow(uniform, uniform, (12, 12))
-    assert none.abs().max() < 1e-5
-
-
-def test_record_flows_keeps_the_applied_flow_inside_the_block_only():
-    from df3.fusion.warp import record_flows
-
-    fusion = build_fusion({"name": "warp_xcorr", "flow_from_xcorr": True}, 16, (4, 6), 1, 4)
-    with torch.no_grad():
-        fusion.warp.mlp_flow.fc2.bias.copy_(torch.tensor([0.5, -0.25]))
-    q, context = torch.randn(2, 25, 16), torch.randn(2, 4, 25, 16)
-    with record_flows(fusion) as flows:
-        fusion(q[:, 1:], q[:, :1], context)
-        fusion(q[:, 1:], q[:, :1], context)
-    assert len(flows) == 2 and flows[0].shape == (2, 24, 2) and flows[0].requires_grad
-    _, offsets = fusion.xcorr(context[:, -1, 1:], context[:, -2, 1:])
-    assert torch.allclose(flows[0], fusion.warp.flow(q[:, 1:], offsets))
-    fusion(q[:, 1:], q[:, :1], context)
-    assert len(flows) == 2 and fusion.warp.recorded is None  # nothing is kept outside the block
-    with record_flows(build_fusion({"name": "concat"}, 16, (4, 6), 1, 4)) as none:
-        pass
-    assert none == []
-
-
 # --- model.rollout_warp=anchor -------------------------------------------------------------------------------
 
 

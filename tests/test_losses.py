@@ -85,21 +85,3 @@ def test_task_distillation_is_zero_on_the_teacher_and_pulls_the_student_towards_
         assert FeatureLoss.task_distillation((student - 0.05 * student.grad).clamp(min=0), teacher) < kl
     with pytest.raises(ValueError, match="lambda_task=-1"):
         FeatureLoss(5, lambda_task=-1)
-
-
-def test_flow_matching_is_zero_at_the_measured_flow_and_pulls_towards_it():
-    from df3.fusion.xcorr import match_flow
-
-    g = torch.Generator().manual_seed(0)
-    big = 10 * torch.randn(1, 32, 10, 12, generator=g)
-    last, target = big[:, :, 1:9, 1:11], big[:, :, 1:9, :10]  # content moved one cell right: flow (+1, 0)
-    tokens = lambda m: m.flatten(2).transpose(1, 2)  # noqa: E731
-    loss = FeatureLoss(0, lambda_flow=1.0, flow_radius=2, flow_tau=0.01)
-    teacher, _ = match_flow(tokens(target), tokens(last), (8, 10), 2, 0.01)
-    assert loss.flow_matching(teacher, tokens(target), tokens(last), (8, 10)) < 1e-8
-    flow = torch.zeros(1, 80, 2, requires_grad=True)
-    value = loss.flow_matching(flow, tokens(target), tokens(last), (8, 10))
-    value.backward()
-    assert value > 0.1 and (flow.grad.unflatten(1, (8, 10))[:, :, 1:, 0] < 0).all()  # descent moves dx up, to +1
-    with pytest.raises(ValueError, match="lambda_flow=-1"):
-        FeatureLoss(0, lambda_flow=-1)

@@ -178,7 +178,7 @@ def test_same_seed_same_metrics(tmp_path, data_dir):
     assert a["val/miou"] == b["val/miou"] and a["train/loss"] == b["train/loss"]
 
 
-def test_rollout_task_distillation_and_flow_matching_training_and_their_key_checks(tmp_path, data_dir, seg_ckpt, monkeypatch):
+def test_rollout_and_task_distillation_training_and_their_key_checks(tmp_path, data_dir, seg_ckpt, monkeypatch):
     from df3.forecaster import DF3Forecaster
 
     calls, original = [], DF3Forecaster.rollout
@@ -187,7 +187,7 @@ def test_rollout_task_distillation_and_flow_matching_training_and_their_key_chec
                         or original(self, context, steps, *actions))
     cfg = compose_train(["stage=forecasting", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
                          f"stage.segmenter_ckpt={seg_ckpt}", "loss.supervise=rollout", "data.num_targets=3",
-                         "loss.lambda_task=0.5", "loss.lambda_flow=0.5",
+                         "loss.lambda_task=0.5",
                          "data.train_strides=[2,3]", "trainer.max_steps=2", "data.val_sets=[eval_mid]",
                          "stage.monitor=val/mid/df3/feature_cos"])
     out = train(cfg)
@@ -196,14 +196,12 @@ def test_rollout_task_distillation_and_flow_matching_training_and_their_key_chec
     dm.setup("fit")
     assert next(iter(dm.train_dataloader()))["target_frames"].shape[1] == 3
     logged = (tmp_path / "csv" / "metrics.csv").read_text().splitlines()[0].split(",")
-    assert "train/task" in logged and "train/flow" in logged
+    assert "train/task" in logged
     bad = ["stage=forecasting", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path / 'bad'}"]
     with pytest.raises(ValueError, match="loss.supervise='rollout' with data.num_targets=1"):
         train(compose_train([*bad, "loss.supervise=rollout"]))
     with pytest.raises(ValueError, match="loss.lambda_task=0.5 reads .* set stage.segmenter_ckpt"):
         train(compose_train([*bad, "loss.lambda_task=0.5"]))
-    with pytest.raises(ValueError, match="loss.lambda_flow=1.0 supervises the warp branch's flow, but fusion='concat'"):
-        train(compose_train([*bad, "loss.lambda_flow=1", "fusion=concat", "trainer.max_steps=1"]))
 
 
 def test_nan_loss_stops_with_step_and_keeps_last_good_checkpoint(tmp_path, data_dir):

@@ -16,8 +16,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from df3.fusion.xcorr import match_flow
-
 SUPERVISE = ("last", "all", "rollout")
 
 
@@ -30,10 +28,6 @@ class FeatureLoss(nn.Module):
             itself is df3's reading, see ``info_nce``).
         nce_temperature: softmax temperature of the InfoNCE logits (cosine / temperature).
         huber_delta: where the Huber loss turns from quadratic to linear.
-        lambda_flow: weight of ``flow_matching`` (df3's extension, 0 = the paper): the flow the warp branch applied
-            against the flow a local match of the true next frame to the frame it warps measures (``flow_radius``,
-            ``flow_tau``: that match's window radius in patches and softmax temperature), added by the training
-            loop, which records the applied flows (df3.fusion.warp.record_flows).
         lambda_task: weight of ``task_distillation`` (df3's extension, 0 = the paper's feature-only objective),
             added by the training loop, which holds the frozen segmenter (``stage.segmenter_ckpt``).
         supervise: ``last`` (the forecast of frame T+1 only: ``forecaster(context)``), ``all`` (the paper's Eq. 8,
@@ -47,7 +41,7 @@ class FeatureLoss(nn.Module):
 
     def __init__(self, num_prefix_tokens: int, lambda_huber: float = 0.5, lambda_nce: float = 0.5,
                  nce_temperature: float = 0.1, huber_delta: float = 1.0, supervise: str = "last",
-                 lambda_task: float = 0.0, lambda_flow: float = 0.0, flow_radius: int = 2, flow_tau: float = 0.03):
+                 lambda_task: float = 0.0):
         super().__init__()
         if supervise not in SUPERVISE:
             raise ValueError(f"loss.supervise={supervise!r}; expected one of {SUPERVISE}")
@@ -60,10 +54,6 @@ class FeatureLoss(nn.Module):
         if lambda_task < 0:
             raise ValueError(f"loss.lambda_task={lambda_task}: expected >= 0")
         self.lambda_task = float(lambda_task)
-        if lambda_flow < 0 or flow_radius < 1 or flow_tau <= 0:
-            raise ValueError(f"loss.lambda_flow={lambda_flow}, loss.flow_radius={flow_radius}, loss.flow_tau={flow_tau}: "
-                             "expected lambda_flow >= 0, a radius >= 1 (patches) and a temperature > 0")
-        self.lambda_flow, self.flow_radius, self.flow_tau = float(lambda_flow), int(flow_radius), float(flow_tau)
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
         # pred, target: [B, N, C] or [B, K, N, C] (K supervised steps, flattened into the batch)
@@ -91,22 +81,6 @@ class FeatureLoss(nn.Module):
         log_s = F.log_softmax(torch.log(student + eps), dim=1)
         log_t = F.log_softmax(torch.log(teacher + eps), dim=1)
         return (log_t.exp() * (log_t - log_s)).sum(1).mean()
-
-    def flow_matching(self, flow: torch.Tensor, target: torch.Tensor, last: torch.Tensor,
-                      grid: tuple[int, int]) -> torch.Tensor:
-        """The applied flow against the flow the true frames measure (df3's extension, ``lambda_flow``).
-
-        flow: [M, hw, 2] what the warp branch applied to ``last``; target, last: [M, hw, C] the true patch tokens of
-        the frame forecast and of the frame warped. The teacher is ``df3.fusion.xcorr.match_flow(target, last)``
-        (no gradient): a motion measured between real frames, so that the flow is pulled towards where content
-        went rather than towards the blend of flows that minimises the feature loss (docs/actions.md, *A flow
-        objective*). Huber per cell (delta 1 patch) weighted by the match's confidence, so textureless cells,
-        whose match says nothing, do not pull the flow to zero.
-        """
-        with torch.no_grad():
-            teacher, confidence = match_flow(target, last, grid, self.flow_radius, self.flow_tau)
-        per_cell = F.huber_loss(flow, teacher.to(flow), delta=1.0, reduction="none").sum(-1)  # [M, hw]
-        return (confidence * per_cell).sum() / confidence.sum().clamp(min=1e-6)
 
     def info_nce(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """df3's reading of the paper's undefined L_nce: InfoNCE over locations, positive = the same cell of the true

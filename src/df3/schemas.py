@@ -55,9 +55,6 @@ class FeatureLossSchema:
     nce_temperature: float = MISSING
     huber_delta: float = MISSING
     lambda_task: float = MISSING
-    lambda_flow: float = 0.0
-    flow_radius: int = 2
-    flow_tau: float = 0.03
     supervise: str = MISSING                  # last | all | rollout
 
 

@@ -193,8 +193,6 @@ def _extensions(run_cfg: Mapping) -> str:
         parts.append(f"loss.lambda_nce={loss.get('lambda_nce')} (the paper's weight is 0.5; df3's InfoNCE reading)")
     if loss.get("lambda_task"):
         parts.append(f"df3 extension: task distillation (loss.lambda_task={loss['lambda_task']})")
-    if loss.get("lambda_flow"):
-        parts.append(f"df3 extension: flow matching (loss.lambda_flow={loss['lambda_flow']})")
     if fusion.get("flow_from_xcorr"):
         parts.append("df3 extension: fusion.flow_from_xcorr")
     return "; ".join(parts)

@@ -8,8 +8,6 @@ constant flow of one patch to the right (dx = +1) moves the map one patch to the
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from dataclasses import dataclass
 
 import torch
@@ -63,12 +61,7 @@ class WarpBranch(nn.Module):
 
     ``ego_flow`` [B, hw, 2] (model.action=flow): the flow the step's action implies for a static scene
     (``EgoFlowField``), added to Delta p.
-
-    ``recorded``: a list while ``record_flows`` runs, to which every forward appends the flow it applied [B, hw, 2]
-    (what ``loss.lambda_flow`` supervises); None otherwise.
     """
-
-    recorded: list[torch.Tensor] | None = None
 
     def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0, shortcut: bool = True):
         super().__init__()
@@ -96,8 +89,6 @@ class WarpBranch(nn.Module):
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]. anchor (model.rollout_warp=anchor):
         # warp the anchor's observed frame by the composed flow instead of `last`, and update the anchor
         flow = self.flow(q_patch, motion, film, ego_flow)
-        if self.recorded is not None:
-            self.recorded.append(flow)
         if anchor is not None:
             if anchor.tokens is None:
                 anchor.tokens = last
@@ -106,21 +97,6 @@ class WarpBranch(nn.Module):
         warped = to_tokens(warp(to_map(last, self.grid), to_map(flow, self.grid)))
         offset = warped - q_patch
         return offset + self.mlp_warp(offset) if self.shortcut else self.mlp_warp(offset)
-
-
-@contextlib.contextmanager
-def record_flows(module: nn.Module) -> Iterator[list[torch.Tensor]]:
-    """Within the block, every ``WarpBranch`` of ``module`` appends the flow it applies, in call order, to the
-    yielded list ([B, hw, 2] each, with their graph). A module without a warp branch records nothing."""
-    branches = [m for m in module.modules() if isinstance(m, WarpBranch)]
-    flows: list[torch.Tensor] = []
-    for branch in branches:
-        branch.recorded = flows
-    try:
-        yield flows
-    finally:
-        for branch in branches:
-            branch.recorded = None
 
 
 def action_film(fusion: ContextFusion, action_dim: int, action_scale,

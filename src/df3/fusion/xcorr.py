@@ -79,28 +79,6 @@ def local_soft_match(last: torch.Tensor, prev: torch.Tensor, radii: Sequence[int
     return matched, offsets
 
 
-def match_flow(target: torch.Tensor, last: torch.Tensor, grid: tuple[int, int], radius: int = 2,
-               tau: float = 0.03) -> tuple[torch.Tensor, torch.Tensor]:
-    """The flow a local match of the *true* next frame to f_T measures (``loss.lambda_flow``'s teacher), and how
-    much to trust it per cell.
-
-    target (f_{T+1}), last (f_T) patch tokens: [B, hw, C] -> flow [B, hw, 2] ((dx, dy) in patches, the warp's
-    destination convention: the negated expected offset of ``local_soft_match`` at temperature ``tau`` in a
-    (2 radius + 1)^2 window) and confidence [B, hw] >= 0: the cosine of the target cell with its soft match minus
-    its mean cosine over the window, so a cell whose window is uniform (sky, road: every offset matches) counts
-    for nothing and a distinct match for much.
-    """
-    matched, offsets = local_soft_match(target.unflatten(1, grid), last.unflatten(1, grid), [radius],
-                                        torch.tensor([math.log(tau)], device=target.device))
-    n_target = F.normalize(target, dim=-1)
-    peak = (n_target * F.normalize(matched[0].flatten(1, 2), dim=-1)).sum(-1)
-    k = 2 * radius + 1  # the window's mean of the normalised f_T, edges replicated
-    n_last = F.normalize(last, dim=-1).transpose(1, 2).unflatten(2, grid)  # [B, C, h, w]
-    mean = F.avg_pool2d(F.pad(n_last, (radius,) * 4, mode="replicate"), k, stride=1)
-    confidence = (peak - (n_target * mean.flatten(2).transpose(1, 2)).sum(-1)).clamp(min=0)
-    return -offsets[0].flatten(1, 2), confidence
-
-
 class XcorrBranch(nn.Module):
     """V_hist per radius, M_xcorr = MLP_xcorr(concat of V_hist over all radii). One learned tau per radius."""
 

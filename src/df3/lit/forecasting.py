@@ -8,7 +8,6 @@ the batch's ``actions`` (``data.actions=true``), one per forecast step, in train
 
 from __future__ import annotations
 
-import contextlib
 import filecmp
 from collections.abc import Mapping
 from pathlib import Path
@@ -17,7 +16,6 @@ import torch
 import torch.nn.functional as F
 
 from df3.data.windows import clip_windows, stitch_windows
-from df3.fusion.warp import record_flows
 from df3.lit.checkpoint import load_run
 from df3.lit.common import (
     ContextCache,
@@ -159,19 +157,15 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         actions = self.batch_actions(batch, layout.num_windows)  # [B', T - 1 + K, A] or None
         kv = self.context_kv(batch, context, layout.num_windows)  # cached per-frame keys/values, or None
         T, K = context.shape[1], target.shape[1]
-        with record_flows(self.forecaster.fusion) if self.loss.lambda_flow else contextlib.nullcontext() as flows:
-            if self.loss.supervise == "all":
-                pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
-                                                         None if actions is None else actions[:, :T], kv)
-            elif self.loss.supervise == "rollout":
-                pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv)
-                true = target
-            else:
-                pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1], kv), target[:, 0]
+        if self.loss.supervise == "all":
+            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
+                                                     None if actions is None else actions[:, :T], kv)
+        elif self.loss.supervise == "rollout":
+            pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv)
+            true = target
+        else:
+            pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1], kv), target[:, 0]
         losses = self.loss(pred, true)
-        if self.loss.lambda_flow:
-            losses["flow"] = self.flow_matching(flows, torch.cat([context, target], 1))
-            losses["loss"] = losses["loss"] + self.loss.lambda_flow * losses["flow"]
         if self.loss.lambda_task:
             losses["task"] = self.task_distillation(pred, true)
             losses["loss"] = losses["loss"] + self.loss.lambda_task * losses["task"]
@@ -180,24 +174,6 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         self.log_dict({f"train/{k}": v for k, v in losses.items() if k != "loss"}, batch_size=n)
         self.log("train/loss", losses["loss"], prog_bar=True, batch_size=n)
         return losses["loss"]
-
-    def flow_matching(self, flows: list[torch.Tensor], frames: torch.Tensor) -> torch.Tensor:
-        """loss.lambda_flow: the flows the warp branch applied in this step against the flows the true frames
-        measure. flows: as recorded (``last``: one [B, hw, 2]; ``rollout``: one per target step; ``all``: one
-        [B*T, hw, 2], step-minor); frames: [B, T + K, N, C] the true context then targets. Step s warps the frame
-        before the one it forecasts (in a rollout, its own previous forecast: the teacher is the true pair)."""
-        if not flows:
-            raise ValueError(f"loss.lambda_flow={self.loss.lambda_flow} supervises the warp branch's flow, but "
-                             f"fusion={self.forecaster.fusion.name!r} has none (use warp or warp_xcorr)")
-        B, T, P = frames.shape[0], self.forecaster.num_context, self.backbone.num_prefix_tokens
-        if self.loss.supervise == "all":
-            flow, first = flows[0].unflatten(0, (B, T)), 0  # step t forecasts frame t + 1
-        else:
-            flow, first = torch.stack(flows, 1), T - 1  # step s forecasts frame T + s
-        S = flow.shape[1]
-        patches = frames[:, first:first + S + 1, P:]
-        return self.loss.flow_matching(flow.flatten(0, 1), patches[:, 1:].flatten(0, 1), patches[:, :-1].flatten(0, 1),
-                                       self.forecaster.grid)
 
     def task_distillation(self, pred: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
         """The frozen segmenter's class distribution on the forecast vs on the true target (loss.lambda_task)."""

@@ -12,9 +12,6 @@ lambda_nce: 0.5
 nce_temperature: 0.1
 huber_delta: 1.0
 lambda_task: 0.0      # df3 extension: + KL of the frozen segmenter's read-out, forecast vs true target (label-free); 0 = paper
-lambda_flow: 0.0      # df3 extension: + the warp's applied flow vs the flow a local match of the true frames measures; 0 = paper
-flow_radius: 2        #   that match's window radius (patches)
-flow_tau: 0.03        #   and its softmax temperature
 supervise: last       # last: forecaster(context) vs frame T+1 only; all (the paper's Eq. 8, experiment=paper_table1):
                       # forecaster.forward_all(frames), every context step t -> t+1; rollout (df3): K = data.num_targets
                       # autoregressive steps, as the mid-term protocol
