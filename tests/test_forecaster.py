@@ -151,8 +151,8 @@ def test_an_anchored_rollout_warps_the_observed_frame_and_equals_chain_at_t1():
         q, _ = anchored.structured_pass(second)
         by_hand = anchored._readout(q, second, anchor=anchor)
     assert torch.allclose(by_hand, a[:, 1], atol=1e-5)
-    with pytest.raises(ValueError, match="rollout_warp=anchor: fusion='concat' has no warp branch"):
-        DF3Forecaster(chain.backbone, chain.image_size, fusion={"name": "concat"}, rollout_warp="anchor")
+    concat = DF3Forecaster(chain.backbone, chain.image_size, fusion={"name": "concat"}, rollout_warp="anchor")
+    assert concat.new_anchor() is None  # no warp branch, nothing to anchor: the chained rollout
     with pytest.raises(ValueError, match="model.rollout_warp='last'"):
         DF3Forecaster(chain.backbone, chain.image_size, rollout_warp="last")
 

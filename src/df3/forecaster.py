@@ -115,8 +115,8 @@ class DF3Forecaster(nn.Module):
         rollout_warp: what the warp of rollout step k > 1 samples: ``chain`` (default, the paper's autoregression:
             the frame forecast at step k - 1, by that step's flow) or ``anchor`` (df3's extension: the last
             observed frame, by the flows of steps 1..k composed, ``WarpAnchor``; one bilinear resample of an
-            observed frame per forecast instead of one per step). The same model at t+1; needs a fusion with a
-            warp branch (warp, warp_xcorr).
+            observed frame per forecast instead of one per step). The same model at t+1; a fusion without a warp
+            branch (concat, attn, xcorr) has nothing to anchor and rolls out as in ``chain``.
     """
 
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
@@ -147,9 +147,6 @@ class DF3Forecaster(nn.Module):
         self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context,
                                    ACTION_DIM if self.action in FUSION_ACTION_MODES else 0, action_scale,
                                    FUSION_ACTION_MODES.get(self.action, "film"))
-        if self.rollout_warp == "anchor" and not self.fusion.supports_anchor:
-            raise ValueError(f"model.rollout_warp=anchor: fusion={self.fusion.name!r} has no warp branch to anchor "
-                             "(use warp or warp_xcorr, or model.rollout_warp=chain)")
         if self.action == "queries":  # built after everything else: the other parameters draw as with action=off
             self.action_embedding = ActionEmbedding(ACTION_DIM, int(action_hidden_dim), dim, action_scale)
         self.compile_options = compile_options(compile, "model.compile")
@@ -313,8 +310,8 @@ class DF3Forecaster(nn.Module):
         return self.rollout_stream(state, steps, actions)
 
     def new_anchor(self) -> WarpAnchor | None:
-        """An empty warp state for one rollout (model.rollout_warp=anchor), or None (chain)."""
-        return WarpAnchor() if self.rollout_warp == "anchor" else None
+        """An empty warp state for one rollout (model.rollout_warp=anchor, a fusion with a warp branch), or None."""
+        return WarpAnchor() if self.rollout_warp == "anchor" and self.fusion.supports_anchor else None
 
     def rollout_stream(self, state: StreamingContext, steps: int, actions: torch.Tensor | None = None) -> torch.Tensor:
         """``rollout`` from the stream's last T frames -> [B, steps, N, C], on a copy of the stream: the stream

@@ -195,6 +195,8 @@ def _extensions(run_cfg: Mapping) -> str:
         parts.append(f"df3 extension: task distillation (loss.lambda_task={loss['lambda_task']})")
     if fusion.get("flow_from_xcorr"):
         parts.append("df3 extension: fusion.flow_from_xcorr")
+    if run_cfg.get("model", {}).get("rollout_warp", "chain") != "chain":
+        parts.append(f"df3 extension: model.rollout_warp={run_cfg['model']['rollout_warp']}")
     return "; ".join(parts)
 
 

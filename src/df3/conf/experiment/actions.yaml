@@ -11,4 +11,3 @@ data:
   actions: true
 model:
   action: flow            # the best of the placements measured on the embedded default (docs/actions.md, Results)
-  rollout_warp: anchor    # t+3: each rollout step warps the last observed frame by the composed flow (docs/actions.md, Results)

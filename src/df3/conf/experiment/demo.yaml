@@ -12,6 +12,9 @@
 # pass over T x N context tokens costs 1.6x more per step). Its MACF's flow starts at the constant-velocity prior
 # (fusion=warp_xcorr_prior, df3's extension): the paper's flow branch learns almost no motion on this world, and
 # with the prior DF³ closes 20 % / 43 % of the t+1 gap instead of 5 % / 18 % (docs/forecaster.md, *The flow branch*).
+# Its rollouts warp the last observed frame by the composed flow (model.rollout_warp=anchor, df3's extension; the
+# paper's chain resamples each forecast again): the same t+1, and t+3 26.2 / 21.5 instead of 24.8 / 21.1
+# (docs/forecaster.md, *The rollout's warp*).
 defaults:
   - override /backbone: tiny
   - override /data: synthetic
@@ -23,6 +26,7 @@ schedule:
   forecasting: {epochs: 60, lr: 1.0e-3, val_every: 60}   # 6 batches per epoch: 360 steps
 model:
   context_attention: frame
+  rollout_warp: anchor    # t+3: each rollout step's warp samples the last observed frame by the composed flow (df3's extension)
 loss:
   supervise: last
   lambda_nce: 0.0

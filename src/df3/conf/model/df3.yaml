@@ -13,4 +13,4 @@ action_scale: [2.0, 0.1]    # one unit of the action embedding's input: metres o
 action_hidden_dim: 64       # width of the action embedding's hidden layer
 rollout_warp: chain         # df3 extension: what rollout step k > 1 warps. chain: the step-(k-1) forecast (the paper's autoregression);
                             # anchor: the last observed frame, by the flows of steps 1..k composed (one resample, not k;
-                            # needs fusion warp or warp_xcorr; docs/forecaster.md, *The rollout*)
+                            # a fusion without a warp branch rolls out as chain; docs/forecaster.md, *The rollout's warp*)
