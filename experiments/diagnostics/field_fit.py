@@ -1,0 +1,106 @@
+"""What a per-cell ego-flow field can hold, fitted by least squares on the train split (a diagnostic behind
+docs/actions.md, *Results*; not part of the package).
+
+    python experiments/diagnostics/field_fit.py <forecaster.ckpt> [--radius 2] [--tau 0.03]
+
+Fits ``flow(cell) = displacement x field(cell)`` (displacement: the step's metres, data.vehicle) to (a) the world's
+exact ego flow (``gt``), (b) the flow a local soft match of the *true* next frame to f_T measures (``teacher``: the
+negated expected offset in a (2 radius + 1)^2 window at temperature tau), (c) the same weighted by the match's
+peak-minus-mean cosine (``teacher_w``); prints each field's mean length per metre, then on the val split at t+1
+and t+3 f_T warped by the field times the forecast steps' displacement, read out by the stage-1 segmenter, against
+copy-last, warp_ego and warp_true (mIoU, MO-mIoU, end-point error against the true cell flow).
+"""
+import argparse
+
+import torch
+import torch.nn.functional as F
+from common import load_val
+from torch.utils.data import DataLoader
+
+from df3.ceiling import cell_flows
+from df3.data import synthetic
+from df3.data.cityscapes import CityscapesSequences
+from df3.data.datamodule import collate
+from df3.data.windows import stitch_windows
+from df3.fusion.warp import warp
+from df3.metrics import SegmentationMetrics
+
+
+def teacher(target, last, grid, radius, tau):
+    # target, last: [B, hw, C] -> flow [B, 2, h, w] (destination convention), confidence [B, h, w]
+    t = F.normalize(target, dim=-1).transpose(1, 2).unflatten(2, grid)
+    n = F.normalize(last, dim=-1).transpose(1, 2).unflatten(2, grid)
+    k = 2 * radius + 1
+    windows = F.unfold(F.pad(n, (radius,) * 4, mode="replicate"), k).unflatten(1, (n.shape[1], k * k))
+    sims = (windows.unflatten(-1, grid) * t[:, :, None]).sum(1)  # [B, k*k, h, w]
+    weights = (sims / tau).softmax(1)
+    d = torch.arange(-radius, radius + 1, dtype=sims.dtype)
+    dy, dx = d.repeat_interleave(k)[None, :, None, None], d.repeat(k)[None, :, None, None]
+    offset = torch.stack([(weights * dx).sum(1), (weights * dy).sum(1)], 1)
+    return -offset, sims.max(1).values - sims.mean(1)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("--radius", type=int, default=2)
+    parser.add_argument("--tau", type=float, default=0.03)
+    args = parser.parse_args()
+    module, world, snippets, _, grid = load_val(args.checkpoint, "short")
+    cfg = module.run_config["data"]
+    patch, P = module.backbone.patch_size, module.backbone.num_prefix_tokens
+
+    def items(split, horizon):
+        ds = CityscapesSequences(cfg["root"], split, "eval", horizon=horizon, image_size=cfg["image_size"],
+                                 num_context=cfg["num_context"], eval_stride=cfg["eval_stride"], augment=False,
+                                 actions=True)
+        with torch.no_grad():
+            for batch in DataLoader(ds, batch_size=8, collate_fn=collate):
+                context, layout = module.encode_clip(batch, "frames")
+                targets = module.encode_clip(batch, "target_frames")[0]
+                flows = {"warp_ego": [], "warp_true": []}
+                for b in range(context.shape[0]):
+                    index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
+                    offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX
+                    t0 = int(batch["context_frame_ids"][b, -1]) - offset
+                    for name, f in cell_flows(world, *index, int(batch["target_frame_ids"][b, -1]) - offset, t0,
+                                              patch).items():
+                        flows[name].append(f)
+                steps = targets.shape[1]
+                displacement = batch["actions"][:, -steps:, 0].sum(1)  # metres over the forecast steps
+                yield batch, layout, context, targets, {k: torch.cat(v) for k, v in flows.items()}, displacement
+
+    h, w = grid
+    num = {k: torch.zeros(2, h, w) for k in ("gt", "teacher", "teacher_w")}
+    den = {k: torch.zeros(1, h, w) for k in num}
+    for _, _, context, targets, flows, displacement in items("train", "short"):
+        a = displacement[:, None, None, None]
+        measured, confidence = teacher(targets[:, 0, P:], context[:, -1, P:], grid, args.radius, args.tau)
+        weight = confidence.clamp(min=0)[:, None]
+        for k, flow, wt in (("gt", flows["warp_ego"], torch.ones_like(weight)), ("teacher", measured,
+                            torch.ones_like(weight)), ("teacher_w", measured, weight)):
+            num[k] += (wt * a * flow).sum(0)
+            den[k] += (wt * a * a).sum(0)
+    fields = {k: num[k] / den[k].clamp(min=1e-8) for k in num}
+    print("field length per metre (cells):", {k: round(v.norm(dim=0).mean().item(), 3) for k, v in fields.items()})
+    for horizon in ("short", "mid"):
+        rows = ["copy_last", "warp_ego", "warp_true"] + [f"field_{k}" for k in fields]
+        metrics, epe = {r: SegmentationMetrics() for r in rows}, {r: [] for r in rows}
+        for batch, layout, context, _, flows, displacement in items("val", horizon):
+            last = context[:, -1]
+            flows = {"copy_last": torch.zeros_like(flows["warp_ego"]), **flows}
+            flows.update({f"field_{k}": displacement[:, None, None, None] * f[None] for k, f in fields.items()})
+            last_map = last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2)
+            for r in rows:
+                epe[r].append((flows[r] - flows["warp_true"]).norm(dim=1).mean().item())
+                tokens = torch.cat([last[:, :P], warp(last_map, flows[r]).flatten(2).transpose(1, 2)], 1)
+                logits = module.segmenter.semantic_logits(tokens, module.window)
+                metrics[r].update(stitch_windows(logits, layout).argmax(1), batch["label"])
+        for r in rows:
+            m = metrics[r].compute()
+            print(f"{horizon} {r:16s} mIoU {float(m['miou']):5.1f}  MO-mIoU {float(m['mo_miou']):5.1f}  "
+                  f"end-point error {sum(epe[r]) / len(epe[r]):.3f}")
+
+
+if __name__ == "__main__":
+    main()
