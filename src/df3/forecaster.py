@@ -463,5 +463,5 @@ class DF3Forecaster(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"grid={self.grid}, num_context={self.num_context}, context_attention={self.context_attention}, "
-                f"fusion={self.fusion.name}, action={self.action}, rollout_warp={self.rollout_warp}, trainable={self.num_trainable_parameters()}, "
-                f"backbone={param_count(self.backbone)}")
+                f"fusion={self.fusion.name}, action={self.action}, rollout_warp={self.rollout_warp}, "
+                f"trainable={self.num_trainable_parameters()}, backbone={param_count(self.backbone)}")
