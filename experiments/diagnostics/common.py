@@ -16,3 +16,11 @@ def load_val(checkpoint: str, horizon: str):
                              actions=bool(cfg.get("actions")))
     patch = module.backbone.patch_size
     return module, world, snippet_index(world), ds, (ds.image_size[0] // patch, ds.image_size[1] // patch)
+
+
+def locate(batch, snippets, b: int) -> tuple[tuple[str, int], int, int]:
+    """Sample ``b`` of an eval batch in its world: ((split, index) of its snippet, the plan index of its last context
+    frame, the plan index of its last target frame)."""
+    index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
+    offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX
+    return index, int(batch["context_frame_ids"][b, -1]) - offset, int(batch["target_frame_ids"][b, -1]) - offset

@@ -14,11 +14,10 @@ import argparse
 
 import torch
 import torch.nn.functional as F
-from common import load_val
+from common import load_val, locate
 from torch.utils.data import DataLoader
 
 from df3.ceiling import cell_flows
-from df3.data import synthetic
 from df3.data.cityscapes import CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
@@ -60,11 +59,8 @@ def main() -> None:
                 targets = module.encode_clip(batch, "target_frames")[0]
                 flows = {"warp_ego": [], "warp_true": []}
                 for b in range(context.shape[0]):
-                    index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
-                    offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX
-                    t0 = int(batch["context_frame_ids"][b, -1]) - offset
-                    for name, f in cell_flows(world, *index, int(batch["target_frame_ids"][b, -1]) - offset, t0,
-                                              patch).items():
+                    index, t0, t1 = locate(batch, snippets, b)
+                    for name, f in cell_flows(world, *index, t1, t0, patch).items():
                         flows[name].append(f)
                 steps = targets.shape[1]
                 displacement = batch["actions"][:, -steps:, 0].sum(1)  # metres over the forecast steps

@@ -15,11 +15,10 @@ import json
 import math
 
 import torch
-from common import load_val
+from common import load_val, locate
 from torch.utils.data import DataLoader
 
 from df3.ceiling import cell_flows
-from df3.data import synthetic
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
 from df3.fusion.warp import warp
@@ -55,10 +54,8 @@ def main() -> None:
             last = context[:, -1]
             cells = {"warp_ego": [], "warp_true": []}
             for b in range(last.shape[0]):
-                index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
-                offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX
-                for name, flow in cell_flows(world, *index, int(batch["target_frame_ids"][b, -1]) - offset,
-                                             int(batch["context_frame_ids"][b, -1]) - offset, patch).items():
+                index, t0, t1 = locate(batch, snippets, b)
+                for name, flow in cell_flows(world, *index, t1, t0, patch).items():
                     cells[name].append(flow)
             flows = {name: torch.cat(f).to(last) for name, f in cells.items()}  # [B, 2, h, w]
             tokens = {"oracle": target, "copy_last": last, "df3": module.rollout_batch(batch, context, 1)[:, -1]}

@@ -14,11 +14,10 @@ import argparse
 import json
 
 import torch
-from common import load_val
+from common import load_val, locate
 from torch.utils.data import DataLoader
 
 from df3.ceiling import cell_flows
-from df3.data import synthetic
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
 from df3.fusion.warp import warp
@@ -57,11 +56,8 @@ def main() -> None:
             per_step = [[] for _ in range(K)]
             stride = int(batch["target_frame_ids"][0, 0] - batch["context_frame_ids"][0, -1])
             for b in range(last.shape[0]):
-                index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
-                offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX
-                t0 = int(batch["context_frame_ids"][b, -1]) - offset
-                for name, flow in cell_flows(world, *index, int(batch["target_frame_ids"][b, -1]) - offset, t0,
-                                             patch).items():
+                index, t0, t1 = locate(batch, snippets, b)
+                for name, flow in cell_flows(world, *index, t1, t0, patch).items():
                     cells[name].append(flow)
                 for k in range(K):
                     per_step[k].append(cell_flows(world, *index, t0 + (k + 1) * stride, t0 + k * stride,
