@@ -75,8 +75,8 @@ class ContextFusion(nn.Module):
         extra = {}
         if anchor is not None:
             if not self.supports_anchor:
-                raise ValueError(f"fusion {self.name!r} has no warp branch to anchor (model.rollout_warp=anchor needs "
-                                 "warp or warp_xcorr)")
+                raise ValueError(f"fusion {self.name!r} has no warp branch to anchor (a WarpAnchor is for warp and "
+                                 "warp_xcorr; DF3Forecaster.new_anchor gives none to another fusion)")
             extra["anchor"] = anchor
         if action is None:
             patch = self.fuse_patch(q_patch, context, **extra)
