@@ -5,12 +5,13 @@ docs/actions.md, *Results*; not part of the package).
 
 Fits ``flow(cell) = displacement x field(cell)`` (displacement: the step's metres, data.vehicle) to (a) the world's
 exact ego flow (``gt``), (b) the flow a local soft match of the *true* next frame to f_T measures (``teacher``: the
-negated expected offset in a (2 radius + 1)^2 window at temperature tau), (c) the same weighted by the match's
-peak-minus-mean cosine (``teacher_w``); prints each field's mean length per metre, then on the val split at t+1
+negated expected offset of df3.fusion.xcorr.local_soft_match in a (2 radius + 1)^2 window at temperature tau),
+(c) the same weighted by the cosine with the match minus the mean cosine over the window (``teacher_w``); prints each field's mean length per metre, then on the val split at t+1
 and t+3 f_T warped by the field times the forecast steps' displacement, read out by the stage-1 segmenter, against
 copy-last, warp_ego and warp_true (mIoU, MO-mIoU, end-point error against the true cell flow).
 """
 import argparse
+import math
 
 import torch
 import torch.nn.functional as F
@@ -22,21 +23,21 @@ from df3.data.cityscapes import CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
 from df3.fusion.warp import warp
+from df3.fusion.xcorr import local_soft_match
 from df3.metrics import SegmentationMetrics
 
 
 def teacher(target, last, grid, radius, tau):
-    # target, last: [B, hw, C] -> flow [B, 2, h, w] (destination convention), confidence [B, h, w]
-    t = F.normalize(target, dim=-1).transpose(1, 2).unflatten(2, grid)
-    n = F.normalize(last, dim=-1).transpose(1, 2).unflatten(2, grid)
-    k = 2 * radius + 1
-    windows = F.unfold(F.pad(n, (radius,) * 4, mode="replicate"), k).unflatten(1, (n.shape[1], k * k))
-    sims = (windows.unflatten(-1, grid) * t[:, :, None]).sum(1)  # [B, k*k, h, w]
-    weights = (sims / tau).softmax(1)
-    d = torch.arange(-radius, radius + 1, dtype=sims.dtype)
-    dy, dx = d.repeat_interleave(k)[None, :, None, None], d.repeat(k)[None, :, None, None]
-    offset = torch.stack([(weights * dx).sum(1), (weights * dy).sum(1)], 1)
-    return -offset, sims.max(1).values - sims.mean(1)
+    # target, last: [B, hw, C] -> flow [B, 2, h, w] (destination convention), confidence [B, h, w]: the fusion's own
+    # local soft match (df3.fusion.xcorr), and the target's cosine with its match minus its mean over the window
+    matched, offsets = local_soft_match(target.unflatten(1, grid), last.unflatten(1, grid), [radius],
+                                        torch.tensor([math.log(tau)]))
+    n_target = F.normalize(target, dim=-1)
+    peak = (n_target * F.normalize(matched[0].flatten(1, 2), dim=-1)).sum(-1)
+    n_last = F.normalize(last, dim=-1).transpose(1, 2).unflatten(2, grid)  # [B, C, h, w]
+    mean = F.avg_pool2d(F.pad(n_last, (radius,) * 4, mode="replicate"), 2 * radius + 1, stride=1)
+    confidence = peak - (n_target * mean.flatten(2).transpose(1, 2)).sum(-1)
+    return -offsets[0].permute(0, 3, 1, 2), confidence.unflatten(1, grid)
 
 
 def main() -> None:
