@@ -29,6 +29,7 @@ class DataSchema:
     score_at: str = "model"                   # native | model
     num_context: int = MISSING                # T
     train_strides: list[int] = MISSING
+    target_strides: list[int] | None = None   # forecasting training: the forecast steps' own strides (null: the context's)
     eval_stride: int = MISSING
     batch_size: int = MISSING
     val_batch_size: int | None = None

@@ -229,7 +229,9 @@ class CityscapesSequences(Dataset):
     """Cityscapes-layout video snippets in one of three modes.
 
     - `segmentation`: the annotated frame and its label (trains task queries).
-    - `forecasting`: T context frames + 1 target frame, random start and stride (trains prediction queries).
+    - `forecasting`: T context frames + 1 target frame, random start and stride (trains prediction queries);
+      with `target_strides` the forecast steps take a stride of their own, drawn apart from the context's: a
+      clip in which the ego goes farther or less far per step than the context shows (docs/actions.md).
     - `eval`: the protocol of `horizon` (`protocol_frame_ids`), scored on the annotated frame.
 
     Items: `frames` [T, 3, H, W] float32 (normalised), `target_frames` [K, 3, H, W] (not in segmentation),
@@ -255,6 +257,7 @@ class CityscapesSequences(Dataset):
         train_strides: Sequence[int] = (2, 3, 4),
         eval_stride: int = 3,
         augment: bool | None = None,
+        target_strides: Sequence[int] | None = None,
         crop_scale: Sequence[float] = (0.5, 1.0),
         flip_prob: float = 0.5,
         missing: str = "strict",
@@ -281,6 +284,7 @@ class CityscapesSequences(Dataset):
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.num_context = int(num_context)
         self.train_strides = tuple(int(s) for s in train_strides)
+        self.target_strides = None if target_strides is None else tuple(int(s) for s in target_strides)
         self.eval_stride = int(eval_stride)
         # forecasting mode: the frames after the context, one stride apart (> 1 trains autoregressive rollouts)
         self.num_targets = int(num_targets)
@@ -292,6 +296,15 @@ class CityscapesSequences(Dataset):
                 f"train_strides {self.train_strides} with num_context={self.num_context} and "
                 f"num_targets={self.num_targets} do not fit a {span + 1}-frame snippet: need "
                 f"0 < (num_context + num_targets - 1) * stride <= {span}"
+            )
+        if mode == "forecasting" and self.target_strides is not None and (
+                not self.target_strides or min(self.target_strides) <= 0
+                or (self.num_context - 1) * max(self.train_strides) + self.num_targets * max(self.target_strides) > span):
+            raise ValueError(
+                f"data.target_strides={list(self.target_strides)} with train_strides {list(self.train_strides)}, "
+                f"num_context={self.num_context} and num_targets={self.num_targets} do not fit a {span + 1}-frame "
+                f"snippet: need positive strides and (num_context - 1) * max(train_strides) + num_targets * "
+                f"max(target_strides) <= {span}"
             )
         if augment is None:
             augment = split == "train" and mode in ("forecasting", "segmentation")
@@ -399,11 +412,11 @@ class CityscapesSequences(Dataset):
             context, targets = protocol_frame_ids(a, self.horizon, self.eval_stride, self.num_context)
             return context, targets, self.eval_stride
         stride = int(rng.choice(self.train_strides))
-        frames = self.num_context + self.num_targets
-        span = (frames - 1) * stride  # first context frame .. last target
+        ahead = stride if self.target_strides is None else int(rng.choice(self.target_strides))
+        span = (self.num_context - 1) * stride + self.num_targets * ahead  # first context frame .. last target
         first = a - SNIPPET_BEFORE + int(rng.integers(0, SNIPPET_BEFORE + SNIPPET_AFTER - span + 1))
-        ids = [first + stride * k for k in range(frames)]
-        return ids[: self.num_context], ids[self.num_context:], stride
+        context = [first + stride * k for k in range(self.num_context)]
+        return context, [context[-1] + ahead * (k + 1) for k in range(self.num_targets)], stride
 
     def __getitem__(self, index: int) -> dict:
         snippet = self.snippets[index]

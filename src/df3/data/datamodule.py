@@ -91,6 +91,7 @@ class DF3DataModule(L.LightningDataModule):
         max_val_samples: int | None = None,
         missing: str = "strict",
         train_strides: Sequence[int] = (2, 3, 4),
+        target_strides: Sequence[int] | None = None,
         eval_stride: int = 3,
         val_batch_size: int | None = None,
         pin_memory: bool = False,
@@ -139,6 +140,8 @@ class DF3DataModule(L.LightningDataModule):
         self.augment = augment
         self.label_frames = label_frames  # train split, segmentation mode: "any" labelled frame per draw
         self.num_targets = int(num_targets)  # train split, forecasting mode: target frames after the context
+        # train split, forecasting mode: the forecast steps' own strides (None: the context's)
+        self.target_strides = None if target_strides is None else tuple(int(t) for t in target_strides)
         self.generate = bool(generate)
         self.num_classes, self.ignore_index = NUM_CLASSES, IGNORE_INDEX
         self.train_set: Dataset | None = None
@@ -168,7 +171,8 @@ class DF3DataModule(L.LightningDataModule):
         if self.train_set is None and stage in (None, "fit"):
             train = CityscapesSequences(
                 self.root, self.train_split, self.train_mode, augment=self.augment,
-                label_frames=self.label_frames, num_targets=self.num_targets, **self.reader_kwargs
+                label_frames=self.label_frames, num_targets=self.num_targets,
+                target_strides=self.target_strides, **self.reader_kwargs
             )
             self.train_set = evenly_spaced_subset(train, self.max_train_samples)
         if self.val_datasets is None:

@@ -15,6 +15,8 @@ score_at: native                  # validation scores at the labels' 1024x2048, 
                                   # protocol); model: labels resized to image_size (faster, not the protocol)
 num_context: 4
 train_strides: [2, 3, 4]
+target_strides: null              # forecasting training: the forecast steps' stride, drawn apart from the context's (null: the
+                                  # context's own). Another stride ahead than behind is a drive the context cannot show (docs/actions.md)
 eval_stride: 3
 batch_size: 1
 val_batch_size: null              # null: same as batch_size

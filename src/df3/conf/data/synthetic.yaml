@@ -12,6 +12,8 @@ val_sets: ${stage.val_sets}       # the stage's: from segmentation, eval_short, 
 image_size: [128, 128]
 num_context: 4
 train_strides: [2, 3, 4]
+target_strides: null              # forecasting training: the forecast steps' stride, drawn apart from the context's (null: the
+                                  # context's own). Another stride ahead than behind is a drive the context cannot show (docs/actions.md)
 eval_stride: 3
 batch_size: 8
 val_batch_size: null
