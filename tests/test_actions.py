@@ -230,90 +230,6 @@ def test_k_candidate_scoring_equals_k_separate_forecasts(placement, rollout_warp
 
 
 # --------------------------------------------------------------------------------------------------------
-# model.action_delta: the action's change against the step before
-# --------------------------------------------------------------------------------------------------------
-def delta_pair(context_attention: str, rollout_warp: str = "anchor"):
-    """A perturbed model.action_delta forecaster and the same weights reading the action as it is."""
-    bb = tiny_backbone("dinov3", context_layer=2)
-    torch.manual_seed(3)
-    kwargs = dict(fusion={**FUSION, "flow_from_xcorr": True}, context_attention=context_attention, action="flow",
-                  rollout_warp=rollout_warp)
-    delta = DF3Forecaster(bb, (64, 64), action_change="delta", **kwargs).eval()
-    with torch.no_grad():
-        for p in delta.trainable_parameters():
-            p.add_(0.05 * torch.randn_like(p))
-    plain = DF3Forecaster(bb, (64, 64), **kwargs).eval()
-    plain.load_state_dict(delta.state_dict())  # action_delta adds no parameter: old checkpoints load either way
-    return delta, plain
-
-
-@pytest.mark.parametrize("context_attention", ["joint", "frame"])
-def test_action_delta_reads_each_steps_change_against_the_step_before(context_attention):
-    """Step 1 reads its action minus the context's last step, step k its action minus step k-1's, in forward,
-    rollout (chain and anchor), forward_all (step 0 against none), from cached keys/values and over K candidates."""
-    ctx = torch.randn(2, 4, 21, 64)  # 4 x 4 patches and 5 prefix tokens
-    before = torch.rand(2, 2) * 3  # frame T-1 to T
-    actions = torch.rand(2, 3, 2) * 3
-    for rollout_warp in ("chain", "anchor"):
-        delta, plain = delta_pair(context_attention, rollout_warp)
-        changes = actions - torch.cat([before[:, None], actions[:, :-1]], 1)
-        with torch.no_grad():
-            assert torch.equal(delta(ctx, actions[:, 0], context_action=before), plain(ctx, changes[:, 0]))
-            rolled = delta.rollout(ctx, 3, actions, context_action=before)
-            assert torch.allclose(rolled, plain.rollout(ctx, 3, changes), atol=1e-6)
-            assert not torch.allclose(rolled, plain.rollout(ctx, 3, actions), atol=1e-4)  # the change, not the action
-            many = delta.rollout_candidates(ctx, torch.stack([actions, actions.flip(1)], 1), before)
-            assert torch.allclose(many[:, 1], delta.rollout(ctx, 3, actions.flip(1), context_action=before), atol=1e-5)
-            assert torch.allclose(many[:, 0], rolled, atol=1e-5)
-            if context_attention == "frame":
-                kv = [delta.context_pass(ctx[:, t], 1, "frame")[0] for t in range(4)]
-                assert torch.allclose(delta.rollout(ctx, 3, actions, kv, before), rolled, atol=1e-5)
-            frames = torch.cat([ctx, ctx[:, -1:]], 1)
-            steps = torch.rand(2, 4, 2) * 3
-            shifted = steps - torch.cat([torch.zeros(2, 1, 2), steps[:, :-1]], 1)
-            assert torch.allclose(delta.forward_all(frames, steps)[0], plain.forward_all(frames, shifted)[0], atol=1e-6)
-    with pytest.raises(ValueError, match="model.action_delta=true conditions on the change .*context_action="):
-        delta.rollout(ctx, 3, actions)
-    with pytest.raises(ValueError, match="previous step's action has shape \\(2, 3\\), expected \\(2, 2\\)"):
-        delta(ctx, actions[:, 0], context_action=torch.zeros(2, 3))
-
-
-def test_action_change_ratio_scales_the_flow_prior_by_the_displacements():
-    """model.action_change=ratio on a scene sliding one cell per context step, every learned flow and residual zero
-    and the gate open: the forecast is f_T moved by the constant-velocity prior times (d_k + eps) / (d_prev + eps),
-    so as logged it is the prior's forecast, at twice the displacement it moves further, at a stop hardly at all."""
-    from df3.fusion.layers import EgoFlowField
-
-    bb = tiny_backbone("dinov3", context_layer=2)
-    torch.manual_seed(0)
-    fusion = {"name": "warp_xcorr", "radii": [1, 2], "flow_from_xcorr": True, "gate_init": 30.0}
-    fc = DF3Forecaster(bb, (64, 256), fusion=fusion, action="flow", action_change="ratio").eval()
-    h, w = fc.grid
-    canvas = F.avg_pool2d(torch.randn(1, 64, h, w + 8), (1, 3), 1, (0, 1))
-    frames = torch.stack([canvas[..., 4 - t: 4 - t + w] for t in range(4)], 1)  # [1, T, C, h, w]
-    ctx = torch.cat([torch.randn(1, 4, fc.num_prefix, 64), frames.flatten(3).transpose(2, 3)], 2)
-    with torch.no_grad():
-        tokens = fc.fusion.patches(ctx)
-        _, offsets = fc.fusion.xcorr(tokens[:, -1], tokens[:, -2])
-        prior = fc.fusion.warp.prior(offsets)  # [1, hw, 2]
-    assert 0.3 < float(prior[..., 0].mean()) <= 1.0  # the soft match sees the slide to the right
-    eps, shifts = EgoFlowField.RATIO_EPS, {}
-    for d_k in (0.0, 1.5, 3.0):
-        with torch.no_grad():
-            out = fc(ctx, torch.tensor([[d_k, 0.0]]), context_action=torch.tensor([[1.5, 0.0]]))
-        patch = out[:, fc.num_prefix:].transpose(1, 2).unflatten(2, (h, w))
-        ratio = (d_k + eps) / (1.5 + eps)
-        flow = (ratio * prior).transpose(1, 2).unflatten(2, (h, w))
-        assert torch.allclose(patch, warp(frames[:, -1], flow), atol=1e-4)
-        shifts[d_k] = float((ratio * prior[..., 0]).mean())
-    assert shifts[0.0] < 0.1 * shifts[1.5] and shifts[3.0] > 1.8 * shifts[1.5]
-    with pytest.raises(ValueError, match="model.action_change=ratio .*needs model.action=flow"):
-        DF3Forecaster(bb, (64, 64), fusion=fusion, action="queries", action_change="ratio")
-    with pytest.raises(ValueError, match="fusion=warp_xcorr has none: use fusion=warp_xcorr_prior"):
-        DF3Forecaster(bb, (64, 64), fusion=FUSION, action="flow", action_change="ratio")
-
-
-# --------------------------------------------------------------------------------------------------------
 # actions in the data
 # --------------------------------------------------------------------------------------------------------
 def odometry_of(frame: int) -> tuple[float, float]:
@@ -507,10 +423,10 @@ def test_odometry_from_a_vehicle_folder_or_a_csv(tmp_path):
 # --------------------------------------------------------------------------------------------------------
 # the LightningModule, the stream, the planner and df3-predict
 # --------------------------------------------------------------------------------------------------------
-def conditioned_module(tmp: Path, placement: str = "queries", *extra: str):
+def conditioned_module(tmp: Path, placement: str = "queries"):
     from df3.lit.build import build_module
 
-    cfg = tiny_cfg(tmp, "model.context_attention=frame", f"model.action={placement}", "data.actions=true", *extra)
+    cfg = tiny_cfg(tmp, "model.context_attention=frame", f"model.action={placement}", "data.actions=true")
     torch.manual_seed(0)
     module = build_module({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
     with torch.no_grad():  # a trained-looking action embedding: the actions must change the forecast
@@ -628,50 +544,6 @@ def test_df3_predict_takes_actions_from_a_csv_or_a_vehicle_folder(tmp_path):
         predict({**base, "output": str(tmp_path / "nodt"), "actions": str(table), "action_dt": None})
 
 
-def test_action_delta_threads_the_observed_step_through_training_the_stream_and_df3_predict(tmp_path):
-    """model.action_delta: the LightningModule reads frame T-1 -> T's action as the reference, the stream the
-    ``observed`` action of its last frame, df3-predict the odometry row before each frame."""
-    import cv2
-
-    from df3.cli.predict import predict
-    from df3.stream import StreamingForecaster
-
-    module, cfg = conditioned_module(tmp_path, "flow", "model.action_change=delta", "fusion=warp_xcorr_prior")
-    nw = 3
-    batch = {"frames": torch.randn(2, 4, 3, 64, 128), "target_frames": torch.randn(2, 3, 3, 64, 128),
-             "actions": torch.rand(2, 6, 2) * 3}
-    with torch.no_grad():
-        context, layout = module.encode_clip(batch, "frames")
-        rolled = module.rollout_batch(batch, context, layout.num_windows)
-        a = batch["actions"].repeat_interleave(nw, 0)
-        assert torch.equal(rolled, module.forecaster.rollout(context, 3, a[:, 3:], context_action=a[:, 2]))
-    assert torch.isfinite(module.training_step(batch, 0))
-
-    stream = StreamingForecaster.from_module(module)
-    frames = moving_shapes(5)
-    action, observed = torch.tensor([2.0, 0.0]), torch.tensor([1.0, 0.0])
-    results = [stream.push(f, action, observed=observed) for f in frames[:4]]
-    ctx = torch.stack([r.features for r in results], 1)  # [nw, T, N, C]
-    with torch.no_grad():
-        alone = module.forecaster.rollout(ctx, 3, action.expand(nw, 3, 2), context_action=observed.expand(nw, 2))
-    assert torch.allclose(results[-1].forecasts[3], alone[:, 2], atol=1e-5)
-    assert stream.describe()["action_delta"] is True
-    with pytest.raises(ValueError, match="model.action_delta=true; give the ego's action over the step into this"):
-        stream.push(frames[4], action)
-
-    ckpt = tmp_path / "ck" / "forecaster.ckpt"
-    save_forecasting_checkpoint(cfg, ckpt)
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for i, f in enumerate(moving_shapes(5)):
-        cv2.imwrite(str(folder / f"{i:03d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    table = tmp_path / "odometry.csv"
-    table.write_text("speed,yawRate\n" + "".join(f"{s},{y}\n" for s, y in map(odometry_of, range(5))))
-    report = predict({"input": str(folder), "checkpoint": str(ckpt), "video": False, "progress": False,
-                      "action_dt": 3 / 17, "output": str(tmp_path / "out"), "actions": str(table)})
-    assert report["error"] is None and sum(f["ready"] for f in report["frames"]) == 2
-
-
 # --------------------------------------------------------------------------------------------------------
 # end to end: df3-train with actions, and the measurement
 # --------------------------------------------------------------------------------------------------------
@@ -754,3 +626,18 @@ def test_df3_actions_draws_the_forecasts_under_each_drive(tmp_path):
     # rows: logged, stop; columns: context, rendered t+1, forecast t+1, rendered t+3, true t+3, forecast t+3
     assert cv2.imread(str(figure)).shape == (2 * round(PANEL_PX * H / W) + TITLE_PX, 6 * PANEL_PX, 3)
     assert json.loads((out / "actions.json").read_text())["figures"] == [str(figure)]
+
+
+def test_df3_actions_trains_the_observation_only_model_at_the_contexts_stride():
+    """experiment=actions draws the forecast step's stride apart from the context's (data.target_strides); the `off`
+    run of df3-actions does not: a model without actions cannot tell that stride from its context."""
+    from hydra import compose, initialize_config_dir
+
+    from df3.cli.actions import run_overrides
+    from df3.config import conf_dir
+    from test_pipeline import compose_train
+
+    with initialize_config_dir(conf_dir(), version_base="1.3"):
+        actions = compose("actions").actions
+    strides = {p: compose_train(run_overrides(actions, p)).data.target_strides for p in ("off", "flow")}
+    assert strides["off"] is None and list(strides["flow"]) == [2, 3, 4]

@@ -246,8 +246,7 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
     actions = torch.stack([it["actions"][T - 1:] for it in items])  # [K, steps, A]: the forecast steps' actions
     frames = items[0]["frames"][None]  # [1, T, 3, H, W]
     context = _encode(module, frames)  # [1, T, N, C]
-    observed = items[0]["actions"][None, T - 2].to(context)  # [1, A]: frame T-1 to T, shared by the drives
-    tokens = module.forecaster.rollout_candidates(context, actions[None].to(context), observed)[0]  # [K, steps, N, C]
+    tokens = module.forecaster.rollout_candidates(context, actions[None].to(context))[0]  # [K, steps, N, C]
     layout = clip_windows(frames[:, :1], module.window, module.stride)[1]
     shown = [h for h in FIGURE_HORIZONS if h <= steps]
     mean, std = module.backbone.mean, module.backbone.std

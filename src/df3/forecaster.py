@@ -19,12 +19,6 @@ candidate actions share one context pass (``rollout_candidates``, ``forecast_can
 starts as the observation-only one (the embedding's last layer, or the field, is zero). Every entry point takes one action per
 forecast step: ``forward(context, action [B, A])``, ``rollout(context, steps, actions [B, steps, A])``,
 ``forward_all(frames, actions [B, T, A])``, ``forecast_stream(state, action [B, A])``.
-
-``model.action_delta=true`` conditions on the action's *change* against the step before it: the step into the last
-context frame (``context_action`` [B, A] of ``forward`` and ``rollout``, the ``action`` a frame was pushed with,
-``stream_push(state, tokens, action)``), then each rollout step's own. The context already shows the motion of that
-step, and the fusion's constant-velocity prior carries it on; what the action adds is how the ego departs from it
-(braking, accelerating, stopping), and a field linear in that change states the split (docs/actions.md).
 """
 
 from __future__ import annotations
@@ -44,8 +38,7 @@ from df3.fusion.warp import WarpAnchor
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
 ROLLOUT_WARPS = ("chain", "anchor")  # model.rollout_warp: what a rollout step's warp samples (DF3Forecaster)
-ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow")
-ACTION_CHANGES = ("none", "delta", "ratio")  # model.action: where the action of a forecast step enters
+ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow")  # model.action: where the action of a forecast step enters
 FUSION_ACTION_MODES = {"fusion": "film", "flow": "field"}  # the placements the fusion reads, and how (build_fusion)
 
 
@@ -73,7 +66,6 @@ class StreamingContext:
     context_attention: str
     frames: list[torch.Tensor] = field(default_factory=list)
     kv: list[list[ContextKV]] = field(default_factory=list)
-    last_action: torch.Tensor | None = None  # [B, A]: the ego's action over the step into the last frame, or None
 
     @property
     def ready(self) -> bool:
@@ -120,8 +112,6 @@ class DF3Forecaster(nn.Module):
             model and its state dict exactly), ``queries``, ``fusion`` or ``flow`` (module doc; ``ACTION_PLACEMENTS``).
         action_scale: what one unit of each action component is for the embedding (metres, radians).
         action_hidden_dim: width of the action embedding's hidden layer.
-        action_delta: condition on the change of each step's action against the step before (module doc), not on
-            the action itself; False (default) reads the action as it is.
         rollout_warp: what the warp of rollout step k > 1 samples: ``chain`` (default, the paper's autoregression:
             the frame forecast at step k - 1, by that step's flow) or ``anchor`` (df3's extension: the last
             observed frame, by the flows of steps 1..k composed, ``WarpAnchor``; one bilinear resample of an
@@ -132,15 +122,9 @@ class DF3Forecaster(nn.Module):
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
                  fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02,
                  compile: bool | Mapping = False, action: str = "off", action_scale: tuple[float, ...] = (2.0, 0.1),
-                 action_hidden_dim: int = 64, rollout_warp: str = "chain", action_change: str = "none"):
+                 action_hidden_dim: int = 64, rollout_warp: str = "chain"):
         super().__init__()
         self.action = action_placement(action)
-        if action_change not in ACTION_CHANGES:
-            raise ValueError(f"model.action_change={action_change!r}; expected one of {ACTION_CHANGES}")
-        if action_change == "ratio" and self.action != "flow":
-            raise ValueError(f"model.action_change=ratio scales the fusion's flow prior by the step's displacement "
-                             f"over the step's before: it needs model.action=flow, not {self.action!r}")
-        self.action_change = action_change
         if rollout_warp not in ROLLOUT_WARPS:
             raise ValueError(f"model.rollout_warp={rollout_warp!r}; expected one of {ROLLOUT_WARPS} (chain: each "
                              "step warps the previous forecast; anchor: the last observed frame by the composed flow)")
@@ -162,7 +146,7 @@ class DF3Forecaster(nn.Module):
                               b=2 * query_init_std)
         self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context,
                                    ACTION_DIM if self.action in FUSION_ACTION_MODES else 0, action_scale,
-                                   "field_ratio" if action_change == "ratio" else FUSION_ACTION_MODES.get(self.action, "film"))
+                                   FUSION_ACTION_MODES.get(self.action, "film"))
         if self.action == "queries":  # built after everything else: the other parameters draw as with action=off
             self.action_embedding = ActionEmbedding(ACTION_DIM, int(action_hidden_dim), dim, action_scale)
         self.compile_options = compile_options(compile, "model.compile")
@@ -199,25 +183,6 @@ class DF3Forecaster(nn.Module):
         if tuple(action.shape) != (*shape, ACTION_DIM):
             raise ValueError(f"{what}: actions of shape {tuple(action.shape)}, expected {(*shape, ACTION_DIM)} "
                              f"({', '.join(ACTION_NAMES)} per step)")
-
-    def _condition(self, action: torch.Tensor | None, previous: torch.Tensor | None, what: str) -> torch.Tensor | None:
-        """What the placement reads for one step: its action [B, A], or with model.action_delta the change against
-        ``previous`` [B, A], the action of the step into the last context frame."""
-        if action is None or self.action_change == "none":
-            return action
-        if previous is None:
-            raise ValueError(f"{what}: model.action_delta=true conditions on the change of the action against the step "
-                             "into the last context frame, and none was given (forward/rollout context_action=[B, "
-                             f"{ACTION_DIM}], or the action a frame was pushed with: stream_push(state, tokens, action))")
-        if previous.shape != action.shape:
-            raise ValueError(f"{what}: the previous step's action has shape {tuple(previous.shape)}, expected "
-                             f"{tuple(action.shape)}")
-        return action - previous if self.action_change == "delta" else torch.cat([action, previous], -1)
-
-    @property
-    def action_delta(self) -> bool:
-        """Whether a forecast reads the action of the step before it (model.action_change != none)."""
-        return self.action_change != "none"
 
     def _check_context(self, context: torch.Tensor, num_frames: int | None = None) -> None:
         self._check_tokens(context, "context", 4)
@@ -301,21 +266,17 @@ class DF3Forecaster(nn.Module):
 
     # --- forecasting -------------------------------------------------------------------------------------
     def forward(self, context: torch.Tensor, action: torch.Tensor | None = None,
-                context_kv: list[list[ContextKV]] | None = None,
-                context_action: torch.Tensor | None = None) -> torch.Tensor:
+                context_kv: list[list[ContextKV]] | None = None) -> torch.Tensor:
         """Forecast frame T+1. context: [B, T, N, C] L1 tokens (action: [B, A], the step's, when conditioned)
         -> forecast [B, N, C], same layout. ``context_kv`` (frame mode): the context frames' keys/values at every
-        terminal block, already computed (``StreamingContext.kv``'s layout; e.g. cached by the training loop).
-        ``context_action`` [B, A]: the action of the step from frame T-1 to T (read with model.action_delta)."""
+        terminal block, already computed (``StreamingContext.kv``'s layout; e.g. cached by the training loop)."""
         self._check_action(action, tuple(context.shape[:1]), "forward(context, action)")
         if context_kv is not None:
-            return self.forecast_stream(self._stream_of(context, context_kv, context_action), action)
-        cond = self._condition(action, context_action, "forward(context, action, context_action)")
-        q, _ = self.structured_pass(context, action=cond)
-        return self._readout(q, context, cond)
+            return self.forecast_stream(self._stream_of(context, context_kv), action)
+        q, _ = self.structured_pass(context, action=action)
+        return self._readout(q, context, action)
 
-    def _stream_of(self, context: torch.Tensor, context_kv: list[list[ContextKV]],
-                   context_action: torch.Tensor | None = None) -> StreamingContext:
+    def _stream_of(self, context: torch.Tensor, context_kv: list[list[ContextKV]]) -> StreamingContext:
         """The stream state of a context [B, T, N, C] whose per-frame keys/values are known (frame mode only:
         in joint and causal mode a frame's keys/values depend on the frames before it)."""
         self._check_context(context)
@@ -326,16 +287,15 @@ class DF3Forecaster(nn.Module):
         if len(context_kv) != context.shape[1] or any(len(frame) != blocks for frame in context_kv):
             raise ValueError(f"context_kv: expected {context.shape[1]} frames x {blocks} terminal blocks of keys/"
                              f"values, got {len(context_kv)} frames x {[len(f) for f in context_kv]}")
-        return StreamingContext(self.num_context, "frame", list(context.unbind(1)), list(context_kv), context_action)
+        return StreamingContext(self.num_context, "frame", list(context.unbind(1)), list(context_kv))
 
     def rollout(self, context: torch.Tensor, steps: int, actions: torch.Tensor | None = None,
-                context_kv: list[list[ContextKV]] | None = None,
-                context_action: torch.Tensor | None = None) -> torch.Tensor:
+                context_kv: list[list[ContextKV]] | None = None) -> torch.Tensor:
         """Autoregressive forecasts: append each forecast, drop the oldest frame. -> [B, steps, N, C].
 
         Runs on the streaming path, so in frame mode each step adds only one frame's context pass. ``actions``
-        [B, steps, A] (when conditioned): step k's forecast takes ``actions[:, k]``; ``context_kv`` and
-        ``context_action`` as in ``forward``.
+        [B, steps, A] (when conditioned): step k's forecast takes ``actions[:, k]``; ``context_kv`` as in
+        ``forward``.
         """
         # context: [B, T, N, C]
         self._check_context(context)
@@ -343,15 +303,11 @@ class DF3Forecaster(nn.Module):
             raise ValueError(f"rollout steps={steps}: expected >= 1")
         self._check_action(actions, (context.shape[0], steps), "rollout(context, steps, actions)")
         if context_kv is not None:
-            return self.rollout_stream(self._stream_of(context, context_kv, context_action), steps, actions)
-        return self.rollout_stream(self._stream_from(context, context_action), steps, actions)
-
-    def _stream_from(self, context: torch.Tensor, context_action: torch.Tensor | None = None) -> StreamingContext:
-        """A stream holding the context [B, T, N, C], its last frame pushed with ``context_action`` [B, A]."""
+            return self.rollout_stream(self._stream_of(context, context_kv), steps, actions)
         state = self.init_stream()
         for t in range(context.shape[1]):
-            self.stream_push(state, context[:, t], context_action if t == context.shape[1] - 1 else None)
-        return state
+            self.stream_push(state, context[:, t])
+        return self.rollout_stream(state, steps, actions)
 
     def new_anchor(self) -> WarpAnchor | None:
         """An empty warp state for one rollout (model.rollout_warp=anchor, a fusion with a warp branch), or None."""
@@ -372,18 +328,20 @@ class DF3Forecaster(nn.Module):
         for step in range(steps):
             forecasts.append(self._forecast(branch, None if actions is None else actions[:, step], anchor))
             if step < steps - 1:
-                self.stream_push(branch, forecasts[-1], None if actions is None else actions[:, step])
+                self.stream_push(branch, forecasts[-1])
         return torch.stack(forecasts, 1)
 
-    def rollout_candidates(self, context: torch.Tensor, actions: torch.Tensor,
-                           context_action: torch.Tensor | None = None) -> torch.Tensor:
+    def rollout_candidates(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """Imagine before acting: rollouts of K candidate action sequences from one context.
 
         context: [B, T, N, C]; actions: [B, K, steps, A] -> [B, K, steps, N, C], equal to K ``rollout`` calls
-        (``forecast_candidates`` on this context's stream); ``context_action`` [B, A] as in ``forward``.
+        (``forecast_candidates`` on this context's stream).
         """
         self._check_context(context)
-        return self.forecast_candidates(self._stream_from(context, context_action), actions)
+        state = self.init_stream()
+        for t in range(context.shape[1]):
+            self.stream_push(state, context[:, t])
+        return self.forecast_candidates(state, actions)
 
     def forecast_candidates(self, state: StreamingContext, actions: torch.Tensor) -> torch.Tensor:
         """K candidate action sequences from the stream's last T frames -> [B, K, steps, N, C].
@@ -412,16 +370,14 @@ class DF3Forecaster(nn.Module):
         else:
             kvs = list(self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention))
         rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731  [B, ...] -> [B*K, ...]
-        last = None if state.last_action is None else rep(state.last_action)
-        cond = self._condition(flat[:, 0], last, "forecast_candidates(state, actions)")
-        q = self.query_pass([ContextKV(rep(kv.k), rep(kv.v)) for kv in kvs], B * K, cond)
+        q = self.query_pass([ContextKV(rep(kv.k), rep(kv.v)) for kv in kvs], B * K, flat[:, 0])
         anchor = self.new_anchor()
-        forecasts = [self._readout(q, rep(context), cond, anchor)]
+        forecasts = [self._readout(q, rep(context), flat[:, 0], anchor)]
         if steps > 1:
             branch = StreamingContext(self.num_context, self.context_attention, [rep(f) for f in state.frames],
-                                      [[ContextKV(rep(kv.k), rep(kv.v)) for kv in frame] for frame in state.kv], last)
+                                      [[ContextKV(rep(kv.k), rep(kv.v)) for kv in frame] for frame in state.kv])
             for step in range(1, steps):
-                self.stream_push(branch, forecasts[-1], flat[:, step - 1])
+                self.stream_push(branch, forecasts[-1])
                 forecasts.append(self._forecast(branch, flat[:, step], anchor))
         return torch.stack(forecasts, 1).unflatten(0, (B, K))
 
@@ -436,17 +392,13 @@ class DF3Forecaster(nn.Module):
         frame-causally (joint and causal mode: frame j sees frames <= j, so that no step sees the future). In frame
         and causal mode the last step equals ``forward``; in joint mode it differs, because ``forward``'s context
         attends across all T frames: a joint model trains on a context it is not evaluated on. ``actions``
-        [B, T, A] (when conditioned): step t's, frame t to frame t + 1; with model.action_delta step t reads its
-        change against step t - 1's (step 0 against none: its padded window shows no motion). ``context_kv``
-        (frame mode): the T context frames' keys/values, as in ``forward``.
+        [B, T, A] (when conditioned): step t's, frame t to frame t + 1. ``context_kv`` (frame mode): the T context
+        frames' keys/values, as in ``forward``.
         """
         self._check_context(frames, self.num_context + 1)
         B, T = frames.shape[0], self.num_context
         self._check_action(actions, (B, T), "forward_all(frames, actions)")
         context, N = frames[:, :T], frames.shape[2]
-        if actions is not None:
-            actions = self._condition(actions, torch.cat([torch.zeros_like(actions[:, :1]), actions[:, :-1]], 1),
-                                      "forward_all(frames, actions)")
         if context_kv is not None:
             kvs = self._stream_of(context, context_kv).joined_kv()
         else:
@@ -466,11 +418,8 @@ class DF3Forecaster(nn.Module):
         """An empty stream state for this forecaster."""
         return StreamingContext(self.num_context, self.context_attention)
 
-    def stream_push(self, state: StreamingContext, l1_tokens: torch.Tensor,
-                    action: torch.Tensor | None = None) -> StreamingContext:
-        """Add one frame's L1 tokens [B, N, C] (e.g. ``backbone.encode(image)``), dropping the oldest beyond T.
-        ``action`` [B, A]: the ego's action over the step into this frame (what model.action_delta reads the next
-        step's against; None: unknown)."""
+    def stream_push(self, state: StreamingContext, l1_tokens: torch.Tensor) -> StreamingContext:
+        """Add one frame's L1 tokens [B, N, C] (e.g. ``backbone.encode(image)``), dropping the oldest beyond T."""
         self._check_tokens(l1_tokens, "stream_push(l1_tokens)", 3)
         if state.num_context != self.num_context or state.context_attention != self.context_attention:
             raise ValueError(f"stream state was made for num_context={state.num_context}, context_attention="
@@ -480,7 +429,6 @@ class DF3Forecaster(nn.Module):
             raise ValueError(f"stream_push: batch {l1_tokens.shape[0]}, but the stream holds batch "
                              f"{state.frames[-1].shape[0]}")
         state.frames = [*state.frames, l1_tokens][-self.num_context:]
-        state.last_action = action
         if self.context_attention == "frame":
             kvs, _ = self.context_pass(l1_tokens, 1, "frame")
             state.kv = [*state.kv, kvs][-self.num_context:]
@@ -499,12 +447,11 @@ class DF3Forecaster(nn.Module):
                              f"needs model.num_context={self.num_context}")
         context = state.context()
         self._check_action(action, tuple(context.shape[:1]), "forecast_stream(state, action)")
-        cond = self._condition(action, state.last_action, "forecast_stream(state, action)")
         if self.context_attention == "frame":
             kvs = state.joined_kv()
         else:
             kvs = self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention)
-        return self._readout(self.query_pass(kvs, context.shape[0], cond), context, cond, anchor)
+        return self._readout(self.query_pass(kvs, context.shape[0], action), context, action, anchor)
 
     # --- parameters --------------------------------------------------------------------------------------
     def trainable_parameters(self) -> list[nn.Parameter]:
@@ -516,5 +463,5 @@ class DF3Forecaster(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"grid={self.grid}, num_context={self.num_context}, context_attention={self.context_attention}, "
-                f"fusion={self.fusion.name}, action={self.action}, action_change={self.action_change}, rollout_warp={self.rollout_warp}, "
+                f"fusion={self.fusion.name}, action={self.action}, rollout_warp={self.rollout_warp}, "
                 f"trainable={self.num_trainable_parameters()}, backbone={param_count(self.backbone)}")

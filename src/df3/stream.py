@@ -10,9 +10,7 @@ An action-conditioned forecaster (``model.action`` != off) takes, with each fram
 the forecast steps ahead (``push(frame, action=...)``: displacement m and heading change rad per step,
 df3.data.vehicle), and can imagine K candidate actions from the same context (``push(..., candidates=...)``,
 ``imagine``): one shared context pass, then the K query passes, fusions and read-outs as one batch; a planner
-hook scores them (``df3.planner.CostMapPlanner``). A forecaster that reads the action's change
-(``model.action_delta``) also takes the ego's action over the step into each frame, its odometry since the
-previous frame (``push(..., observed=...)``).
+hook scores them (``df3.planner.CostMapPlanner``).
 
 The frames ``df3-predict`` streams through it come from ``df3.frames`` (a video file or a folder of frames).
 """
@@ -292,36 +290,17 @@ class StreamingForecaster:
             maps = np.stack([cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_NEAREST) for m in maps])
         return [torch.from_numpy(m).long() for m in maps]
 
-    def observed_action(self, observed, windows: int) -> torch.Tensor | None:
-        """The ego's action over the step into the pushed frame, [A] -> [nw, A] on the device (None stays None),
-        for a forecaster with model.action_delta (an earlier frame's is never needed: the stream keeps the last)."""
-        if observed is None or not self.forecaster.action_delta:
-            return None
-        a = torch.as_tensor(np.asarray(observed, dtype=np.float32) if not isinstance(observed, torch.Tensor)
-                            else observed).float().to(self.device)
-        if tuple(a.shape) != (ACTION_DIM,):
-            raise ValueError(f"push(observed=...) of shape {tuple(a.shape)}; expected [{ACTION_DIM}] ("
-                             f"{', '.join(ACTION_NAMES)} over the step into this frame)")
-        return a.expand(windows, -1)
-
-    def push(self, frame: np.ndarray | torch.Tensor, action=None, candidates=None, observed=None) -> StreamResult:
+    def push(self, frame: np.ndarray | torch.Tensor, action=None, candidates=None) -> StreamResult:
         """Add one RGB frame; return its segmentation and, once T frames are in, the forecasts (``StreamResult``).
 
         action (conditioned forecasters, required): the ego's commanded action of the steps ahead, [A] or
         [steps, A] (``step_actions``). candidates: K candidate actions to imagine as well, [K, A] or [K, steps, A].
-        observed (model.action_delta, required once the stream forecasts): the ego's action over the step into this
-        frame, [A] (its odometry since the previous frame); the forecasts read the commanded ones against it.
         """
         t0 = self._sync()
         if self.forecaster.conditioned and action is None:
             raise ValueError(f"push(frame, action=...): this forecaster has model.action={self.forecaster.action}; "
                              f"give the ego's action of the next steps ({', '.join(ACTION_NAMES)}), e.g. df3-predict "
                              "actions=<folder of *_vehicle.json | CSV with speed, yawRate>")
-        if (self.forecaster.conditioned and self.forecaster.action_delta and observed is None
-                and len(self.state.frames) + 1 >= self.num_context):
-            raise ValueError("push(frame, action, observed=...): this forecaster has model.action_delta=true; give "
-                             f"the ego's action over the step into this frame ({', '.join(ACTION_NAMES)}; df3-predict "
-                             "reads it from the odometry of the previous frame)")
         actions = self.step_actions(action)
         candidates = self.step_actions(candidates, "candidates", candidates=True)
         image = self._check_size(as_rgb_uint8(frame))
@@ -331,7 +310,7 @@ class StreamingForecaster:
         with torch.no_grad(), self._autocast():
             tokens = self.backbone.encode(windows)  # [nw, N, C]: the frame's true L1 features, encoded once
             t2 = self._sync()
-            self.forecaster.stream_push(self.state, tokens, self.observed_action(observed, tokens.shape[0]))
+            self.forecaster.stream_push(self.state, tokens)
             forecasts = self.forecast(actions)
             imagined = {} if candidates is None else self.imagine(candidates)
             t3 = self._sync()
@@ -358,21 +337,17 @@ class StreamingForecaster:
         self.frame_index += 1
         return result
 
-    def run(self, frames: Iterable[np.ndarray | torch.Tensor], actions: Iterable | None = None,
-            observed: Iterable | None = None) -> Iterator[StreamResult]:
-        """``push`` every frame of an iterable (with its action and observed action, from iterables of them),
-        yielding each result."""
+    def run(self, frames: Iterable[np.ndarray | torch.Tensor], actions: Iterable | None = None) -> Iterator[StreamResult]:
+        """``push`` every frame of an iterable (with its action, from an iterable of them), yielding each result."""
         actions = iter(actions) if actions is not None else None
-        observed = iter(observed) if observed is not None else None
         for frame in frames:
-            yield self.push(frame, None if actions is None else next(actions), None,
-                            None if observed is None else next(observed))
+            yield self.push(frame, None if actions is None else next(actions))
 
     def describe(self) -> dict:
         return {"image_size": list(self.image_size), "window": list(self.window), "stride": list(self.stride),
                 "num_windows": self.layout.num_windows, "num_context": self.num_context,
                 "horizons": list(self.horizons), "context_attention": self.forecaster.context_attention,
-                "action": self.forecaster.action, "action_delta": self.forecaster.action_delta,
+                "action": self.forecaster.action,
                 "device": str(self.device), "dtype": str(self.autocast_dtype or "float32").removeprefix("torch.")}
 
 

@@ -133,9 +133,8 @@ def candidate_flops(backbone: nn.Module, forecaster: nn.Module, segmenter: nn.Mo
     with torch.enable_grad():  # as count_flops: FlopCounterMode's module tracker needs autograd on
         tokens = backbone.encode(frame)  # [M, N, C]
         stream = fc.init_stream()
-        observed = torch.zeros(windows, ACTION_DIM, device="meta")  # the step into the frame (model.action_delta)
         for _ in range(T):  # the stream as a new frame leaves it (not counted)
-            fc.stream_push(stream, tokens, observed)
+            fc.stream_push(stream, tokens)
         out = {"encode_frame": gflops(lambda: backbone.encode(frame)),
                "context_pass": gflops(lambda: fc.stream_push(fc.init_stream(), tokens)),
                "readout": gflops(lambda: segmenter.semantic_logits(tokens, window))}

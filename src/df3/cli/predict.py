@@ -6,8 +6,7 @@ optionally one PNG per frame, and ``stream.json`` (per-frame readiness and laten
 An action-conditioned checkpoint (``model.action`` != off) needs ``actions=<folder of *_vehicle.json | CSV>``: one
 odometry row per input frame (speed m/s, yawRate rad/s); the forecast step after frame i takes row i times
 ``action_dt`` (seconds between two input frames; default 1 / fps), rows past the end hold the last one
-(df3.data.vehicle.stream_actions). A ``model.action_delta`` checkpoint also reads the step into frame i (row i - 1)
-as the observed action the commanded ones are read against.
+(df3.data.vehicle.stream_actions).
 """
 
 from __future__ import annotations
@@ -86,8 +85,7 @@ def predict(cfg: DictConfig | dict) -> dict:
             task = bar.add_task("frames", total=source.count, status="")
             for i, image in enumerate(source):
                 action = None if odometry is None else stream_actions(odometry, i, stream.horizons[-1], action_dt)
-                observed = None if odometry is None or i == 0 else stream_actions(odometry, i - 1, 1, action_dt)[0]
-                result = stream.push(image, action, observed=observed)
+                result = stream.push(image, action)
                 canvas = cv2.cvtColor(stream_frame(image, result, cfg.get("alpha", 0.5), cfg.get("tile_width"),
                                                    stream.horizons), cv2.COLOR_RGB2BGR)
                 if cfg.get("video", True):

@@ -125,23 +125,13 @@ class EgoFlowField(nn.Module):
     """
 
     GAIN = 200.0
-    RATIO_EPS = 0.1  # m: added to both displacements of the prior's ratio (a tenth of a typical step)
-    RATIO_MAX = 3.0  # the largest factor the prior is scaled by (a start from a near standstill)
 
-    def __init__(self, action_dim: int, grid: Sequence[int], scale: Sequence[float], prior_ratio: bool = False):
+    def __init__(self, action_dim: int, grid: Sequence[int], scale: Sequence[float]):
         super().__init__()
-        self.action_dim, self.prior_ratio = int(action_dim), bool(prior_ratio)
         self.register_buffer("scale", action_scale(action_dim, scale), persistent=False)
         self.field = nn.Parameter(torch.zeros(action_dim, int(grid[0]) * int(grid[1]), 2))
 
     def forward(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
-        # action: [B, A] (prior_ratio: [B, 2A], the step's then the step's before) -> {"ego_flow": [B, hw, 2]} in
-        # patches, (dx, dy) at the destination cell (prior_ratio: and "prior_scale" [B, 1, 1])
-        A = self.action_dim
-        a = action[:, :A] / self.scale.to(action)
-        out = {"ego_flow": torch.einsum("ba,anc->bnc", a, self.GAIN * self.field.to(a))}
-        if self.prior_ratio:  # the camera goes d_k where the context showed it go d_{k-1}: a static scene's flow scales
-            d_k, d_prev = action[:, 0].clamp(min=0), action[:, A].clamp(min=0)
-            ratio = (d_k + self.RATIO_EPS) / (d_prev + self.RATIO_EPS)
-            out["prior_scale"] = ratio.clamp(max=self.RATIO_MAX)[:, None, None]
-        return out
+        # action: [B, A] -> {"ego_flow": [B, hw, 2]} in patches, (dx, dy) at the destination cell
+        a = action / self.scale.to(action)
+        return {"ego_flow": torch.einsum("ba,anc->bnc", a, self.GAIN * self.field.to(a))}

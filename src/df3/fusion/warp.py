@@ -75,22 +75,20 @@ class WarpBranch(nn.Module):
                 self.prior.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
 
     def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None, film=None,
-             ego_flow: torch.Tensor | None = None, prior_scale: torch.Tensor | None = None) -> torch.Tensor:
+             ego_flow: torch.Tensor | None = None) -> torch.Tensor:
         # q_patch: [B, hw, C], motion: [B, hw, 2R] or None, film: MLP_flow's (gamma, beta) [B, 1, hidden] or None,
-        # ego_flow: [B, hw, 2] or None, prior_scale: [B, 1, 1] or None -> flow [B, hw, 2] = (dx, dy) in patches
+        # ego_flow: [B, hw, 2] or None -> flow [B, hw, 2] = (dx, dy) in patches
         if self.prior is None:
             flow = self.mlp_flow(q_patch, film=film)
         else:
-            prior = self.prior(motion)
-            flow = (prior if prior_scale is None else prior * prior_scale) + self.mlp_flow(q_patch, motion, film=film)
+            flow = self.prior(motion) + self.mlp_flow(q_patch, motion, film=film)
         return flow if ego_flow is None else flow + ego_flow
 
     def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None,
-                film=None, ego_flow: torch.Tensor | None = None, anchor: WarpAnchor | None = None,
-                prior_scale: torch.Tensor | None = None) -> torch.Tensor:
+                film=None, ego_flow: torch.Tensor | None = None, anchor: WarpAnchor | None = None) -> torch.Tensor:
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]. anchor (model.rollout_warp=anchor):
         # warp the anchor's observed frame by the composed flow instead of `last`, and update the anchor
-        flow = self.flow(q_patch, motion, film, ego_flow, prior_scale)
+        flow = self.flow(q_patch, motion, film, ego_flow)
         if anchor is not None:
             if anchor.tokens is None:
                 anchor.tokens = last
@@ -108,11 +106,8 @@ def action_film(fusion: ContextFusion, action_dim: int, action_scale,
     its flow."""
     if not action_dim:
         return None
-    if action_mode in ("field", "field_ratio"):
-        if action_mode == "field_ratio" and fusion.warp.prior is None:
-            raise ValueError(f"model.action_change=ratio scales the fusion's constant-velocity flow prior, and fusion="
-                             f"{fusion.name} has none: use fusion=warp_xcorr_prior (flow_from_xcorr=true)")
-        return EgoFlowField(action_dim, fusion.grid, action_scale, prior_ratio=action_mode == "field_ratio")
+    if action_mode == "field":
+        return EgoFlowField(action_dim, fusion.grid, action_scale)
     if action_mode != "film":
         raise ValueError(f"action_mode={action_mode!r}: expected 'film' (model.action=fusion) or 'field' "
                          "(model.action=flow)")

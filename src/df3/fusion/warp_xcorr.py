@@ -49,6 +49,6 @@ class WarpXcorrFusion(ContextFusion):
         frames = self.patches(context)
         m_xcorr, offsets = self.xcorr(frames[:, -1], frames[:, -2])
         m_warp = self.warp(q_patch, frames[:, -1], offsets if self.flow_from_xcorr else None, film=film.get("flow"),
-                           ego_flow=film.get("ego_flow"), anchor=anchor, prior_scale=film.get("prior_scale"))
+                           ego_flow=film.get("ego_flow"), anchor=anchor)
         fused = self.mlp_fuse(m_warp, m_xcorr)
         return q_patch + self.gate(q_patch, film.get("gate")) * (m_warp + fused if self.shortcut else fused)

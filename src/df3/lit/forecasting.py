@@ -148,8 +148,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         steps = batch["target_frames"].shape[1]
         actions = self.batch_actions(batch, num_windows)
         return self.forecaster.rollout(context, steps, None if actions is None else actions[:, -steps:],
-                                       self.context_kv(batch, context, num_windows),
-                                       None if actions is None else actions[:, -steps - 1])
+                                       self.context_kv(batch, context, num_windows))
 
     # --- training ----------------------------------------------------------------------------------------
     def training_step(self, batch, batch_idx):
@@ -158,16 +157,14 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         actions = self.batch_actions(batch, layout.num_windows)  # [B', T - 1 + K, A] or None
         kv = self.context_kv(batch, context, layout.num_windows)  # cached per-frame keys/values, or None
         T, K = context.shape[1], target.shape[1]
-        previous = None if actions is None else actions[:, T - 2]  # frame T-1 to T: model.action_delta's reference
         if self.loss.supervise == "all":
             pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
                                                      None if actions is None else actions[:, :T], kv)
         elif self.loss.supervise == "rollout":
-            pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv, previous)
+            pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv)
             true = target
         else:
-            pred, true = (self.forecaster(context, None if actions is None else actions[:, T - 1], kv, previous),
-                          target[:, 0])
+            pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1], kv), target[:, 0]
         losses = self.loss(pred, true)
         if self.loss.lambda_task:
             losses["task"] = self.task_distillation(pred, true)

@@ -9,5 +9,7 @@ defaults:
 
 data:
   actions: true
+  target_strides: [2, 3, 4]  # the forecast step's stride drawn apart from the context's: a clip drives on at another speed than its
+                             # context shows, so the action says what the context cannot (docs/actions.md, Fifth run)
 model:
   action: flow            # the best of the placements measured on the embedded default (docs/actions.md, Results)

@@ -11,8 +11,6 @@ action: "off"               # df3 extension (docs/actions.md): where the ego's a
                             # fusion's flow. Not off needs data.actions=true (the vehicle files)
 action_scale: [2.0, 0.1]    # one unit of the action embedding's input: metres of displacement, radians of heading change per step
 action_hidden_dim: 64       # width of the action embedding's hidden layer
-action_change: none        # df3 extension: condition on each step's action minus the step's before (the context's last observed
-                            # step, then the rollout's own): what the ego changes, which the context cannot show (docs/actions.md)
 rollout_warp: chain         # df3 extension: what rollout step k > 1 warps. chain: the step-(k-1) forecast (the paper's autoregression);
                             # anchor: the last observed frame, by the flows of steps 1..k composed (one resample, not k;
                             # a fusion without a warp branch rolls out as chain; docs/forecaster.md, *The rollout's warp*)
