@@ -627,17 +627,3 @@ def test_df3_actions_draws_the_forecasts_under_each_drive(tmp_path):
     assert cv2.imread(str(figure)).shape == (2 * round(PANEL_PX * H / W) + TITLE_PX, 6 * PANEL_PX, 3)
     assert json.loads((out / "actions.json").read_text())["figures"] == [str(figure)]
 
-
-def test_df3_actions_trains_the_observation_only_model_at_the_contexts_stride():
-    """experiment=actions draws the forecast step's stride apart from the context's (data.target_strides); the `off`
-    run of df3-actions does not: a model without actions cannot tell that stride from its context."""
-    from hydra import compose, initialize_config_dir
-
-    from df3.cli.actions import run_overrides
-    from df3.config import conf_dir
-    from test_pipeline import compose_train
-
-    with initialize_config_dir(conf_dir(), version_base="1.3"):
-        actions = compose("actions").actions
-    strides = {p: compose_train(run_overrides(actions, p)).data.target_strides for p in ("off", "flow")}
-    assert strides["off"] is None and list(strides["flow"]) == [2, 3, 4]

@@ -43,7 +43,8 @@ def run_actions(cfg: DictConfig) -> dict:
             log.info("model.action=%s: reusing %s (actions.reuse=true)", placement, saved)
             modules[placement] = load_forecasting(saved)[0]
             continue
-        res = _stage(f"forecasting_{placement}", run_overrides(a, placement), out)
+        res = _stage(f"forecasting_{placement}", [*a.forecasting, f"model.action={placement}", *a.overrides,
+                                                  f"stage.segmenter_ckpt={a.segmenter_ckpt}"], out)
         shutil.copyfile(res["checkpoint"], out / "checkpoints" / f"forecaster_{placement}.ckpt")
         modules[placement] = res["module"]
     data = modules[placements[0]].run_config["data"]
@@ -68,12 +69,6 @@ def run_actions(cfg: DictConfig) -> dict:
     write_measurement(result, out, header)
     print(header + "\n\n" + format_measurement(result) + "".join(f"\nwrote {f}" for f in figures), flush=True)
     return result
-
-
-def run_overrides(a, placement: str) -> list[str]:
-    """The df3-train overrides of one placement's stage-2 run (``a``: the ``actions`` config node)."""
-    own = list(a.get("observation_only") or []) if placement == "off" else []
-    return [*a.forecasting, f"model.action={placement}", *own, *a.overrides, f"stage.segmenter_ckpt={a.segmenter_ckpt}"]
 
 
 def _overrides() -> list[str]:

@@ -2,7 +2,7 @@
 # Trains stage 2 once per placement the way df3-demo does (from the shipped stage-1 checkpoint), writes the
 # counterfactual drives of the val set, and prints/writes the tables (actions.md, actions.json in output_dir) and the
 # candidate-actions figure (actions_candidates_<placement>.png). df3-actions is the same command.
-# Every run is df3-train composed with `forecasting` + model.action=<placement> (+ `observation_only` for off) + `overrides`.
+# Every run is df3-train composed with `forecasting` + model.action=<placement> + `overrides`.
 defaults:
   - _self_
   - paths: default
@@ -15,8 +15,6 @@ actions:
   placements: ["off", queries, fusion, flow]  # "off" first: the observation-only baseline every comparison is against
   overrides: []                          # added to every run, e.g. ["data.synthetic.seed=3"]
   forecasting: [experiment=actions, stage=forecasting, stage.feature_cache=true, stage.context_cache=true, data.augment=false]
-  observation_only: [data.target_strides=null]  # added to the `off` run: a model without actions cannot tell a forecast step's
-                                         # stride from its context, so it trains at the context's (the paper's clips)
   horizons: [short, mid]
   alternatives: [logged, stop, double]   # counterfactual drives scored (df3.data.synthetic.counterfactual); [] skips
   bootstrap_draws: 1000
