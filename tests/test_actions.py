@@ -626,4 +626,3 @@ def test_df3_actions_draws_the_forecasts_under_each_drive(tmp_path):
     # rows: logged, stop; columns: context, rendered t+1, forecast t+1, rendered t+3, true t+3, forecast t+3
     assert cv2.imread(str(figure)).shape == (2 * round(PANEL_PX * H / W) + TITLE_PX, 6 * PANEL_PX, 3)
     assert json.loads((out / "actions.json").read_text())["figures"] == [str(figure)]
-

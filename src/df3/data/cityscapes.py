@@ -237,7 +237,7 @@ class CityscapesSequences(Dataset):
     Items: `frames` [T, 3, H, W] float32 (normalised), `target_frames` [K, 3, H, W] (not in segmentation),
     `label` [H, W] int64 (trainIds of `target_frame_ids[-1]`; all IGNORE_INDEX when `has_label` is False; with
     `native_label` at the label file's own resolution, e.g. 1024x2048, instead of `image_size`),
-    `has_label`, `context_frame_ids` [T], `target_frame_ids` [K], `annotated_frame_id`, `stride`,
+    `has_label`, `context_frame_ids` [T], `target_frame_ids` [K], `annotated_frame_id`, `stride` (the context's),
     `city`, `sequence`; with `actions` (forecasting and eval modes) `actions` [T - 1 + K, 2] float32: step j goes
     from frame j to frame j + 1 of context + targets (T - 1 context steps, then the K forecast steps), as
     (displacement m, heading change rad) over the frames it spans (df3.data.vehicle.aggregate); a horizontal flip
