@@ -13,11 +13,10 @@ mean length against the ego flow's, in cells.
 import argparse
 
 import torch
-from common import locate
 from torch.utils.data import DataLoader
 
-from df3.actions import counterfactual_spec
-from df3.ceiling import cell_flows, snippet_index
+from df3.actions import counterfactual_spec, ego_flows
+from df3.ceiling import snippet_index
 from df3.data import synthetic
 from df3.data.cityscapes import CityscapesSequences
 from df3.data.datamodule import collate
@@ -30,16 +29,17 @@ def main() -> None:
     args = parser.parse_args()
     module = load_forecasting(args.checkpoint)[0].eval()
     fc = module.forecaster
-    if fc.action != "flow" or fc.rollout_warp != "anchor" or fc.fusion.warp.prior is None:
-        raise SystemExit(f"{args.checkpoint}: expected model.action=flow, model.rollout_warp=anchor and a flow prior")
+    if fc.action not in ("flow", "depth") or fc.rollout_warp != "anchor" or fc.fusion.warp.prior is None:
+        raise SystemExit(f"{args.checkpoint}: expected model.action=flow or depth, model.rollout_warp=anchor and a flow prior")
     data = module.run_config["data"]
     world = synthetic.SyntheticCityConfig.from_dict(data["synthetic"])
     spec, snippets, patch = counterfactual_spec(data["root"]), snippet_index(world), module.backbone.patch_size
     parts, anchors = {}, []
 
-    def keep(branch, inputs, kwargs, out):  # the step's prior and field, [B, hw, 2]
-        parts.setdefault("prior", branch.prior(inputs[2] if len(inputs) > 2 else kwargs["motion"]))
-        parts.setdefault("field", kwargs["ego_flow"])
+    def keep(branch, inputs, kwargs, out):  # the step's prior and field times the action, [B, hw, 2]
+        motion = inputs[2] if len(inputs) > 2 else kwargs["motion"]
+        parts.setdefault("prior", branch.prior(motion))
+        parts.setdefault("field", kwargs["ego_flow"](inputs[0], motion))
 
     fc.fusion.warp.register_forward_hook(keep, with_kwargs=True)
     new_anchor = fc.new_anchor
@@ -49,6 +49,10 @@ def main() -> None:
     for horizon, label in (("short", "t+1"), ("mid", "t+3")):
         d = spec["divergence"][horizon]
         for drive in ("logged", "double"):
+            def speed(split, index, drive=drive, d=d):
+                return synthetic.alternative_speed(synthetic.plan_of(world, split, index).ego_speed, drive, d,
+                                                   spec["decel"])
+            speed = None if drive == "logged" else speed
             ds = CityscapesSequences(synthetic.counterfactual_root(data["root"], horizon, drive), spec["split"], "eval",
                                      horizon=horizon, **kwargs)
             sums: dict[str, list[float]] = {}
@@ -58,13 +62,7 @@ def main() -> None:
                     parts.clear()
                     module.rollout_batch(batch, context, 1)
                     flows = {"applied": anchors[-1].flow, **(parts if horizon == "short" else {})}
-                    ego = []
-                    for b in range(context.shape[0]):
-                        (split, index), t0, t1 = locate(batch, snippets, b)
-                        speed = None if drive == "logged" else synthetic.alternative_speed(
-                            synthetic.plan_of(world, split, index).ego_speed, drive, d, spec["decel"])
-                        ego.append(cell_flows(world, split, index, t1, t0, patch, speed)["warp_ego"])
-                    ego = torch.cat(ego).flatten(2).transpose(1, 2)  # [B, hw, 2]
+                    ego = ego_flows(batch, world, snippets, patch, speed).flatten(2).transpose(1, 2)  # [B, hw, 2]
                     for name, f in flows.items():
                         s = sums.setdefault(name, [0.0, 0.0, 0.0, 0.0])
                         s[0] += float((f * ego).sum())

@@ -65,6 +65,20 @@ def _encode(module, frames: torch.Tensor) -> torch.Tensor:
 
 
 @torch.no_grad()
+def ego_flows(batch: dict, world, snippets: dict, patch: int, ego_speed=None) -> torch.Tensor:
+    """The world's exact ego flow of each sample of an eval batch, from its last context frame to its last target
+    frame, in cells [B, 2, h, w] (``df3.ceiling.cell_flows``' ``warp_ego``). ``snippets``: ``snippet_index(world)``;
+    ``ego_speed(split, index)``: the camera's per-frame speed of a counterfactual drive, None for the logged one."""
+    flows = []
+    for b in range(len(batch["city"])):
+        split, index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
+        offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX  # frame number of plan index 0
+        to_t, from_t = (int(batch[k][b, i]) - offset for k, i in (("target_frame_ids", -1), ("context_frame_ids", -1)))
+        speed = None if ego_speed is None else ego_speed(split, index)
+        flows.append(cell_flows(world, split, index, to_t, from_t, patch, speed)["warp_ego"])
+    return torch.cat(flows)
+
+
 def score_set(modules: Mapping, dataset: CityscapesSequences, world: synthetic.SyntheticCityConfig,
               ego_speed=None, logged: CityscapesSequences | None = None, batch_size: int = 8) -> dict:
     """Per-sample confusion matrices {row: [S, K, K]} of one eval set (``actions=True``).
@@ -92,15 +106,8 @@ def score_set(modules: Mapping, dataset: CityscapesSequences, world: synthetic.S
         context = _encode(ref, batch["frames"])  # [B, T, N, C]
         target = _encode(ref, batch["target_frames"][:, -1:])[:, 0]  # [B, N, C]
         last = context[:, -1]
-        flows = []
-        for b in range(last.shape[0]):
-            split, index = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
-            offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX  # frame number of plan index 0
-            to_t, from_t = (int(batch[k][b, i]) - offset for k, i in (("target_frame_ids", -1),
-                                                                        ("context_frame_ids", -1)))
-            speed = None if ego_speed is None else ego_speed(split, index)
-            flows.append(cell_flows(world, split, index, to_t, from_t, patch, speed)["warp_ego"])
-        moved = warp(last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2), torch.cat(flows).to(last))
+        flows = ego_flows(batch, world, snippets, patch, ego_speed)
+        moved = warp(last[:, P:].unflatten(1, grid).permute(0, 3, 1, 2), flows.to(last))
         tokens = {"oracle": target, "copy_last": last,
                   "warp_ego": torch.cat([last[:, :P], moved.flatten(2).transpose(1, 2)], 1)}
         for name, module in modules.items():
