@@ -29,17 +29,16 @@ def main() -> None:
     args = parser.parse_args()
     module = load_forecasting(args.checkpoint)[0].eval()
     fc = module.forecaster
-    if fc.action not in ("flow", "depth") or fc.rollout_warp != "anchor" or fc.fusion.warp.prior is None:
-        raise SystemExit(f"{args.checkpoint}: expected model.action=flow or depth, model.rollout_warp=anchor and a flow prior")
+    if fc.action != "flow" or fc.rollout_warp != "anchor" or fc.fusion.warp.prior is None:
+        raise SystemExit(f"{args.checkpoint}: expected model.action=flow, model.rollout_warp=anchor and a flow prior")
     data = module.run_config["data"]
     world = synthetic.SyntheticCityConfig.from_dict(data["synthetic"])
     spec, snippets, patch = counterfactual_spec(data["root"]), snippet_index(world), module.backbone.patch_size
     parts, anchors = {}, []
 
-    def keep(branch, inputs, kwargs, out):  # the step's prior and field times the action, [B, hw, 2]
-        motion = inputs[2] if len(inputs) > 2 else kwargs["motion"]
-        parts.setdefault("prior", branch.prior(motion))
-        parts.setdefault("field", kwargs["ego_flow"](inputs[0], motion))
+    def keep(branch, inputs, kwargs, out):  # the step's prior and field, [B, hw, 2]
+        parts.setdefault("prior", branch.prior(inputs[2] if len(inputs) > 2 else kwargs["motion"]))
+        parts.setdefault("field", kwargs["ego_flow"])
 
     fc.fusion.warp.register_forward_hook(keep, with_kwargs=True)
     new_anchor = fc.new_anchor

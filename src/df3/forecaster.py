@@ -38,8 +38,8 @@ from df3.fusion.warp import WarpAnchor
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
 ROLLOUT_WARPS = ("chain", "anchor")  # model.rollout_warp: what a rollout step's warp samples (DF3Forecaster)
-ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow", "depth")  # model.action: where the action of a forecast step enters
-FUSION_ACTION_MODES = {"fusion": "film", "flow": "field", "depth": "scene"}  # the placements the fusion reads, and how (build_fusion)
+ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow")  # model.action: where the action of a forecast step enters
+FUSION_ACTION_MODES = {"fusion": "film", "flow": "field"}  # the placements the fusion reads, and how (build_fusion)
 
 
 def action_placement(value) -> str:

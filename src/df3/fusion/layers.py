@@ -122,40 +122,16 @@ class EgoFlowField(nn.Module):
     learning rate in the raw parameter, can reach flows of a few cells in a few hundred steps: at 10 the field
     learned a quarter of the per-metre flow a least-squares fit to the world's true ego flow has; 200 was the best
     of 10, 50, 200, 500, 1000 at t+3 on the embedded default (docs/actions.md, *The ego-flow field*).
-
-    ``scene_dims`` (model.action=depth): off the ground plane the field depends on how far the scene at each cell
-    is, which differs from snippet to snippet; the field then also reads the cell's query (and the context's
-    match offsets), ``F_a(cell) + H_a(q_cell, d_hist)``, H an MLP zero at init, so the action multiplies a field
-    of this scene's geometry.
     """
 
     GAIN = 200.0
 
-    def __init__(self, action_dim: int, grid: Sequence[int], scale: Sequence[float],
-                 scene_dims: Sequence[int] = (), hidden_dim: int = 64):
+    def __init__(self, action_dim: int, grid: Sequence[int], scale: Sequence[float]):
         super().__init__()
         self.register_buffer("scale", action_scale(action_dim, scale), persistent=False)
         self.field = nn.Parameter(torch.zeros(action_dim, int(grid[0]) * int(grid[1]), 2))
-        self.scene = MLP(list(scene_dims), hidden_dim, 2 * action_dim, zero_init=True) if scene_dims else None
 
-    def forward(self, action: torch.Tensor) -> dict[str, EgoFlow]:
-        # action: [B, A] -> {"ego_flow": EgoFlow}, called by the warp branch with its queries
-        return {"ego_flow": EgoFlow(self, action / self.scale.to(action))}
-
-
-class EgoFlow:
-    """One step's ego flow, bound to its action: ``ego_flow(q_patch, motion) -> [B, hw, 2]`` in patches, (dx, dy)
-    at the destination cell (the warp branch calls it; only model.action=depth reads the queries and offsets)."""
-
-    def __init__(self, field: EgoFlowField, action: torch.Tensor):
-        self.field, self.action = field, action  # action: [B, A], in units of model.action_scale
-
-    def __call__(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
-        # q_patch: [B, hw, C]; motion: [B, hw, 2R] or None -> [B, hw, 2]
-        a, f = self.action, self.field
-        flow = torch.einsum("ba,anc->bnc", a, f.GAIN * f.field.to(a))
-        if f.scene is None:
-            return flow
-        parts = (q_patch,) if motion is None or len(f.scene.norms) == 1 else (q_patch, motion)
-        scene = f.scene(*parts).unflatten(-1, (a.shape[1], 2))  # [B, hw, A, 2]
-        return flow + torch.einsum("ba,bnac->bnc", a, scene)
+    def forward(self, action: torch.Tensor) -> dict[str, torch.Tensor]:
+        # action: [B, A] -> {"ego_flow": [B, hw, 2]} in patches, (dx, dy) at the destination cell
+        a = action / self.scale.to(action)
+        return {"ego_flow": torch.einsum("ba,anc->bnc", a, self.GAIN * self.field.to(a))}

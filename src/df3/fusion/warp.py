@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from df3.fusion.base import ContextFusion, register_fusion
-from df3.fusion.layers import MLP, ActionFiLM, EgoFlow, EgoFlowField, Gate, to_map, to_tokens
+from df3.fusion.layers import MLP, ActionFiLM, EgoFlowField, Gate, to_map, to_tokens
 
 
 def _normalise(coord: torch.Tensor, size: int) -> torch.Tensor:
@@ -75,17 +75,17 @@ class WarpBranch(nn.Module):
                 self.prior.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
 
     def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None, film=None,
-             ego_flow: EgoFlow | None = None) -> torch.Tensor:
+             ego_flow: torch.Tensor | None = None) -> torch.Tensor:
         # q_patch: [B, hw, C], motion: [B, hw, 2R] or None, film: MLP_flow's (gamma, beta) [B, 1, hidden] or None,
-        # ego_flow: the step's EgoFlow or None -> flow [B, hw, 2] = (dx, dy) in patches
+        # ego_flow: [B, hw, 2] or None -> flow [B, hw, 2] = (dx, dy) in patches
         if self.prior is None:
             flow = self.mlp_flow(q_patch, film=film)
         else:
             flow = self.prior(motion) + self.mlp_flow(q_patch, motion, film=film)
-        return flow if ego_flow is None else flow + ego_flow(q_patch, motion)
+        return flow if ego_flow is None else flow + ego_flow
 
     def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None,
-                film=None, ego_flow: EgoFlow | None = None, anchor: WarpAnchor | None = None) -> torch.Tensor:
+                film=None, ego_flow: torch.Tensor | None = None, anchor: WarpAnchor | None = None) -> torch.Tensor:
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]. anchor (model.rollout_warp=anchor):
         # warp the anchor's observed frame by the composed flow instead of `last`, and update the anchor
         flow = self.flow(q_patch, motion, film, ego_flow)
@@ -108,10 +108,6 @@ def action_film(fusion: ContextFusion, action_dim: int, action_scale,
         return None
     if action_mode == "field":
         return EgoFlowField(action_dim, fusion.grid, action_scale)
-    if action_mode == "scene":
-        motion = fusion.warp.mlp_flow.norms[1:]  # the match offsets, where the flow reads them (warp_xcorr_prior)
-        return EgoFlowField(action_dim, fusion.grid, action_scale, [fusion.dim] + [m.normalized_shape[0] for m in motion],
-                            fusion.hidden_dim)
     if action_mode != "film":
         raise ValueError(f"action_mode={action_mode!r}: expected 'film' (model.action=fusion) or 'field' "
                          "(model.action=flow)")
