@@ -12,7 +12,8 @@ task_name: actions
 actions:
   output_dir: outputs/actions
   segmenter_ckpt: ${df3_asset:tiny_segmenter_synthetic.ckpt}  # the shipped stage 1 (docs/segmenter.md)
-  placements: ["off", queries, fusion, flow]  # "off" first: the observation-only baseline every comparison is against
+  placements: ["off", flow]              # "off" first: the observation-only baseline every comparison is against; the
+                                         # third run's four: '["off",queries,fusion,flow]' (docs/actions.md)
   overrides: []                          # added to every run, e.g. ["data.synthetic.seed=3"]
   forecasting: [experiment=actions, stage=forecasting, stage.feature_cache=true, stage.context_cache=true, data.augment=false]
   horizons: [short, mid]
