@@ -127,3 +127,34 @@ def test_bootstrap_gap_closed_matches_the_rows_and_brackets_them():
     assert perfect["value"] == pytest.approx(100) and perfect["low"] == pytest.approx(100)
     with pytest.raises(ValueError, match="metric='pixel_acc'"):
         bootstrap_gap_closed(per_sample, "df3", "pixel_acc")
+
+
+def test_the_batched_bootstrap_is_the_resample_by_resample_definition():
+    """All draws in one pass: each draw's metric equals summing that resample's confusion matrices and scoring
+    them, and a stack of matrices scores as each matrix alone."""
+    from df3.metrics import bootstrap_difference, sample_confusions, scores_from_confusion
+
+    torch.manual_seed(1)
+    label = torch.randint(0, 19, (9, 8, 8))
+    label[:, :, :2] = 3  # a quarter of the pixels one class; the rest drawn over all 19, moving ones among them
+    preds = {m: torch.where(torch.rand(label.shape) < p, label, torch.randint(0, 19, label.shape))
+             for m, p in (("a", 0.6), ("b", 0.4))}
+    per_sample = {m: sample_confusions(p, label) for m, p in preds.items()}
+    stack = torch.stack([per_sample["a"][:k + 1].sum(0) for k in range(9)])  # [9, K, K]
+    batched = scores_from_confusion(stack, CLASS_NAMES, MOVING_CLASS_IDS)
+    for k in range(9):
+        one = scores_from_confusion(stack[k], CLASS_NAMES, MOVING_CLASS_IDS)
+        assert torch.equal(batched["miou"][k], one["miou"]) and torch.equal(batched["mo_miou"][k], one["mo_miou"])
+    draws, g = 40, torch.Generator().manual_seed(0)
+    expected = []
+    for _ in range(draws):
+        index = torch.randint(9, (9,), generator=g)
+        m = {n: float(scores_from_confusion(c[index].sum(0), CLASS_NAMES, MOVING_CLASS_IDS)["mo_miou"])
+             for n, c in per_sample.items()}
+        expected.append(m["a"] - m["b"])
+    got = bootstrap_difference(per_sample, "a", "b", "mo_miou", draws=draws)
+    q = torch.quantile(torch.tensor(expected), torch.tensor([0.025, 0.975])).tolist()
+    assert got["draws"] == draws and (got["low"], got["high"]) == pytest.approx(q, abs=1e-6)
+    whole = {n: float(scores_from_confusion(c.sum(0), CLASS_NAMES, MOVING_CLASS_IDS)["mo_miou"])
+             for n, c in per_sample.items()}
+    assert got["value"] == pytest.approx(whole["a"] - whole["b"], abs=1e-9) and got["value"] != 0

@@ -26,24 +26,29 @@ from df3.metrics import sample_confusions, scores_from_confusion
 FLOWS = ("warp_ego", "warp_true")
 
 
+def replace_flow(branch) -> dict:
+    """Shadow the warp branch's ``flow`` method: while the returned state's "flows" holds the per-step flows
+    [K][B, 2, h, w], step k of a rollout applies the k-th instead of its own; None: its own."""
+    computed, exact = branch.flow, {"flows": None, "step": 0}
+
+    def flow(q_patch, *args, **kwargs):  # -> [B, hw, 2]
+        own = computed(q_patch, *args, **kwargs)
+        if exact["flows"] is None:
+            return own
+        exact["step"] += 1
+        return exact["flows"][exact["step"] - 1].flatten(2).transpose(1, 2).to(own)
+
+    branch.flow = flow
+    return exact
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
     args = parser.parse_args()
     for horizon in ("short", "mid"):
         module, world, snippets, ds, grid = load_val(args.checkpoint, horizon)
-        branch = module.forecaster.fusion.warp
-        computed = branch.flow
-        exact = {"flows": None, "step": 0}  # the per-step flows [K][B, 2, h, w] to apply, or None: the model's own
-
-        def flow(q_patch, *args, **kwargs):  # [B, hw, 2]; replaces the branch's bound method below
-            own = computed(q_patch, *args, **kwargs)
-            if exact["flows"] is None:
-                return own
-            exact["step"] += 1
-            return exact["flows"][exact["step"] - 1].flatten(2).transpose(1, 2).to(own)
-
-        branch.flow = flow
+        exact = replace_flow(module.forecaster.fusion.warp)
         P = module.backbone.num_prefix_tokens
         rows: dict[str, list[torch.Tensor]] = {}
         with torch.no_grad():

@@ -22,34 +22,34 @@ from df3.data.cityscapes import CLASS_NAMES, IGNORE_INDEX, MOVING_CLASS_IDS, NUM
 
 
 def _present_mean(values: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
-    """Mean of ``values`` over ``present`` entries; NaN when none is present."""
-    n = present.sum()
-    return torch.where(
-        n > 0, (values * present).sum() / n.clamp(min=1), torch.full_like(values[0], float("nan"))
-    )
+    """Mean of ``values`` over the ``present`` entries of the last dim; NaN where none is present."""
+    n = present.sum(-1)
+    nan = torch.full_like(values[..., 0], float("nan"))
+    return torch.where(n > 0, (values * present).sum(-1) / n.clamp(min=1), nan)
 
 
 def scores_from_confusion(
     confmat: torch.Tensor, class_names: Sequence[str], moving_class_ids: Sequence[int]
 ) -> dict:
-    """mIoU, MO-mIoU, per-class IoU, pixel accuracy (percent) of a confusion matrix [K, K] (rows = target)."""
+    """mIoU, MO-mIoU, per-class IoU, pixel accuracy (percent) of a confusion matrix [K, K] (rows = target), or of
+    a stack of them [..., K, K] (each value then [...]: the bootstrap scores all its draws at once)."""
     cm = confmat.double()
-    tp = cm.diagonal()
-    union = cm.sum(0) + cm.sum(1) - tp
+    tp = cm.diagonal(dim1=-2, dim2=-1)
+    union = cm.sum(-2) + cm.sum(-1) - tp
     present = union > 0
     iou = torch.where(present, tp / union.clamp(min=1), torch.full_like(tp, float("nan"))) * 100
     iou0 = torch.nan_to_num(iou)
     moving = torch.zeros_like(present)
-    moving[list(moving_class_ids)] = True
-    total = cm.sum()
+    moving[..., list(moving_class_ids)] = True
+    total = cm.sum((-2, -1))
     pixel_acc = torch.where(
-        total > 0, tp.sum() / total.clamp(min=1) * 100, torch.full_like(total, float("nan"))
+        total > 0, tp.sum(-1) / total.clamp(min=1) * 100, torch.full_like(total, float("nan"))
     )
     # counts in float64 (exact up to 2^53 pixels), results in float32 (what loggers and every device accept)
     return dict(
         miou=_present_mean(iou0, present).float(),
         mo_miou=_present_mean(iou0, present & moving).float(),
-        per_class={name: iou[k].float() for k, name in enumerate(class_names)},
+        per_class={name: iou[..., k].float() for k, name in enumerate(class_names)},
         pixel_acc=pixel_acc.float(),
     )
 
@@ -129,20 +129,27 @@ def sample_confusions(preds: torch.Tensor, target: torch.Tensor, num_classes: in
 
 
 def _paired_bootstrap(statistic, S: int, draws: int, seed: int, level: float) -> dict:
-    """``statistic(index)`` on all S samples (index None) and on ``draws`` resamples of them with replacement (one
-    index [S] per draw, shared by every row the statistic compares) -> {"value", "low", "high", "draws", "level"}."""
+    """``statistic(weights)`` -> [D] on all S samples (weights [1, S] of ones) and on ``draws`` resamples of them
+    with replacement (weights [draws, S]: how often each sample was drawn; one draw shared by every row the
+    statistic compares) -> {"value", "low", "high", "draws", "level"}. All draws in one batched pass: a Python loop
+    over draws took most of the demo's ceiling rows."""
     g = torch.Generator().manual_seed(seed)
-    values = torch.tensor([statistic(torch.randint(S, (S,), generator=g)) for _ in range(draws)])
+    index = torch.randint(S, (draws, S), generator=g)  # the same draws as one randint(S, (S,)) per draw
+    ones = torch.ones(draws, S, dtype=torch.float64)
+    weights = torch.zeros_like(ones).scatter_add_(1, index, ones)
+    values = statistic(weights).float()  # float32, as the per-draw Python floats were
     values = values[~values.isnan()]
     q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
     low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)
-    return {"value": statistic(None), "low": low, "high": high, "draws": int(values.numel()), "level": level}
+    value = float(statistic(torch.ones(1, S, dtype=torch.float64))[0])
+    return {"value": value, "low": low, "high": high, "draws": int(values.numel()), "level": level}
 
 
-def _metric(confusions: Mapping[str, torch.Tensor], name: str, index: torch.Tensor | None, metric: str) -> float:
-    """``metric`` of row ``name`` from its per-sample confusions [S, K, K], summed over ``index`` (None: all)."""
-    c = confusions[name] if index is None else confusions[name][index]
-    return float(scores_from_confusion(c.sum(0), CLASS_NAMES, MOVING_CLASS_IDS)[metric])
+def _metric(confusions: Mapping[str, torch.Tensor], name: str, weights: torch.Tensor, metric: str) -> torch.Tensor:
+    """``metric`` of row ``name`` from its per-sample confusions [S, K, K], summed with ``weights`` [D, S] -> [D]."""
+    c = confusions[name]
+    summed = (weights @ c.flatten(1).double()).unflatten(1, c.shape[1:])  # [D, K, K], exact: integer counts
+    return scores_from_confusion(summed, CLASS_NAMES, MOVING_CLASS_IDS)[metric].double()
 
 
 def _check_metric(metric: str, caller: str) -> None:
@@ -160,9 +167,9 @@ def bootstrap_gap_closed(confusions: Mapping[str, torch.Tensor], method: str, me
     """
     _check_metric(metric, "bootstrap_gap_closed")
 
-    def closed(index: torch.Tensor | None) -> float:
-        o, c, d = (_metric(confusions, m, index, metric) for m in ("oracle", "copy_last", method))
-        return 100.0 * (d - c) / (o - c) if abs(o - c) > 1e-9 else float("nan")
+    def closed(weights: torch.Tensor) -> torch.Tensor:
+        o, c, d = (_metric(confusions, m, weights, metric) for m in ("oracle", "copy_last", method))
+        return torch.where((o - c).abs() > 1e-9, 100.0 * (d - c) / (o - c), torch.full_like(o, float("nan")))
 
     return _paired_bootstrap(closed, confusions[method].shape[0], draws, seed, level)
 
@@ -177,7 +184,7 @@ def bootstrap_difference(confusions: Mapping[str, torch.Tensor], method: str, ba
     """
     _check_metric(metric, "bootstrap_difference")
 
-    def diff(index: torch.Tensor | None) -> float:
-        return _metric(confusions, method, index, metric) - _metric(confusions, baseline, index, metric)
+    def diff(weights: torch.Tensor) -> torch.Tensor:
+        return _metric(confusions, method, weights, metric) - _metric(confusions, baseline, weights, metric)
 
     return _paired_bootstrap(diff, confusions[method].shape[0], draws, seed, level)
