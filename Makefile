@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)  ## create .venv and install df3 editable with the dev extra (idempotent)
 
 test: $(STAMP)  ## run the test suite (CPU, under 10 minutes)
-	$(BIN)/pytest -q
+	$(BIN)/pytest -q -n 2  # two pytest-xdist workers: one after another the tests keep one of the two cores busy
 
 demo: $(STAMP)  ## run the whole pipeline on the embedded default (synthetic world, shipped small ViT)
 	$(BIN)/df3-demo

@@ -1,5 +1,5 @@
 """What a trained DF³ would read out if its warp flow were the world's exact one, per moving class (a diagnostic
-behind docs/actions.md, *Where t+3 MO-mIoU is lost*; not part of the package).
+behind docs/actions.md, *Where t+3 MO-mIoU is decided*; not part of the package).
 
     python experiments/diagnostics/exact_flow.py <forecaster.ckpt>
 
