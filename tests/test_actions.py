@@ -25,9 +25,9 @@ from df3.data.vehicle import (
     stream_actions,
     vehicle_path,
 )
+from df3.deploy.planner import CostMapPlanner
 from df3.forecaster import DF3Forecaster
 from df3.fusion.warp import warp
-from df3.planner import CostMapPlanner
 from test_data_cityscapes import SNIPPETS, write_tree
 from test_stream import moving_shapes, save_forecasting_checkpoint, tiny_cfg
 
@@ -458,7 +458,7 @@ def test_the_forecasting_module_threads_actions_and_names_data_actions(tmp_path)
 
 
 def test_a_checkpoint_written_before_actions_loads_strictly(tmp_path):
-    from df3.lit.checkpoint import load_forecasting
+    from df3.lit.build import load_forecasting
 
     path = tmp_path / "old.ckpt"
     module = save_forecasting_checkpoint(tiny_cfg(tmp_path, "model.context_attention=frame"), path)
@@ -476,7 +476,7 @@ def test_a_checkpoint_written_before_actions_loads_strictly(tmp_path):
 
 
 def test_the_stream_imagines_k_candidates_like_k_streams_and_the_planner_scores_them(tmp_path):
-    from df3.stream import StreamingForecaster
+    from df3.deploy.stream import StreamingForecaster
 
     module, _ = conditioned_module(tmp_path)
     planner = CostMapPlanner(grid=(4, 8))
@@ -565,9 +565,9 @@ def test_training_reads_actions_into_the_conditioned_checkpoint(tmp_path):
 def test_the_measurement_runs_on_a_tiny_world(tmp_path):
     """df3.actions.measure on untrained modules: the tables' rows, the comparisons and the candidate GFLOPs exist
     (the numbers of docs/actions.md come from python -m df3.cli.actions on the embedded default)."""
-    from df3.actions import LOGGED, format_measurement, measure, write_measurement
-    from df3.config import plain
+    from df3.actions.measure import LOGGED, format_measurement, measure, write_measurement
     from df3.lit.build import build_module
+    from df3.utils.cfg import plain
     from test_pipeline import TINY, compose_train
 
     modules = {}
@@ -603,7 +603,8 @@ def test_df3_actions_draws_the_forecasts_under_each_drive(tmp_path):
     from hydra import compose, initialize_config_dir
 
     from df3.cli.actions import run_actions
-    from df3.config import conf_dir, plain
+    from df3.config import conf_dir
+    from df3.utils.cfg import plain
     from df3.viz import PANEL_PX, TITLE_PX
     from test_pipeline import TINY, compose_train
 

@@ -7,9 +7,9 @@ import torch
 from hydra.errors import ConfigCompositionException
 from omegaconf.errors import ConfigKeyError
 
-from df3.config import plain
 from df3.lit.build import build_module
 from df3.lit.common import warmup_cosine
+from df3.utils.cfg import plain
 from test_pipeline import TINY, compose_train
 
 

@@ -3,9 +3,9 @@
 import numpy as np
 import torch
 
-from df3.ceiling import cell_flows
 from df3.data import synthetic as S
 from df3.data.cityscapes import LABEL_ID_TO_TRAIN_ID, MOVING_CLASS_IDS
+from df3.eval.ceiling import cell_flows
 from df3.fusion.warp import warp
 
 WORLD = {"num_sequences": {"train": 3, "val": 0}}
@@ -74,7 +74,7 @@ def test_cell_flows_average_the_pixel_flow_in_cells():
 
 
 def test_label_ceilings_compare_the_same_cells_and_grow_with_the_horizon():
-    from df3.ceiling import label_ceilings
+    from df3.eval.ceiling import label_ceilings
 
     cfg = S.SyntheticCityConfig.from_dict({"num_sequences": {"train": 0, "val": 2}})
     short, mid = (label_ceilings(cfg, "val", snippets=2, steps=k) for k in (1, 3))

@@ -22,7 +22,7 @@ from omegaconf import OmegaConf
 
 from df3.cli.predict import predict
 from df3.cli.runner import evaluate, load_forecasting, train
-from df3.config import CONF_DIR, plain
+from df3.config import CONF_DIR
 from df3.data.datamodule import DF3DataModule
 from df3.lit.checkpoint import (
     ALLOWED_MODULES,
@@ -31,6 +31,7 @@ from df3.lit.checkpoint import (
     VERSION_KEY,
     UntrustedConfigError,
 )
+from df3.utils.cfg import plain
 from test_pipeline import TINY, compose_train
 
 PRECIOUS = "the user's own notes\n"

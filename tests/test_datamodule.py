@@ -112,7 +112,7 @@ def test_native_scoring_equals_downsampled_on_constant_classes_and_differs_on_a_
     Halves of road and car (block-aligned) score the same either way; a 1-pixel pole, invisible to a nearest-neighbour
     downsampling, exists only at the native resolution, where the prediction misses it."""
     from df3.data.cityscapes import LABEL_IDS
-    from df3.metrics import SegmentationMetrics
+    from df3.eval.metrics import SegmentationMetrics
     from test_data_cityscapes import H, W, write_tree
 
     label = np.full((H, W), LABEL_IDS["road"], np.uint8)  # blocks of 4x4 native pixels per model pixel

@@ -184,7 +184,7 @@ def _cfg(stage: dict, train_mode: str, val_sets: list[str]) -> dict:
         "model": {"_target_": "df3.baselines.foresight.ForesightForecaster", "num_context": 3, "pca_dim": 32,
                   "depth": 1, "hidden_dim": 24, "num_heads": 2},
         "stage": {"pca_batches": 2, **stage, "module": {
-            "_target_": f"df3.baselines.foresight_module.{'ForesightHeadModule' if 'dpt' in stage else 'ForesightModule'}",
+            "_target_": f"df3.lit.foresight.{'ForesightHeadModule' if 'dpt' in stage else 'ForesightModule'}",
             "pca_batches": 2, **({"dpt": stage["dpt"]} if "dpt" in stage else {}),
             "optimizer": {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": 1e-3, "weight_decay": 0.0},
             "scheduler": {"_target_": "df3.lit.common.warmup_cosine", "_partial_": True, "warmup": 0}}},

@@ -21,6 +21,7 @@ from hydra import compose, initialize_config_dir
 
 from df3.cli.runner import train
 from df3.config import ASSETS_DIR, CONF_DIR
+from df3.lit.checkpoint import CONFIG_VERSION, upgrade_state_dict
 
 GOLDEN = Path(__file__).parent / "golden"
 STEPS = 4
@@ -71,6 +72,9 @@ def close(a, b, exact: bool) -> bool:
 @pytest.mark.parametrize("name", list(RUNS))
 def test_stage2_steps_match_the_record(name, tmp_path_factory):
     record = json.loads((GOLDEN / f"stage2_{name}.json").read_text())
+    # the record's keys under this version's names (a checkpoint of the record's version loads the same way)
+    keys = upgrade_state_dict({f"forecaster.{k}": k for k in record["params"]}, record.get("config_version", 3))
+    record["params"] = {k.removeprefix("forecaster."): record["params"][v] for k, v in keys.items()}
     now = golden_run(name, tmp_path_factory.mktemp("data"), tmp_path_factory.mktemp("out"))
     exact = record["machine"]["torch"] == machine()["torch"] and record["machine"]["cpu"] == machine()["cpu"]
     assert now["steps"] == record["steps"] == STEPS
@@ -88,5 +92,6 @@ if __name__ == "__main__":
         with tempfile.TemporaryDirectory() as tmp:
             result = golden_run(run, Path(tmp) / "data", Path(tmp) / "out")
         result["machine"] = machine()
+        result["config_version"] = CONFIG_VERSION
         (GOLDEN / f"stage2_{run}.json").write_text(json.dumps(result, indent=1) + "\n")
         print(run, result["steps"], result["losses"])

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from df3.data.cityscapes import CLASS_NAMES, IGNORE_INDEX, MOVING_CLASS_IDS
-from df3.metrics import SegmentationMetrics
+from df3.eval.metrics import SegmentationMetrics
 
 
 def _pair():
@@ -110,7 +110,7 @@ def test_empty_metric_is_nan_and_bad_input_is_refused():
 
 
 def test_bootstrap_gap_closed_matches_the_rows_and_brackets_them():
-    from df3.metrics import bootstrap_gap_closed, sample_confusions
+    from df3.eval.metrics import bootstrap_gap_closed, sample_confusions
 
     torch.manual_seed(0)
     label = torch.randint(0, 19, (12, 16, 16))
@@ -132,7 +132,7 @@ def test_bootstrap_gap_closed_matches_the_rows_and_brackets_them():
 def test_the_batched_bootstrap_is_the_resample_by_resample_definition():
     """All draws in one pass: each draw's metric equals summing that resample's confusion matrices and scoring
     them, and a stack of matrices scores as each matrix alone."""
-    from df3.metrics import bootstrap_difference, sample_confusions, scores_from_confusion
+    from df3.eval.metrics import bootstrap_difference, sample_confusions, scores_from_confusion
 
     torch.manual_seed(1)
     label = torch.randint(0, 19, (9, 8, 8))

@@ -16,8 +16,9 @@ from hydra import compose, initialize_config_dir
 from omegaconf import OmegaConf
 
 from df3.cli.runner import build_datamodule, evaluate, train
-from df3.config import CONF_DIR, plain
-from df3.lit.checkpoint import load_forecasting
+from df3.config import CONF_DIR
+from df3.lit.build import load_forecasting
+from df3.utils.cfg import plain
 
 BIN = Path(sys.executable).parent
 
@@ -255,7 +256,7 @@ def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg
 def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monkeypatch):
     """stage=foresight_head (PCA + DPT head on annotated frames only, its own checkpoint), then stage=foresight
     (predictor steps against that PCA, the head frozen) and its rows in results.json."""
-    from df3.baselines.foresight_module import ForesightHeadModule
+    from df3.lit.foresight import ForesightHeadModule
 
     seen, original = [], ForesightHeadModule.training_step
     monkeypatch.setattr(ForesightHeadModule, "training_step",

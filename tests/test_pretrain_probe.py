@@ -12,7 +12,7 @@ from omegaconf import OmegaConf
 from conftest import tiny_backbone
 from df3.backbone import FrozenViT
 from df3.config import ASSETS_DIR, CONF_DIR
-from df3.probe import layer_scale, patch_attention_entropy, query_reach
+from df3.eval.probe import layer_scale, patch_attention_entropy, query_reach
 
 SHIPPED = ASSETS_DIR / "tiny_dinov3_synthetic.safetensors"
 
@@ -114,7 +114,7 @@ SHIPPED_SEGMENTER = ASSETS_DIR / "tiny_segmenter_synthetic.ckpt"
 
 def test_shipped_stage1_checkpoint_fits_the_shipped_backbone_and_is_small():
     """What df3-demo starts stage 2 from (demo.segmenter_ckpt): trained on the shipped backbone, slim, checked."""
-    from df3.lit.forecasting import segmenter_from_checkpoint
+    from df3.lit.checkpoint import segmenter_from_checkpoint
 
     if not SHIPPED_SEGMENTER.is_file():
         pytest.fail(f"{SHIPPED_SEGMENTER} is missing: see docs/segmenter.md for the command that makes it")
@@ -126,7 +126,7 @@ def test_shipped_stage1_checkpoint_fits_the_shipped_backbone_and_is_small():
 
 
 def test_same_backbone_compares_the_weights_not_where_the_clone_lives(tmp_path):
-    from df3.lit.forecasting import same_backbone
+    from df3.lit.checkpoint import same_backbone
 
     a, b, c = (tmp_path / n / "w.safetensors" for n in ("a", "b", "c"))
     for path, data in ((a, b"x" * 8), (b, b"x" * 8), (c, b"y" * 8)):

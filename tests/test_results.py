@@ -2,7 +2,7 @@
 
 import json
 
-from df3.results import report_tables, write_results
+from df3.eval.results import report_tables, write_results
 
 
 def _run(fusion: str, miou: float, shortcut: bool | None = None, nce: float = 0.5) -> dict:

@@ -13,7 +13,7 @@ import df3.segmenter as segmenter_module
 from conftest import tiny_backbone
 from df3.attention import block_forward
 from df3.config import CONF_DIR
-from df3.metrics import SegmentationMetrics
+from df3.eval.metrics import SegmentationMetrics
 from df3.segmenter import EoMTSegmenter, MaskClassificationLoss, semantic_targets
 
 CLASSES = (0, 2, 10, 13)  # road, building, sky, car

@@ -15,11 +15,11 @@ import pytest
 import torch
 
 from conftest import mixing
-from df3.config import plain
 from df3.data.cityscapes import CLASS_NAMES
-from df3.frames import FrameReadError, FrameSource
-from df3.planner import CostMapPlanner
-from df3.stream import FrameSizeError, StreamingForecaster, latency_summary
+from df3.deploy.frames import FrameReadError, FrameSource
+from df3.deploy.planner import CostMapPlanner
+from df3.deploy.stream import FrameSizeError, StreamingForecaster, latency_summary
+from df3.utils.cfg import plain
 from test_pipeline import TINY, compose_train
 
 BIN = Path(sys.executable).parent

@@ -1,8 +1,8 @@
 """What the diagnostics in this folder share: a forecasting checkpoint and its synthetic world's val split."""
-from df3.ceiling import snippet_index
 from df3.data import synthetic
 from df3.data.cityscapes import CityscapesSequences
-from df3.lit.checkpoint import load_forecasting
+from df3.eval.ceiling import snippet_index
+from df3.lit.build import load_forecasting
 
 
 def load_val(checkpoint: str, horizon: str):

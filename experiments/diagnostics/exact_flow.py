@@ -16,12 +16,12 @@ import torch
 from common import load_val, locate
 from torch.utils.data import DataLoader
 
-from df3.ceiling import cell_flows
 from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS
 from df3.data.datamodule import collate
 from df3.data.windows import clip_windows, stitch_windows
+from df3.eval.ceiling import cell_flows
+from df3.eval.metrics import sample_confusions, scores_from_confusion
 from df3.fusion.warp import warp
-from df3.metrics import sample_confusions, scores_from_confusion
 
 FLOWS = ("warp_ego", "warp_true")
 

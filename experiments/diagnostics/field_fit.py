@@ -18,13 +18,13 @@ import torch.nn.functional as F
 from common import load_val, locate
 from torch.utils.data import DataLoader
 
-from df3.ceiling import cell_flows
 from df3.data.cityscapes import CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
+from df3.eval.ceiling import cell_flows
+from df3.eval.metrics import SegmentationMetrics
 from df3.fusion.warp import warp
 from df3.fusion.xcorr import local_soft_match
-from df3.metrics import SegmentationMetrics
 
 
 def teacher(target, last, grid, radius, tau):

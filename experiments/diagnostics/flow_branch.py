@@ -5,7 +5,7 @@ flow branch*; not part of the package).
 
 Rows at t+1 on the val split, each read out by the checkpoint's stage-1 segmenter (mIoU / MO-mIoU):
 oracle, copy_last, df3, ``df3_flow`` (f_T warped by the forecaster's own predicted flow, no residual), warp_ego and
-warp_true (f_T warped by the world's exact ego / full flow, as df3.ceiling), and with ``--match-radius`` two flows
+warp_true (f_T warped by the world's exact ego / full flow, as df3.eval.ceiling), and with ``--match-radius`` two flows
 from latent matching: ``match_future`` (each cell of the true next frame matched to its most similar f_T token
 within R cells: uses the future, the best a "copy one real token" forecast could do) and ``match_const_vel`` (f_T
 matched into f_{T-1}, extrapolated one step). Then the end-point error of each flow against the true cell flow.
@@ -18,12 +18,12 @@ import torch
 from common import load_val, locate
 from torch.utils.data import DataLoader
 
-from df3.ceiling import cell_flows
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
+from df3.eval.ceiling import cell_flows
+from df3.eval.metrics import SegmentationMetrics
 from df3.fusion.warp import warp
 from df3.fusion.xcorr import local_soft_match
-from df3.metrics import SegmentationMetrics
 
 
 def main() -> None:

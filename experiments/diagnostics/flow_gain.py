@@ -15,12 +15,12 @@ import argparse
 import torch
 from torch.utils.data import DataLoader
 
-from df3.actions import counterfactual_spec, ego_flows
-from df3.ceiling import snippet_index
+from df3.actions.measure import counterfactual_spec, ego_flows
 from df3.data import synthetic
 from df3.data.cityscapes import CityscapesSequences
 from df3.data.datamodule import collate
-from df3.lit.checkpoint import load_forecasting
+from df3.eval.ceiling import snippet_index
+from df3.lit.build import load_forecasting
 
 
 def main() -> None:

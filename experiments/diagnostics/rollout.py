@@ -17,11 +17,11 @@ import torch
 from common import load_val, locate
 from torch.utils.data import DataLoader
 
-from df3.ceiling import cell_flows
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
+from df3.eval.ceiling import cell_flows
+from df3.eval.metrics import SegmentationMetrics
 from df3.fusion.warp import warp
-from df3.metrics import SegmentationMetrics
 
 
 def main() -> None:

@@ -15,8 +15,8 @@ from torch.utils.data import DataLoader
 
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
+from df3.eval.metrics import SegmentationMetrics
 from df3.fusion.warp import WarpAnchor
-from df3.metrics import SegmentationMetrics
 
 
 def added(self, step_flow, grid):  # WarpAnchor.compose without the composition: total = step + before

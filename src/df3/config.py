@@ -6,18 +6,12 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from df3.schemas import register_schemas
+from df3.data.synthetic import world_dir_name
+from df3.utils.schemas import register_schemas
 
 PACKAGE_DIR = Path(__file__).resolve().parent
 ASSETS_DIR = PACKAGE_DIR / "assets"
 CONF_DIR = PACKAGE_DIR / "conf"  # inside the package, so that a wheel carries it; the repository's conf/ links here
-
-
-def plain(cfg) -> dict:
-    """A resolved, plain-python copy of a config (what a checkpoint stores): a DictConfig resolved, a mapping copied."""
-    if isinstance(cfg, DictConfig):
-        return OmegaConf.to_container(cfg, resolve=True)
-    return dict(cfg)
 
 
 def asset_path(name: str) -> str:
@@ -27,8 +21,6 @@ def asset_path(name: str) -> str:
 
 def world_dir(node) -> str:
     """Folder name of the synthetic world a ``data.synthetic`` node describes (``${df3_world:${data.synthetic}}``)."""
-    from df3.data.synthetic import world_dir_name  # lazy: this module is imported before anything heavy
-
     return world_dir_name(OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node)
 
 

@@ -6,19 +6,14 @@ The queries' outputs are deeper than L1; the fusion (``df3.fusion``, MACF by def
 features of frame T+1 around an L1 proposal from the context. No final norm is applied to the queries: it belongs
 to the last block's output space, while the target is the un-normalised residual stream at ``context_layer``.
 
-Also here: the autoregressive ``rollout``, every-step supervision in one pass (``forward_all``) and the streaming
-path (``StreamingContext``, ``stream_push``, ``forecast_stream``). ``python -m df3.cli.forecaster_report`` prints the
-numbers quoted in docs/forecaster.md (df3.bench.forecaster).
+Also here: the autoregressive ``rollout`` (the forecast appended to the context, the oldest frame dropped),
+every-step supervision in one pass (``forward_all``), and the context state a rollout and a camera stream run on
+(``StreamingContext``: ``init_stream``, ``stream_push``, ``forecast_stream``, ``rollout_stream``).
 
-Action conditioning (``model.action``, df3's extension; docs/actions.md): ``off`` is the paper's observation-only
-model, exactly; ``queries`` adds an embedding of the step's action (displacement m, heading change rad:
-df3.data.vehicle) to every prediction query before the terminal blocks; ``fusion`` FiLM-modulates the fusion's
-flow branch and gate with it; ``flow`` adds to the fusion's flow the ego flow the action implies, a learned field
-per cell times the action (df3.fusion.layers.EgoFlowField). Each way the action enters after the context pass, so K
-candidate actions share one context pass (``rollout_candidates``, ``forecast_candidates``), and a new action model
-starts as the observation-only one (the embedding's last layer, or the field, is zero). Every entry point takes one action per
-forecast step: ``forward(context, action [B, A])``, ``rollout(context, steps, actions [B, steps, A])``,
-``forward_all(frames, actions [B, T, A])``, ``forecast_stream(state, action [B, A])``.
+df3's extensions to the method, each off in the paper's configuration: the flow prior (``fusion.flow_from_xcorr``,
+``df3.fusion.warp.ConstantVelocityPrior``), the anchored rollout (``rollout_warp=anchor``,
+``df3.fusion.warp.WarpAnchor``) and a flow known from outside the images (``known_flow``, which df3's
+ego-motion extension fills with the flow of the ego's own motion).
 """
 
 from __future__ import annotations
@@ -31,25 +26,11 @@ from torch import nn
 
 from df3.attention import ContextKV, context_block, context_kv, query_block
 from df3.backbone import FrozenViT, param_count
-from df3.data.vehicle import ACTION_DIM, ACTION_NAMES
 from df3.fusion import build_fusion
-from df3.fusion.layers import ActionEmbedding
 from df3.fusion.warp import WarpAnchor
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
 ROLLOUT_WARPS = ("chain", "anchor")  # model.rollout_warp: what a rollout step's warp samples (DF3Forecaster)
-ACTION_PLACEMENTS = ("off", "queries", "fusion", "flow")  # model.action: where the action of a forecast step enters
-FUSION_ACTION_MODES = {"fusion": "film", "flow": "field"}  # the placements the fusion reads, and how (build_fusion)
-
-
-def action_placement(value) -> str:
-    """``model.action`` as a name; YAML 1.1 reads a bare ``off`` as False, so False and None mean ``off``."""
-    name = "off" if value is None or value is False else str(value)
-    if name not in ACTION_PLACEMENTS:
-        raise ValueError(f"model.action={value!r}; expected one of {ACTION_PLACEMENTS} (off: observation only, the "
-                         "paper; queries: an action embedding on the prediction queries; fusion: FiLM of the "
-                         "fusion's flow branch and gate; flow: an ego-flow field added to the fusion's flow)")
-    return name
 
 
 @dataclass
@@ -74,6 +55,16 @@ class StreamingContext:
     def context(self) -> torch.Tensor:
         # -> [B, T, N, C]
         return torch.stack(self.frames, 1)
+
+    def push(self, l1_tokens: torch.Tensor, kv: list[ContextKV] | None = None) -> None:
+        """Append one frame's L1 tokens [B, N, C] (and, in frame mode, its keys/values), dropping the oldest beyond T."""
+        self.frames = [*self.frames, l1_tokens][-self.num_context:]
+        if kv is not None:
+            self.kv = [*self.kv, kv][-self.num_context:]
+
+    def copy(self) -> StreamingContext:
+        """A branch of this state: pushing into it leaves this one as it is."""
+        return replace(self, frames=list(self.frames), kv=list(self.kv))
 
     def joined_kv(self) -> list[ContextKV]:
         """Frame mode: each terminal block's keys/values of the T frames, joined -> per block k, v [B, H, T*N, D]."""
@@ -108,10 +99,6 @@ class DF3Forecaster(nn.Module):
         compile: ``torch.compile`` the terminal-block passes (each block's context rows and query rows):
             False (default), True (torch.compile's defaults) or a dict of torch.compile keyword arguments,
             e.g. ``{mode: max-autotune}``. The same results; what it gains is measured on a GPU only.
-        action: where the action of each forecast step enters: ``off`` (default: observation only, the paper's
-            model and its state dict exactly), ``queries``, ``fusion`` or ``flow`` (module doc; ``ACTION_PLACEMENTS``).
-        action_scale: what one unit of each action component is for the embedding (metres, radians).
-        action_hidden_dim: width of the action embedding's hidden layer.
         rollout_warp: what the warp of rollout step k > 1 samples: ``chain`` (default, the paper's autoregression:
             the frame forecast at step k - 1, by that step's flow) or ``anchor`` (df3's extension: the last
             observed frame, by the flows of steps 1..k composed, ``WarpAnchor``; one bilinear resample of an
@@ -121,10 +108,8 @@ class DF3Forecaster(nn.Module):
 
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
                  fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02,
-                 compile: bool | Mapping = False, action: str = "off", action_scale: tuple[float, ...] = (2.0, 0.1),
-                 action_hidden_dim: int = 64, rollout_warp: str = "chain"):
+                 compile: bool | Mapping = False, rollout_warp: str = "chain"):
         super().__init__()
-        self.action = action_placement(action)
         if rollout_warp not in ROLLOUT_WARPS:
             raise ValueError(f"model.rollout_warp={rollout_warp!r}; expected one of {ROLLOUT_WARPS} (chain: each "
                              "step warps the previous forecast; anchor: the last observed frame by the composed flow)")
@@ -144,11 +129,7 @@ class DF3Forecaster(nn.Module):
         self.prediction_queries = nn.Parameter(torch.empty(self.num_tokens, dim))
         nn.init.trunc_normal_(self.prediction_queries, std=query_init_std, a=-2 * query_init_std,
                               b=2 * query_init_std)
-        self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context,
-                                   ACTION_DIM if self.action in FUSION_ACTION_MODES else 0, action_scale,
-                                   FUSION_ACTION_MODES.get(self.action, "film"))
-        if self.action == "queries":  # built after everything else: the other parameters draw as with action=off
-            self.action_embedding = ActionEmbedding(ACTION_DIM, int(action_hidden_dim), dim, action_scale)
+        self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context)
         self.compile_options = compile_options(compile, "model.compile")
         wrap = (lambda fn: fn) if self.compile_options is None else (
             lambda fn: torch.compile(fn, **self.compile_options))
@@ -165,24 +146,16 @@ class DF3Forecaster(nn.Module):
             raise ValueError(f"{what}: N={shape[-2]} tokens, but the forecaster works at image_size="
                              f"{self.image_size} (grid {self.grid}, {self.num_prefix} prefix) = {self.num_tokens}")
 
-    @property
-    def conditioned(self) -> bool:
-        """Whether this forecaster takes an action per forecast step (``model.action`` != off)."""
-        return self.action != "off"
-
-    def _check_action(self, action: torch.Tensor | None, shape: tuple[int, ...], what: str) -> None:
-        """``action`` must be given (of ``shape`` + [A]) exactly when the forecaster is conditioned."""
-        if not self.conditioned:
-            if action is not None:
-                raise ValueError(f"{what}: got actions, but this forecaster has model.action=off (observation only)")
+    def _check_known_flow(self, flow: torch.Tensor | None, shape: tuple[int, ...], what: str) -> None:
+        """``known_flow(s)``: None, or ``shape`` + [hw, 2] for a fusion with a warp branch."""
+        if flow is None:
             return
-        if action is None:
-            raise ValueError(f"{what}: model.action={self.action} needs the action of every forecast step "
-                             f"({'x'.join(map(str, shape))} x {ACTION_DIM}: {', '.join(ACTION_NAMES)}); training and "
-                             "evaluation read them from the vehicle files with data.actions=true")
-        if tuple(action.shape) != (*shape, ACTION_DIM):
-            raise ValueError(f"{what}: actions of shape {tuple(action.shape)}, expected {(*shape, ACTION_DIM)} "
-                             f"({', '.join(ACTION_NAMES)} per step)")
+        if not self.fusion.has_warp:
+            raise ValueError(f"{what}: a known flow is added to a warp branch, but fusion={self.fusion.name} has none")
+        expected = (*shape, self.grid[0] * self.grid[1], 2)
+        if tuple(flow.shape) != expected:
+            raise ValueError(f"{what}: known flow of shape {tuple(flow.shape)}, expected {expected} ((dx, dy) in "
+                             "patches per cell)")
 
     def _check_context(self, context: torch.Tensor, num_frames: int | None = None) -> None:
         self._check_tokens(context, "context", 4)
@@ -192,13 +165,10 @@ class DF3Forecaster(nn.Module):
                              f"{self.num_context}{' plus the target' if num_frames is not None else ''})")
 
     # --- the structured pass ------------------------------------------------------------------------------
-    def _queries(self, batch: int, device, action: torch.Tensor | None = None) -> tuple[torch.Tensor, object]:
-        """Prediction queries [B, N, C] with their cell's position (abs. embedding or RoPE), prefix none; with
-        model.action=queries plus the embedding of the step's action [B, A], the same for every query."""
+    def _queries(self, batch: int, device) -> tuple[torch.Tensor, object]:
+        """Prediction queries [B, N, C] with their cell's position (abs. embedding or RoPE), prefix none."""
         pos = self.backbone.positions(self.grid, device=device)
         q = self.backbone.add_positions(self.prediction_queries.expand(batch, -1, -1), pos, self.grid)
-        if action is not None and self.action == "queries":
-            q = q + self.action_embedding(action)[:, None]
         return q, self.backbone.rope(pos, self.grid)
 
     def context_kvs(self, context_tokens: torch.Tensor, num_frames: int, mode: str,
@@ -231,50 +201,51 @@ class DF3Forecaster(nn.Module):
         kvs = list(self.context_kvs(context_tokens, num_frames, mode, states if keep_states else None))
         return kvs, states
 
-    def query_pass(self, kvs: Iterable[ContextKV], batch: int, action: torch.Tensor | None = None) -> torch.Tensor:
+    def query_pass(self, kvs: Iterable[ContextKV], batch: int) -> torch.Tensor:
         """The query rows: prediction queries through every terminal block, attending to [queries ; context].
 
         ``kvs`` in block order: a list, or ``context_kvs`` itself, so that each block's context runs just before
         its query rows and its keys/values are dropped after them (same result, a quarter of the memory at four
-        terminal blocks). ``action`` [B, A]: the step's action (read by model.action=queries).
+        terminal blocks).
         """
         q = rope = None
         for blk, kv in zip(self.backbone.terminal_blocks, kvs, strict=True):
             if q is None:
-                q, rope = self._queries(batch, kv.k.device, action)
+                q, rope = self._queries(batch, kv.k.device)
             q = self._query_block(blk, q, rope, kv)
             del kv
         return q  # [B, N, C]
 
-    def structured_pass(self, context: torch.Tensor, keep_context_states: bool = False,
-                        action: torch.Tensor | None = None):
+    def structured_pass(self, context: torch.Tensor, keep_context_states: bool = False):
         """Terminal-block outputs of the queries [B, N, C] (and the context states after every block, if asked)."""
-        # context: [B, T, N, C]; action: [B, A] or None
+        # context: [B, T, N, C]
         self._check_context(context)
         states = [] if keep_context_states else None
         kvs = self.context_kvs(context.flatten(1, 2), context.shape[1], self.context_attention, states)
-        return self.query_pass(kvs, context.shape[0], action), states
+        return self.query_pass(kvs, context.shape[0]), states
 
-    def _readout(self, q: torch.Tensor, context: torch.Tensor, action: torch.Tensor | None = None,
-                 anchor: WarpAnchor | None = None) -> torch.Tensor:
-        # q: [B, N, C] query outputs; context: [B, T, N, C]; action: [B, A] or None; anchor: the rollout's warp state
-        # (model.rollout_warp=anchor) or None -> forecast L1 tokens [B, N, C]
+    def readout(self, q: torch.Tensor, context: torch.Tensor, anchor: WarpAnchor | None = None,
+                known_flow: torch.Tensor | None = None) -> torch.Tensor:
+        """The context fusion: query outputs back to the L1 features of the next frame."""
+        # q: [B, N, C] query outputs; context: [B, T, N, C]; anchor: the rollout's warp state
+        # (model.rollout_warp=anchor) or None; known_flow: [B, hw, 2] or None -> forecast L1 tokens [B, N, C]
         P = self.num_prefix
-        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, action if self.action in FUSION_ACTION_MODES else None,
-                                    anchor)
+        patch, prefix = self.fusion(q[:, P:], q[:, :P], context, anchor, known_flow)
         return torch.cat([prefix, patch], 1)
 
     # --- forecasting -------------------------------------------------------------------------------------
-    def forward(self, context: torch.Tensor, action: torch.Tensor | None = None,
-                context_kv: list[list[ContextKV]] | None = None) -> torch.Tensor:
-        """Forecast frame T+1. context: [B, T, N, C] L1 tokens (action: [B, A], the step's, when conditioned)
-        -> forecast [B, N, C], same layout. ``context_kv`` (frame mode): the context frames' keys/values at every
-        terminal block, already computed (``StreamingContext.kv``'s layout; e.g. cached by the training loop)."""
-        self._check_action(action, tuple(context.shape[:1]), "forward(context, action)")
+    def forward(self, context: torch.Tensor, context_kv: list[list[ContextKV]] | None = None,
+                known_flow: torch.Tensor | None = None) -> torch.Tensor:
+        """Forecast frame T+1. context: [B, T, N, C] L1 tokens -> forecast [B, N, C], same layout.
+
+        ``context_kv`` (frame mode): the context frames' keys/values at every terminal block, already computed
+        (``StreamingContext.kv``'s layout; e.g. cached by the training loop). ``known_flow`` [B, hw, 2]: the
+        fusion's (module doc)."""
+        self._check_known_flow(known_flow, tuple(context.shape[:1]), "forward(context, known_flow)")
         if context_kv is not None:
-            return self.forecast_stream(self._stream_of(context, context_kv), action)
-        q, _ = self.structured_pass(context, action=action)
-        return self._readout(q, context, action)
+            return self._forecast(self._stream_of(context, context_kv), known_flow)
+        q, _ = self.structured_pass(context)
+        return self.readout(q, context, known_flow=known_flow)
 
     def _stream_of(self, context: torch.Tensor, context_kv: list[list[ContextKV]]) -> StreamingContext:
         """The stream state of a context [B, T, N, C] whose per-frame keys/values are known (frame mode only:
@@ -289,100 +260,51 @@ class DF3Forecaster(nn.Module):
                              f"values, got {len(context_kv)} frames x {[len(f) for f in context_kv]}")
         return StreamingContext(self.num_context, "frame", list(context.unbind(1)), list(context_kv))
 
-    def rollout(self, context: torch.Tensor, steps: int, actions: torch.Tensor | None = None,
-                context_kv: list[list[ContextKV]] | None = None) -> torch.Tensor:
-        """Autoregressive forecasts: append each forecast, drop the oldest frame. -> [B, steps, N, C].
-
-        Runs on the streaming path, so in frame mode each step adds only one frame's context pass. ``actions``
-        [B, steps, A] (when conditioned): step k's forecast takes ``actions[:, k]``; ``context_kv`` as in
-        ``forward``.
-        """
-        # context: [B, T, N, C]
+    def stream_of(self, context: torch.Tensor) -> StreamingContext:
+        """A stream state holding the T frames of ``context`` [B, T, N, C]."""
         self._check_context(context)
-        if steps < 1:
-            raise ValueError(f"rollout steps={steps}: expected >= 1")
-        self._check_action(actions, (context.shape[0], steps), "rollout(context, steps, actions)")
-        if context_kv is not None:
-            return self.rollout_stream(self._stream_of(context, context_kv), steps, actions)
         state = self.init_stream()
         for t in range(context.shape[1]):
             self.stream_push(state, context[:, t])
-        return self.rollout_stream(state, steps, actions)
+        return state
+
+    def rollout(self, context: torch.Tensor, steps: int, context_kv: list[list[ContextKV]] | None = None,
+                known_flows: torch.Tensor | None = None) -> torch.Tensor:
+        """Autoregressive forecasts: append each forecast, drop the oldest frame. -> [B, steps, N, C].
+
+        Runs on the streaming path, so in frame mode each step adds only one frame's context pass.
+        ``context_kv`` as in ``forward``; ``known_flows`` [B, steps, hw, 2]: step k's is ``known_flows[:, k]``.
+        """
+        # context: [B, T, N, C]
+        self._check_context(context)
+        state = self.stream_of(context) if context_kv is None else self._stream_of(context, context_kv)
+        return self._rollout(state, steps, known_flows)
 
     def new_anchor(self) -> WarpAnchor | None:
         """An empty warp state for one rollout (model.rollout_warp=anchor, a fusion with a warp branch), or None."""
-        return WarpAnchor() if self.rollout_warp == "anchor" and self.fusion.supports_anchor else None
+        return WarpAnchor() if self.rollout_warp == "anchor" and self.fusion.has_warp else None
 
-    def rollout_stream(self, state: StreamingContext, steps: int, actions: torch.Tensor | None = None) -> torch.Tensor:
+    def rollout_stream(self, state: StreamingContext, steps: int,
+                       known_flows: torch.Tensor | None = None) -> torch.Tensor:
         """``rollout`` from the stream's last T frames -> [B, steps, N, C], on a copy of the stream: the stream
-        keeps only the frames pushed into it. ``actions`` [B, steps, A] (when conditioned). With
-        model.rollout_warp=anchor every step's warp samples the stream's last frame by the composed flow."""
-        if not state.ready:
-            raise ValueError(f"rollout_stream: the stream holds {len(state.frames)} frame(s), the forecaster "
-                             f"needs model.num_context={self.num_context}")
+        keeps only the frames pushed into it. With model.rollout_warp=anchor every step's warp samples the stream's
+        last frame by the composed flow."""
+        return self._rollout(state, steps, known_flows)
+
+    def _rollout(self, state: StreamingContext, steps: int, known_flows: torch.Tensor | None) -> torch.Tensor:
+        self._check_ready(state, "rollout_stream")
         if steps < 1:
             raise ValueError(f"rollout steps={steps}: expected >= 1")
-        self._check_action(actions, (state.frames[-1].shape[0], steps), "rollout_stream(state, steps, actions)")
-        branch = replace(state, frames=list(state.frames), kv=list(state.kv))
-        forecasts, anchor = [], self.new_anchor()
+        self._check_known_flow(known_flows, (state.frames[-1].shape[0], steps), "rollout_stream(known_flows)")
+        branch, forecasts, anchor = state.copy(), [], self.new_anchor()
         for step in range(steps):
-            forecasts.append(self._forecast(branch, None if actions is None else actions[:, step], anchor))
+            forecasts.append(self._forecast(branch, None if known_flows is None else known_flows[:, step], anchor))
             if step < steps - 1:
                 self.stream_push(branch, forecasts[-1])
         return torch.stack(forecasts, 1)
 
-    def rollout_candidates(self, context: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """Imagine before acting: rollouts of K candidate action sequences from one context.
-
-        context: [B, T, N, C]; actions: [B, K, steps, A] -> [B, K, steps, N, C], equal to K ``rollout`` calls
-        (``forecast_candidates`` on this context's stream).
-        """
-        self._check_context(context)
-        state = self.init_stream()
-        for t in range(context.shape[1]):
-            self.stream_push(state, context[:, t])
-        return self.forecast_candidates(state, actions)
-
-    def forecast_candidates(self, state: StreamingContext, actions: torch.Tensor) -> torch.Tensor:
-        """K candidate action sequences from the stream's last T frames -> [B, K, steps, N, C].
-
-        The context pass of the first step is the stream's, done once and shared by the K candidates (in frame
-        mode it is the cached per-frame keys/values); the K query passes, fusions and read-outs run as one batch
-        of B * K. Later steps append each candidate's own forecast, so from step 2 on every candidate adds its own
-        context pass (one frame's in frame mode). actions: [B, K, steps, A].
-        """
-        if not self.conditioned:
-            raise ValueError("forecast_candidates: this forecaster has model.action=off; candidate actions need an "
-                             "action-conditioned model (model.action=queries or fusion)")
-        if not state.ready:
-            raise ValueError(f"forecast_candidates: the stream holds {len(state.frames)} frame(s), the forecaster "
-                             f"needs model.num_context={self.num_context}")
-        context = state.context()  # [B, T, N, C]
-        B = context.shape[0]
-        if actions.dim() != 4:
-            raise ValueError(f"forecast_candidates: actions of shape {tuple(actions.shape)}, expected "
-                             f"[B={B}, K, steps, {ACTION_DIM}]")
-        K, steps = actions.shape[1:3]
-        self._check_action(actions, (B, K, steps), "forecast_candidates(state, actions)")
-        flat = actions.flatten(0, 1)  # [B*K, steps, A], candidate-minor like repeat_interleave
-        if self.context_attention == "frame":
-            kvs = state.joined_kv()
-        else:
-            kvs = list(self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention))
-        rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731  [B, ...] -> [B*K, ...]
-        q = self.query_pass([ContextKV(rep(kv.k), rep(kv.v)) for kv in kvs], B * K, flat[:, 0])
-        anchor = self.new_anchor()
-        forecasts = [self._readout(q, rep(context), flat[:, 0], anchor)]
-        if steps > 1:
-            branch = StreamingContext(self.num_context, self.context_attention, [rep(f) for f in state.frames],
-                                      [[ContextKV(rep(kv.k), rep(kv.v)) for kv in frame] for frame in state.kv])
-            for step in range(1, steps):
-                self.stream_push(branch, forecasts[-1])
-                forecasts.append(self._forecast(branch, flat[:, step], anchor))
-        return torch.stack(forecasts, 1).unflatten(0, (B, K))
-
-    def forward_all(self, frames: torch.Tensor, actions: torch.Tensor | None = None,
-                    context_kv: list[list[ContextKV]] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward_all(self, frames: torch.Tensor, context_kv: list[list[ContextKV]] | None = None,
+                    known_flows: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Every-step supervision (the paper's E_t over t = 1..T) in one context pass.
 
         frames: [B, T+1, N, C] = the T context frames then the target. Returns ``(forecasts, targets)``, both
@@ -391,13 +313,12 @@ class DF3Forecaster(nn.Module):
         (at t = 0 the two latest frames coincide: no motion). Context rows attend per frame (frame mode) or
         frame-causally (joint and causal mode: frame j sees frames <= j, so that no step sees the future). In frame
         and causal mode the last step equals ``forward``; in joint mode it differs, because ``forward``'s context
-        attends across all T frames: a joint model trains on a context it is not evaluated on. ``actions``
-        [B, T, A] (when conditioned): step t's, frame t to frame t + 1. ``context_kv`` (frame mode): the T context
-        frames' keys/values, as in ``forward``.
+        attends across all T frames: a joint model trains on a context it is not evaluated on. ``context_kv``
+        (frame mode): the T context frames' keys/values, as in ``forward``; ``known_flows`` [B, T, hw, 2]: step t's.
         """
         self._check_context(frames, self.num_context + 1)
         B, T = frames.shape[0], self.num_context
-        self._check_action(actions, (B, T), "forward_all(frames, actions)")
+        self._check_known_flow(known_flows, (B, T), "forward_all(known_flows)")
         context, N = frames[:, :T], frames.shape[2]
         if context_kv is not None:
             kvs = self._stream_of(context, context_kv).joined_kv()
@@ -405,12 +326,12 @@ class DF3Forecaster(nn.Module):
             mode = "frame" if self.context_attention == "frame" else "causal"
             kvs, _ = self.context_pass(context.flatten(1, 2), T, mode)
         q = torch.stack([self.query_pass([ContextKV(kv.k[:, :, :(t + 1) * N], kv.v[:, :, :(t + 1) * N])
-                                          for kv in kvs], B, None if actions is None else actions[:, t])
-                         for t in range(T)], 1)  # [B, T, N, C]
+                                          for kv in kvs], B) for t in range(T)], 1)  # [B, T, N, C]
         steps = torch.arange(T, device=frames.device)
         window = (steps[:, None] + steps[None, :] - (T - 1)).clamp(min=0)  # [T steps, T frames]
-        forecasts = self._readout(q.flatten(0, 1), context[:, window].flatten(0, 1),
-                                  None if actions is None else actions.flatten(0, 1)).unflatten(0, (B, T))
+        flows = None if known_flows is None else known_flows.flatten(0, 1)
+        forecasts = self.readout(q.flatten(0, 1), context[:, window].flatten(0, 1),
+                                 known_flow=flows).unflatten(0, (B, T))
         return forecasts, frames[:, 1:]
 
     # --- streaming ---------------------------------------------------------------------------------------
@@ -419,7 +340,8 @@ class DF3Forecaster(nn.Module):
         return StreamingContext(self.num_context, self.context_attention)
 
     def stream_push(self, state: StreamingContext, l1_tokens: torch.Tensor) -> StreamingContext:
-        """Add one frame's L1 tokens [B, N, C] (e.g. ``backbone.encode(image)``), dropping the oldest beyond T."""
+        """Add one frame's L1 tokens [B, N, C] (e.g. ``backbone.encode(image)``), dropping the oldest beyond T; in
+        frame mode with the frame's own keys/values at every terminal block."""
         self._check_tokens(l1_tokens, "stream_push(l1_tokens)", 3)
         if state.num_context != self.num_context or state.context_attention != self.context_attention:
             raise ValueError(f"stream state was made for num_context={state.num_context}, context_attention="
@@ -428,30 +350,33 @@ class DF3Forecaster(nn.Module):
         if state.frames and state.frames[-1].shape[0] != l1_tokens.shape[0]:
             raise ValueError(f"stream_push: batch {l1_tokens.shape[0]}, but the stream holds batch "
                              f"{state.frames[-1].shape[0]}")
-        state.frames = [*state.frames, l1_tokens][-self.num_context:]
-        if self.context_attention == "frame":
-            kvs, _ = self.context_pass(l1_tokens, 1, "frame")
-            state.kv = [*state.kv, kvs][-self.num_context:]
+        kv = self.context_pass(l1_tokens, 1, "frame")[0] if self.context_attention == "frame" else None
+        state.push(l1_tokens, kv)
         return state
 
-    def forecast_stream(self, state: StreamingContext, action: torch.Tensor | None = None) -> torch.Tensor:
-        """Forecast the frame after the stream's last T frames -> [B, N, C]; equals ``forward(state.context())``
-        (``action`` [B, A]: the step's, when conditioned)."""
-        return self._forecast(state, action)
+    def _check_ready(self, state: StreamingContext, what: str) -> None:
+        if not state.ready:
+            raise ValueError(f"{what}: the stream holds {len(state.frames)} frame(s), the forecaster "
+                             f"needs model.num_context={self.num_context}")
 
-    def _forecast(self, state: StreamingContext, action: torch.Tensor | None = None,
+    def stream_kvs(self, state: StreamingContext) -> Iterable[ContextKV]:
+        """The stream's context keys/values per terminal block: cached in frame mode, computed otherwise."""
+        if self.context_attention == "frame":
+            return state.joined_kv()
+        return self.context_kvs(state.context().flatten(1, 2), self.num_context, self.context_attention)
+
+    def forecast_stream(self, state: StreamingContext, known_flow: torch.Tensor | None = None) -> torch.Tensor:
+        """Forecast the frame after the stream's last T frames -> [B, N, C]; equals ``forward(state.context())``."""
+        return self._forecast(state, known_flow)
+
+    def _forecast(self, state: StreamingContext, known_flow: torch.Tensor | None = None,
                   anchor: WarpAnchor | None = None) -> torch.Tensor:
         """``forecast_stream`` as one step of a rollout whose warp state is ``anchor`` (None: warp the last frame)."""
-        if not state.ready:
-            raise ValueError(f"forecast_stream: the stream holds {len(state.frames)} frame(s), the forecaster "
-                             f"needs model.num_context={self.num_context}")
+        self._check_ready(state, "forecast_stream")
         context = state.context()
-        self._check_action(action, tuple(context.shape[:1]), "forecast_stream(state, action)")
-        if self.context_attention == "frame":
-            kvs = state.joined_kv()
-        else:
-            kvs = self.context_kvs(context.flatten(1, 2), self.num_context, self.context_attention)
-        return self._readout(self.query_pass(kvs, context.shape[0], action), context, action, anchor)
+        self._check_known_flow(known_flow, tuple(context.shape[:1]), "forecast_stream(known_flow)")
+        q = self.query_pass(self.stream_kvs(state), context.shape[0])
+        return self.readout(q, context, anchor, known_flow)
 
     # --- parameters --------------------------------------------------------------------------------------
     def trainable_parameters(self) -> list[nn.Parameter]:
@@ -463,5 +388,5 @@ class DF3Forecaster(nn.Module):
 
     def extra_repr(self) -> str:
         return (f"grid={self.grid}, num_context={self.num_context}, context_attention={self.context_attention}, "
-                f"fusion={self.fusion.name}, action={self.action}, rollout_warp={self.rollout_warp}, "
+                f"fusion={self.fusion.name}, rollout_warp={self.rollout_warp}, "
                 f"trainable={self.num_trainable_parameters()}, backbone={param_count(self.backbone)}")

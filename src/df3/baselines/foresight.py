@@ -15,7 +15,7 @@ also trains with partial arccos-scheduled masks), the mask token replaces the em
 masking), no feature-crop / high-resolution adaptation schedule, and the PCA is fitted with ``torch.pca_lowrank``
 instead of scikit-learn. The backbone is df3's own :class:`~df3.backbone.FrozenViT` (DINOv3 by default, where the
 paper used DINOv2), walked once through :func:`df3.attention.block_forward` to collect the layers. It trains and
-scores its rows in the Lightning pipeline through :class:`df3.baselines.foresight_module.ForesightModule`.
+scores its rows in the Lightning pipeline through :class:`df3.lit.foresight.ForesightModule`.
 """
 
 from __future__ import annotations

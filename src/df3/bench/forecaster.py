@@ -24,7 +24,7 @@ def xcorr_peak_heap_mib(grid=(48, 48), dim=768, radii=(1, 2, 4, 8)) -> float | N
     from torch.utils._python_dispatch import TorchDispatchMode
 
     from df3.fusion.xcorr import XcorrBranch
-    from df3.heap import glibc_live_heap
+    from df3.utils.heap import glibc_live_heap
 
     live = glibc_live_heap()
     if live is None:

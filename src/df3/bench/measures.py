@@ -11,7 +11,9 @@ from collections.abc import Iterable, Mapping
 import torch
 from torch import nn
 
+from df3.actions.forecaster import is_conditioned
 from df3.bench.pipelines import DF3Pipeline, Pipeline, StageMeter, describe_setting
+from df3.data.vehicle import ACTION_DIM
 from df3.data.windows import clip_windows
 
 
@@ -86,7 +88,7 @@ def count_train_flops(pipe: Pipeline, batch: int) -> dict[str, float] | None:
         finally:
             pipe.segmenter.eval()
         action = pipe._window_action(pipe._action_input(batch, "meta"), win.shape[0] // batch)  # [M, A] or None
-        forecasting = flops(lambda: pipe.forecaster(clip[:, :-1], action))
+        forecasting = flops(lambda: pipe.forecaster(clip[:, :-1], **({} if action is None else {"action": action})))
         T = pipe.num_context
         context_rows = flops(lambda: pipe.forecaster.context_pass(clip[:, :-1].flatten(1, 2), T,
                                                                   pipe.forecaster.context_attention))
@@ -98,8 +100,8 @@ def count_train_flops(pipe: Pipeline, batch: int) -> dict[str, float] | None:
 
 def candidate_flops(backbone: nn.Module, forecaster: nn.Module, segmenter: nn.Module, window,
                     ks: Iterable[int] = (1, 2, 4), steps: Iterable[int] = (1, 3), windows: int = 1) -> dict:
-    """GFLOPs of imagining K candidate actions for a new frame against one full forecast of it (issue 16,
-    docs/actions.md), for an action-conditioned ``forecaster``; the one place df3 counts this.
+    """GFLOPs of imagining K candidate actions for a new frame against one full forecast of it
+    (docs/actions.md), for an action-conditioned ``forecaster``; the one place df3 counts this.
 
     A new frame of ``windows`` windows of ``window`` size, the earlier T - 1 frames in the stream already. One full
     forecast at ``s`` steps: the frame's encode and context pass (``context_attention=frame``; nothing in joint
@@ -112,11 +114,9 @@ def candidate_flops(backbone: nn.Module, forecaster: nn.Module, segmenter: nn.Mo
     """
     import copy
 
-    from df3.forecaster import ACTION_DIM
-
-    if not forecaster.conditioned:
-        raise ValueError("candidate_flops: an observation-only forecaster (model.action=off) takes no candidate "
-                         "actions; use model.action=queries or fusion (bench.action in df3-bench)")
+    if not is_conditioned(forecaster):
+        raise ValueError("candidate_flops: the paper's forecaster (model=df3) takes no candidate actions; use "
+                         "model=df3_actions (bench.action=flow in df3-bench)")
     ks, steps = sorted({int(k) for k in ks}), sorted({int(s) for s in steps})
     if len(ks) < 2 or ks[0] < 1:
         raise ValueError(f"candidate_flops ks={ks}: expected two or more candidate counts K >= 1")
@@ -156,14 +156,14 @@ def candidate_flops(backbone: nn.Module, forecaster: nn.Module, segmenter: nn.Mo
 def count_candidate_flops(pipe: Pipeline, cfg: Mapping) -> dict | None:
     """``candidate_flops`` of an action-conditioned DF³ method, per image (all its windows) at the preset's
     ``candidates`` (K and forecast steps); None for any other method."""
-    if not isinstance(pipe, DF3Pipeline) or not pipe.forecaster.conditioned:
+    if not isinstance(pipe, DF3Pipeline) or not is_conditioned(pipe.forecaster):
         return None
     spec = dict(cfg["candidates"] or {})
     unknown = sorted(set(spec) - {"ks", "steps"})
     if unknown:
         raise ValueError(f"bench.candidates has unknown keys {unknown}; expected ks (candidate counts K) and steps")
     windows = describe_setting(pipe)["num_windows"]
-    return {"action": pipe.forecaster.action,
+    return {"action": "flow",
             **candidate_flops(pipe.backbone, pipe.forecaster, pipe.segmenter, pipe.window, windows=windows, **spec)}
 
 

@@ -99,7 +99,7 @@ def peak_heap_child(cfg: Mapping, name: str) -> dict:
     freeing is not in it. None without glibc."""
     from torch.utils._python_dispatch import TorchDispatchMode
 
-    from df3.heap import glibc_live_heap  # torch-free helper; this module imports df3 lazily
+    from df3.utils.heap import glibc_live_heap  # torch-free helper; this module imports df3 lazily
 
     live = glibc_live_heap()
     if live is None:

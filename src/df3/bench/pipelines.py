@@ -11,8 +11,16 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
+from df3.actions.forecaster import ActionConditionedForecaster, is_conditioned
+from df3.backbone import FrozenViT
+from df3.baselines.copy_last import CopyLast
+from df3.baselines.dpt import DPTHead
+from df3.baselines.foresight import ForesightForecaster
 from df3.data.cityscapes import NUM_CLASSES
-from df3.data.windows import clip_windows, stitch_windows
+from df3.data.vehicle import ACTION_DIM
+from df3.data.windows import clip_windows, split_windows, stitch_windows
+from df3.forecaster import DF3Forecaster
+from df3.segmenter import EoMTSegmenter
 
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
           "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
@@ -117,8 +125,6 @@ class EoMTReadOutPipeline(Pipeline):
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
-        from df3.segmenter import EoMTSegmenter
-
         seg = dict(cfg["segmenter"] or {})
         self.segmenter = EoMTSegmenter(backbone, self.window, num_classes=self.num_classes, **seg).eval()
 
@@ -127,22 +133,28 @@ class EoMTReadOutPipeline(Pipeline):
             return self.segmenter.semantic_logits(tokens, self.window)
 
 
+BENCH_FORECASTERS = {"off": DF3Forecaster, "flow": ActionConditionedForecaster}  # bench.action
+
+
 class DF3Pipeline(EoMTReadOutPipeline):
     """DF³: encode all T context frames, forecast L1 tokens inside the terminal blocks + fusion, task pass.
-    With ``action`` (queries, fusion, flow) the forecast takes the step's action (zeros: cost does not depend on it)."""
+    With ``bench.action=flow`` it is the action extension's forecaster, and the forecast takes the step's action
+    (zeros: the cost does not depend on it)."""
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
-        from df3.forecaster import DF3Forecaster
-
         fusions = cfg["fusions"] or {}
         name = spec.get("fusion", "warp_xcorr")
         if name not in fusions:
             raise ValueError(f"bench method fusion={name!r} is not in bench.fusions ({sorted(fusions)})")
-        self.forecaster = DF3Forecaster(backbone, self.window, num_context=self.num_context,
-                                        fusion=dict(fusions[name]),
-                                        context_attention=spec.get("context_attention", "joint"),
-                                        compile=cfg["compile"], action=cfg["action"]).eval()
+        action = "off" if cfg["action"] in (None, False) else str(cfg["action"])
+        if action not in BENCH_FORECASTERS:
+            raise ValueError(f"bench.action={cfg['action']!r}; expected one of {sorted(BENCH_FORECASTERS)} (off: the "
+                             "paper's forecaster; flow: the action-conditioned one, df3.actions.forecaster)")
+        self.forecaster = BENCH_FORECASTERS[action](backbone, self.window, num_context=self.num_context,
+                                                    fusion=dict(fusions[name]),
+                                                    context_attention=spec.get("context_attention", "joint"),
+                                                    compile=cfg["compile"]).eval()
 
     def modules(self):
         return [self.backbone, self.forecaster, self.segmenter]
@@ -152,9 +164,7 @@ class DF3Pipeline(EoMTReadOutPipeline):
 
     def _action_input(self, batch: int, device) -> dict[str, torch.Tensor]:
         """The commanded motion of the step, action [B, A], when the forecaster is conditioned."""
-        from df3.forecaster import ACTION_DIM
-
-        return {"action": torch.zeros(batch, ACTION_DIM, device=device)} if self.forecaster.conditioned else {}
+        return {"action": torch.zeros(batch, ACTION_DIM, device=device)} if is_conditioned(self.forecaster) else {}
 
     @staticmethod
     def _window_action(inputs, num_windows: int) -> torch.Tensor | None:
@@ -169,7 +179,7 @@ class DF3Pipeline(EoMTReadOutPipeline):
         def forecast(clips, action):  # clips: [M, T, 3, h, w], action: [M, A] or None -> logits [M, K, h, w]
             context = self._encode_context(clips, meter)  # [M, T, N, C]
             with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
-                tokens = self.forecaster(context, action)
+                tokens = self.forecaster(context, **({} if action is None else {"action": action}))
             return self._task(tokens, meter)
 
         return stitch_windows(self._by_windows(forecast, win, self._window_action(inputs, layout.num_windows)), layout)
@@ -203,8 +213,6 @@ class DF3StreamingPipeline(DF3Pipeline):
 
     def run(self, inputs, meter):
         # frame: [B, 3, H, W], the newest; action: [B, A] (conditioned only)
-        from df3.data.windows import split_windows
-
         win, layout = split_windows(inputs["frame"], self.window)
         streams = iter(self.streams)
 
@@ -214,7 +222,7 @@ class DF3StreamingPipeline(DF3Pipeline):
             with meter("context_pass"):
                 self.forecaster.stream_push(stream, tokens)
             with meter("forecast_terminal", split={"fusion": self.forecaster.fusion}):
-                out = self.forecaster.forecast_stream(stream, action)
+                out = self.forecaster.forecast_stream(stream, **({} if action is None else {"action": action}))
             return self._task(out, meter)
 
         return stitch_windows(self._by_windows(forecast, win, self._window_action(inputs, layout.num_windows)), layout)
@@ -225,8 +233,6 @@ class CopyLastPipeline(EoMTReadOutPipeline):
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
-        from df3.baselines.copy_last import CopyLast
-
         self.forecaster = CopyLast()
 
     def modules(self):
@@ -246,9 +252,6 @@ class ForesightPipeline(Pipeline):
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
-        from df3.baselines.dpt import DPTHead
-        from df3.baselines.foresight import ForesightForecaster
-
         self.forecaster = ForesightForecaster(backbone, self.window, num_context=self.num_context,
                                               **dict(cfg["foresight"] or {})).eval()
         self.head = DPTHead(backbone.embed_dim, num_layers=len(self.forecaster.layers), num_classes=self.num_classes,
@@ -299,8 +302,6 @@ class ForesightCachedPipeline(ForesightPipeline):
         return [self.cache]
 
     def run(self, inputs, meter):
-        from df3.data.windows import split_windows
-
         win, layout = split_windows(inputs["frame"], self.window)
 
         def forecast(images, cache):  # images: [M, 3, h, w], cache: [M, T-1, hw, 4C] -> logits [M, K, h, w]
@@ -350,8 +351,6 @@ def method_setting(cfg: Mapping, spec: Mapping) -> dict:
 
 
 def build_backbone(cfg: Mapping) -> nn.Module:
-    from df3.backbone import FrozenViT
-
     return FrozenViT(**dict(cfg["backbone"]))
 
 

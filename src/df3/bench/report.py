@@ -19,7 +19,7 @@ from df3.bench.measures import (
 )
 from df3.bench.memory import MEMORY_MEASURE, in_fresh_processes, measure_cpu_memory, peak_heap_child
 from df3.bench.pipelines import STAGES, build, describe_setting, selected_methods
-from df3.device import resolve_device
+from df3.utils.device import resolve_device
 
 MEASURES = ("flops", "params", "latency", "memory", "memory_stages", "train_flops")
 

@@ -23,7 +23,7 @@ def stream_latency(overrides: Sequence[str] = (), frames: int = 40, device: str 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["backbone.checkpoint=null", "paths.output_dir=.", *overrides])
     torch.manual_seed(seed)
-    from df3.stream import StreamingForecaster, latency_summary
+    from df3.deploy.stream import StreamingForecaster, latency_summary
 
     stream = StreamingForecaster.from_config(cfg, device=device, dtype=dtype)
     rng = np.random.default_rng(seed)
@@ -75,9 +75,9 @@ def cache_step_times(steps: int = 20, overrides: Sequence[str] = ()) -> dict:
     frame's keys/values at every terminal block too (``stage.context_cache=true``). Real optimiser steps of the
     ForecastingModule on the demo configuration: a warm-up pass fills the caches, then the variants' steps
     alternate so drift on a shared machine hits them alike."""
-    from df3.config import plain
     from df3.lit.build import build_module
     from df3.lit.common import build_datamodule
+    from df3.utils.cfg import plain
 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = plain(compose("train", overrides=["experiment=demo", "stage=forecasting", "data.augment=false",

@@ -1,5 +1,5 @@
 """df3-actions (python -m df3.cli.actions): train observation-only and action-conditioned DF³ on the embedded
-default, measure them and draw the forecasts under candidate actions (df3.actions; docs/actions.md). Overrides are
+default, measure them and draw the forecasts under candidate actions (df3.actions.measure; docs/actions.md). Overrides are
 Hydra's, e.g.
 
     df3-actions                                                   # the measurement docs/actions.md quotes
@@ -17,37 +17,38 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from df3.actions.forecaster import is_conditioned
 from df3.config import conf_dir
 
 log = logging.getLogger("df3.actions")
 
 
 def run_actions(cfg: DictConfig) -> dict:
-    from df3.actions import candidate_figure, format_measurement, measure, write_measurement
+    from df3.actions.measure import candidate_figure, format_measurement, measure, write_measurement
     from df3.cli.pipeline import _stage
     from df3.data import synthetic
     from df3.data.cityscapes import HORIZONS
-    from df3.lit.checkpoint import load_forecasting
+    from df3.lit.build import load_forecasting
 
     t0 = time.time()
     a = cfg.actions
     out = Path(a.output_dir).resolve()
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    placements = [str(p) for p in a.placements]
-    if len(set(placements)) != len(placements):
-        raise ValueError(f"actions.placements={placements}: each placement once")
+    runs = {str(name): [str(o) for o in overrides] for name, overrides in a.runs.items()}
+    if not runs:
+        raise ValueError("actions.runs is empty: name at least one run, e.g. {flow: [model=df3_actions]}")
     modules = {}
-    for placement in placements:
-        saved = out / "checkpoints" / f"forecaster_{placement}.ckpt"
+    for name, overrides in runs.items():
+        saved = out / "checkpoints" / f"forecaster_{name}.ckpt"
         if a.get("reuse") and saved.is_file():  # measure again without training again
-            log.info("model.action=%s: reusing %s (actions.reuse=true)", placement, saved)
-            modules[placement] = load_forecasting(saved)[0]
+            log.info("%s: reusing %s (actions.reuse=true)", name, saved)
+            modules[name] = load_forecasting(saved)[0]
             continue
-        res = _stage(f"forecasting_{placement}", [*a.forecasting, f"model.action={placement}", *a.overrides,
-                                                  f"stage.segmenter_ckpt={a.segmenter_ckpt}"], out)
-        shutil.copyfile(res["checkpoint"], out / "checkpoints" / f"forecaster_{placement}.ckpt")
-        modules[placement] = res["module"]
-    data = modules[placements[0]].run_config["data"]
+        res = _stage(f"forecasting_{name}", [*a.forecasting, *overrides, *a.overrides,
+                                             f"stage.segmenter_ckpt={a.segmenter_ckpt}"], out)
+        shutil.copyfile(res["checkpoint"], out / "checkpoints" / f"forecaster_{name}.ckpt")
+        modules[name] = res["module"]
+    data = next(iter(modules.values())).run_config["data"]
     drives = list(dict.fromkeys(["logged", *a.alternatives]))  # the counterfactual set always holds the logged drive
     if a.alternatives:
         synthetic.write_counterfactuals(data["synthetic"], data["root"], horizons=list(a.horizons), alternatives=drives,
@@ -58,14 +59,14 @@ def run_actions(cfg: DictConfig) -> dict:
     if a.alternatives and a.get("figure_snippet") is not None:  # the forecasts under each drive, one snippet
         horizon = max(a.horizons, key=HORIZONS.__getitem__)
         for name, module in modules.items():
-            if module.forecaster.conditioned:
+            if is_conditioned(module.forecaster):
                 figures.append(str(candidate_figure(module, out / f"actions_candidates_{name}.png", horizon, drives,
                                                     int(a.figure_snippet))))
     minutes = (time.time() - t0) / 60
-    result.update(minutes=round(minutes, 2), torch_threads=torch.get_num_threads(), placements=placements,
+    result.update(minutes=round(minutes, 2), torch_threads=torch.get_num_threads(), runs=list(runs),
                   figures=figures, command="python -m df3.cli.actions " + " ".join(_overrides()))
-    header = (f"# action-conditioned DF³ (python -m df3.cli.actions)\n\nworld {data['root']}; placements "
-              f"{placements}; {minutes:.1f} min, {result['torch_threads']} torch threads")
+    header = (f"# action-conditioned DF³ (python -m df3.cli.actions)\n\nworld {data['root']}; runs "
+              f"{list(runs)}; {minutes:.1f} min, {result['torch_threads']} torch threads")
     write_measurement(result, out, header)
     print(header + "\n\n" + format_measurement(result) + "".join(f"\nwrote {f}" for f in figures), flush=True)
     return result

@@ -1,13 +1,13 @@
-"""python -m df3.cli.ceiling: the warp ceilings of a forecasting checkpoint on its synthetic world (df3.ceiling), or
+"""python -m df3.cli.ceiling: the warp ceilings of a forecasting checkpoint on its synthetic world (df3.eval.ceiling), or
 the same question on the exact labels (``--labels N``)."""
 
 import argparse
 import json
 from pathlib import Path
 
-from df3.ceiling import format_ceilings, format_label_ceilings, label_ceilings, warp_ceilings
 from df3.data.synthetic import default_config
-from df3.lit.checkpoint import load_forecasting
+from df3.eval.ceiling import format_ceilings, format_label_ceilings, label_ceilings, warp_ceilings
+from df3.lit.build import load_forecasting
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -13,13 +13,14 @@ import torch
 from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
-from df3.ceiling import format_ceilings, warp_ceilings
 from df3.cli.runner import train
 from df3.data.cityscapes import HORIZONS
 from df3.data.windows import stitch_windows
-from df3.lit.checkpoint import checkpoint_file, load_forecasting, load_run
+from df3.eval.ceiling import format_ceilings, warp_ceilings
+from df3.eval.results import gap_closed, rows_table, write_results
+from df3.lit.build import load_forecasting
+from df3.lit.checkpoint import checkpoint_file, load_run
 from df3.lit.common import build_datamodule
-from df3.results import gap_closed, rows_table, write_results
 from df3.viz import feature_pca, fig4, to_image, training_curves
 
 log = logging.getLogger("df3.demo")
@@ -74,7 +75,7 @@ def _stage(name: str, overrides: Sequence[str], out: Path) -> dict:
 
 def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: float, floors: Mapping) -> list[dict]:
     """The demo's floors (issue 13: headroom, DF³ learns the future, still fast), each with its value and whether
-    it is met. rows: the demo's rows; ceilings: df3.ceiling results (warp_true), one per horizon."""
+    it is met. rows: the demo's rows; ceilings: df3.eval.ceiling results (warp_true), one per horizon."""
     by = {(r["horizon"], r["method"]): r for r in rows}
     checks = [{"floor": f"finishes in under {floors['minutes']} min", "value": round(minutes, 2),
                "met": minutes < floors["minutes"]}]
@@ -95,7 +96,7 @@ def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: 
             continue
         low = floors["warp_true_gap_closed"]
         scopes = [("", c["rows"])]
-        if "seen" in c:  # the same on the pixels visible in f_T: what a warp can bring back (df3.ceiling)
+        if "seen" in c:  # the same on the pixels visible in f_T: what a warp can bring back (df3.eval.ceiling)
             scopes.append((", on the pixels visible in f_T", [{**r, **r["seen"]} for r in c["rows"]]))
         for scope, ceiling_rows in scopes:
             for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):

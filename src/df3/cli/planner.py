@@ -1,5 +1,5 @@
 """python -m df3.cli.planner: docs/deployment.md's planner figure, a snippet streamed through a forecasting
-checkpoint with ``df3.planner.CostMapPlanner`` attached (segmentations and cost maps now, at t+1 and at t+3).
+checkpoint with ``df3.deploy.planner.CostMapPlanner`` attached (segmentations and cost maps now, at t+1 and at t+3).
 
     python -m df3.cli.planner --checkpoint outputs/demo/checkpoints --out docs/figures/planner_cost_maps.png
 """
@@ -12,13 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
+from df3.actions.forecaster import is_conditioned
 from df3.data.cityscapes import frame_name, index_snippets, read_image
 from df3.data.vehicle import FPS, read_vehicle, stream_actions, vehicle_path
-from df3.frames import FrameSource
-from df3.lit.checkpoint import checkpoint_file, load_forecasting
+from df3.deploy.frames import FrameSource
+from df3.deploy.planner import CostMapPlanner
+from df3.deploy.stream import StreamingForecaster
+from df3.lit.build import load_forecasting
+from df3.lit.checkpoint import checkpoint_file
 from df3.lit.common import build_datamodule
-from df3.planner import CostMapPlanner
-from df3.stream import StreamingForecaster
 from df3.viz import planner_figure
 
 HORIZONS = (1, 3)
@@ -35,7 +37,7 @@ def _own_snippet(run_cfg, module, num_frames: int) -> tuple[list[np.ndarray], np
     folder = Path(data["root"]) / "leftImg8bit_sequence" / data["val_split"] / snippet.city
     frames = [read_image(folder / frame_name(snippet.city, snippet.sequence, f)) for f in ids]
     odometry = np.array([read_vehicle(vehicle_path(data["root"], data["val_split"], snippet.city, snippet.sequence,
-                                                   f)) for f in ids]) if module.forecaster.conditioned else None
+                                                   f)) for f in ids]) if is_conditioned(module.forecaster) else None
     return frames, odometry
 
 
@@ -48,7 +50,7 @@ def make_figure(checkpoint: str | Path, path: str | Path, input: str | Path | No
     stream = StreamingForecaster.from_module(module, horizons=HORIZONS, hooks=[CostMapPlanner(grid)])
     if input is None:
         frames, odometry = _own_snippet(run_cfg, module, num_frames)
-    elif stream.forecaster.conditioned:
+    elif is_conditioned(stream.forecaster):
         raise ValueError("planner figure: an action-conditioned checkpoint streams its own world's snippet (with the "
                          "logged actions); pass no --input")
     else:

@@ -3,7 +3,7 @@
 Writes ``prediction.mp4`` (current segmentation | forecast t+1 | forecast t+3, as overlays on the current frame),
 optionally one PNG per frame, and ``stream.json`` (per-frame readiness and latency, with a median/p90 summary).
 
-An action-conditioned checkpoint (``model.action`` != off) needs ``actions=<folder of *_vehicle.json | CSV>``: one
+An action-conditioned checkpoint (``model=df3_actions``) needs ``actions=<folder of *_vehicle.json | CSV>``: one
 odometry row per input frame (speed m/s, yawRate rad/s); the forecast step after frame i takes row i times
 ``action_dt`` (seconds between two input frames; default 1 / fps), rows past the end hold the last one
 (df3.data.vehicle.stream_actions).
@@ -18,6 +18,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig
 
+from df3.actions.forecaster import is_conditioned
 from df3.config import conf_dir
 
 log = logging.getLogger("df3.predict")
@@ -49,10 +50,10 @@ def predict(cfg: DictConfig | dict) -> dict:
     """Run the stream over ``cfg.input``; return what stream.json holds."""
     import cv2
 
-    from df3.config import plain
     from df3.data.vehicle import stream_actions
-    from df3.frames import FrameSource
-    from df3.stream import StreamingForecaster, latency_summary
+    from df3.deploy.frames import FrameSource
+    from df3.deploy.stream import StreamingForecaster, latency_summary
+    from df3.utils.cfg import plain
     from df3.viz import stream_frame
 
     cfg = plain(cfg)
@@ -64,12 +65,12 @@ def predict(cfg: DictConfig | dict) -> dict:
     stream = StreamingForecaster.from_checkpoint(checkpoint, horizons=cfg.get("horizons", (1, 3)),
                                                  device=cfg.get("device", "cpu"), dtype=cfg.get("dtype"),
                                                  on_size_change=cfg.get("on_size_change", "resize"))
-    if stream.forecaster.conditioned and odometry is None:
-        raise ValueError(f"df3-predict: {checkpoint} is action-conditioned (model.action={stream.forecaster.action}); "
+    if is_conditioned(stream.forecaster) and odometry is None:
+        raise ValueError(f"df3-predict: {checkpoint} is action-conditioned (model=df3_actions); "
                          "give actions=<folder of *_vehicle.json files | CSV with columns speed, yawRate>")
-    if odometry is not None and not stream.forecaster.conditioned:
+    if odometry is not None and not is_conditioned(stream.forecaster):
         raise ValueError(f"df3-predict: actions={cfg['actions']!r} given, but {checkpoint} is observation-only "
-                         "(model.action=off); drop actions=")
+                         "(model=df3); drop actions=")
     out = Path(cfg["output"]).expanduser()
     out.mkdir(parents=True, exist_ok=True)
     if cfg.get("png"):

@@ -1,4 +1,4 @@
-"""df3-probe: is the shipped small ViT a foundation model for the synthetic world? (df3.probe's report)"""
+"""df3-probe: is the shipped small ViT a foundation model for the synthetic world? (df3.eval.probe's report)"""
 
 import argparse
 import json
@@ -10,8 +10,8 @@ from omegaconf import OmegaConf
 from df3.config import CONF_DIR  # importing df3.config registers ${df3_asset:...}
 from df3.data.datamodule import DF3DataModule
 from df3.data.synthetic import world_dir_name
-from df3.probe import __doc__ as PROBE_DOC
-from df3.probe import format_report, foundation_report
+from df3.eval.probe import __doc__ as PROBE_DOC
+from df3.eval.probe import format_report, foundation_report
 
 
 def main(argv=None) -> None:

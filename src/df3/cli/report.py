@@ -5,7 +5,7 @@ from pathlib import Path
 
 
 def main(argv=None) -> None:
-    from df3.results import collect_runs, write_report
+    from df3.eval.results import collect_runs, write_report
 
     p = argparse.ArgumentParser(prog="df3-report", description=__doc__)
     p.add_argument("root", help="a run folder or a Hydra multirun folder (searched for results.json)")

@@ -15,11 +15,10 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from df3.config import plain
-from df3.lit.build import build_module
-from df3.lit.checkpoint import load_forecasting
+from df3.eval.results import rows_table, write_results
+from df3.lit.build import build_module, load_forecasting
 from df3.lit.common import build_datamodule
-from df3.results import rows_table, write_results
+from df3.utils.cfg import plain
 
 log = logging.getLogger("df3")
 

@@ -7,7 +7,7 @@
 # Writes bench.json + bench.md to the Hydra run dir, or bench.output=PATH/bench.json.
 defaults:
   - _self_
-  - bench: small          # a preset (conf/bench/): its schema (df3.schemas.BenchSchema), common.yaml, then its own keys
+  - bench: small          # a preset (conf/bench/): its schema (df3.utils.schemas.BenchSchema), common.yaml, then its own keys
   # the fusion variants with their training defaults (conf/fusion/), e.g. bench.fusions.xcorr.radii=[1,2]
   - fusion@bench.fusions.concat: concat
   - fusion@bench.fusions.attn: attn

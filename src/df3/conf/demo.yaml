@@ -23,7 +23,7 @@ demo:
     warp_true_gap_closed: 70                              # f_T warped by the true motion closes this much (t+1)
     df3_gap_closed: {short: 50, mid: 30}                  # % of the copy-last -> oracle gap DF³ closes
   strict: false             # true: exit non-zero when a floor is missed
-  ceilings: true            # synthetic world: also score f_T warped by the true motion (df3.ceiling), the headroom
+  ceilings: true            # synthetic world: also score f_T warped by the true motion (df3.eval.ceiling), the headroom
 hydra:
   run:
     dir: ${demo.output_dir}/.hydra_run

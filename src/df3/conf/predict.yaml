@@ -1,5 +1,5 @@
 # df3-predict input=<video or frame folder> checkpoint_dir=<dir with forecaster.ckpt> output=<dir>
-# Streams every frame through a trained forecaster (df3.stream.StreamingForecaster) and writes a video of the
+# Streams every frame through a trained forecaster (df3.deploy.stream.StreamingForecaster) and writes a video of the
 # current segmentation and the forecasts at each horizon side by side, plus stream.json with per-frame latency.
 defaults:
   - _self_

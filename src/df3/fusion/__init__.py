@@ -9,9 +9,9 @@ from __future__ import annotations
 import inspect
 from collections.abc import Mapping
 
-from df3.config import plain
 from df3.fusion import attn, concat, warp, warp_xcorr, xcorr  # noqa: F401  (each registers its variant)
 from df3.fusion.base import FUSIONS, ContextFusion, register_fusion
+from df3.utils.cfg import plain
 
 __all__ = ["FUSIONS", "ContextFusion", "build_fusion", "fusion_names", "register_fusion"]
 
@@ -22,18 +22,12 @@ def fusion_names() -> list[str]:
     return sorted(FUSIONS)
 
 
-BUILDER_KEYS = ("self", "dim", "grid", "num_prefix", "num_context", "action_dim", "action_scale",
-                "action_mode")  # set by the forecaster, not config
+BUILDER_KEYS = ("self", "dim", "grid", "num_prefix", "num_context")  # set by the forecaster, not config
 
 
 def build_fusion(cfg: Mapping | None, dim: int, grid: tuple[int, int], num_prefix: int,
-                 num_context: int = 4, action_dim: int = 0, action_scale=(2.0, 0.1),
-                 action_mode: str = "film") -> ContextFusion:
-    """Build a fusion from ``{"name": ..., **hyper-parameters}`` (a dict or a DictConfig; None = warp_xcorr).
-
-    ``action_dim`` > 0 (the forecaster's ``model.action=fusion`` or ``flow``): the variant conditions on the action
-    of the step it forecasts, by FiLM (``action_mode="film"``) or an ego-flow field (``"field"``); only variants
-    with a flow branch can (``supports_action``)."""
+                 num_context: int = 4) -> ContextFusion:
+    """Build a fusion from ``{"name": ..., **hyper-parameters}`` (a dict or a DictConfig; None = warp_xcorr)."""
     cfg = plain(DEFAULT_FUSION if cfg is None else cfg)
     name = cfg.pop("name", None)
     if name not in FUSIONS:
@@ -43,12 +37,4 @@ def build_fusion(cfg: Mapping | None, dim: int, grid: tuple[int, int], num_prefi
     unknown = sorted(set(cfg) - set(params))
     if unknown:
         raise ValueError(f"fusion={name}: unknown key(s) {unknown}; {name} takes {params}")
-    if action_dim:
-        if not cls.supports_action:
-            able = sorted(n for n, c in FUSIONS.items() if c.supports_action)
-            placement = "flow" if action_mode == "field" else "fusion"
-            raise ValueError(f"model.action={placement} conditions a fusion's flow branch, but fusion={name} has no "
-                             f"flow branch; use fusion={' or fusion='.join(able)}, or model.action=queries")
-        cfg.update(action_dim=int(action_dim), action_scale=tuple(float(s) for s in action_scale),
-                   action_mode=action_mode)
     return cls(dim, tuple(grid), num_prefix, num_context, **cfg)

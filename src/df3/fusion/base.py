@@ -12,13 +12,9 @@ and is initialised so that an untrained forecaster returns that proposal, i.e. c
 patch = q + residual, with no f_T - q term and no identity path around an MLP; the residual's last layer still
 starts at zero, so an untrained forecaster returns the queries' own outputs q, not copy-last.
 
-Action conditioning (``model.action=fusion``, df3's extension; the paper names it as future work): a variant with a
-flow branch (``supports_action``) takes the action of the step it forecasts, ``forward(..., action [B, A])``, and
-FiLM-modulates the flow MLP's hidden layer and the gate's logits with it (``ActionFiLM``, zero at init, built
-last so that every other parameter is drawn as in the observation-only variant). The flow of ego motion is, to
-first order, the camera's displacement times a per-cell field that depends on the scene's depth: the FiLM's
-gamma times the hidden layer is that product, learned. ``model.action=flow`` states that product directly: a
-learned field per cell and action component (``EgoFlowField``, zero at init) times the action, added to the flow.
+``known_flow`` [B, hw, 2], for the variants with a warp branch (``has_warp``): a flow known from outside the
+images, in patches, added to the branch's predicted flow (df3's ego-motion extension adds the ego's own flow here;
+the paper's model passes none). ``anchor``: a rollout's ``WarpAnchor`` (``model.rollout_warp=anchor``).
 """
 
 from __future__ import annotations
@@ -54,8 +50,7 @@ class ContextFusion(nn.Module):
     """
 
     name: str = "base"
-    supports_action: bool = False  # model.action=fusion: the variant conditions its flow branch and gate
-    supports_anchor: bool = False  # model.rollout_warp=anchor: the variant's warp can sample a rollout's observed frame
+    has_warp: bool = False  # a warp branch: takes a rollout's WarpAnchor and a known flow
 
     def __init__(self, dim: int, grid: tuple[int, int], num_prefix: int, num_context: int,
                  hidden_dim: int | None = None, shortcut: bool = True):
@@ -67,24 +62,18 @@ class ContextFusion(nn.Module):
         self.hidden_dim = int(hidden_dim) if hidden_dim else max(1, dim // 2)
         self.prefix = PrefixExtrapolator(dim, self.hidden_dim)
 
-    def forward(self, q_patch: torch.Tensor, q_prefix: torch.Tensor, context: torch.Tensor,
-                action: torch.Tensor | None = None, anchor=None):
-        # q_patch: [B, hw, C]; q_prefix: [B, P, C]; context: [B, T, N, C]; action: [B, A] or None; anchor: a
-        # rollout's df3.fusion.warp.WarpAnchor (model.rollout_warp=anchor) or None -> patch [B, hw, C], prefix [B, P, C]
+    def forward(self, q_patch: torch.Tensor, q_prefix: torch.Tensor, context: torch.Tensor, anchor=None,
+                known_flow: torch.Tensor | None = None):
+        # q_patch: [B, hw, C]; q_prefix: [B, P, C]; context: [B, T, N, C]; anchor: a rollout's
+        # df3.fusion.warp.WarpAnchor or None; known_flow: [B, hw, 2] or None -> patch [B, hw, C], prefix [B, P, C]
         P = self.num_prefix
         extra = {}
-        if anchor is not None:
-            if not self.supports_anchor:
-                raise ValueError(f"fusion {self.name!r} has no warp branch to anchor (a WarpAnchor is for warp and "
-                                 "warp_xcorr; DF3Forecaster.new_anchor gives none to another fusion)")
-            extra["anchor"] = anchor
-        if action is None:
-            patch = self.fuse_patch(q_patch, context, **extra)
-        elif getattr(self, "action", None) is None:
-            raise ValueError(f"fusion {self.name!r} was built without action conditioning (model.action=fusion "
-                             "or flow builds it), but forward got an action")
-        else:
-            patch = self.fuse_patch(q_patch, context, film=self.action(action), **extra)
+        if anchor is not None or known_flow is not None:
+            if not self.has_warp:
+                raise ValueError(f"fusion {self.name!r} has no warp branch: a WarpAnchor or a known flow is for "
+                                 "fusion=warp or warp_xcorr (DF3Forecaster.new_anchor gives none to another fusion)")
+            extra = {"anchor": anchor, "known_flow": known_flow}
+        patch = self.fuse_patch(q_patch, context, **extra)
         prefix = self.prefix(q_prefix, context[:, -1, :P], context[:, -2, :P])
         return patch, prefix
 

@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from df3.fusion.base import ContextFusion, register_fusion
-from df3.fusion.layers import MLP, ActionFiLM, EgoFlowField, Gate, to_map, to_tokens
+from df3.fusion.layers import MLP, Gate, to_map, to_tokens
 
 
 def _normalise(coord: torch.Tensor, size: int) -> torch.Tensor:
@@ -30,6 +30,17 @@ def warp(fmap: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
     xs = torch.arange(w, device=flow.device, dtype=flow.dtype)[None, None, :]
     grid = torch.stack([_normalise(xs - flow[:, 0], w), _normalise(ys - flow[:, 1], h)], -1)  # [B, h, w, (x, y)]
     return F.grid_sample(fmap, grid.to(fmap.dtype), mode="bilinear", padding_mode="border", align_corners=True)
+
+
+class ConstantVelocityPrior(nn.Linear):
+    """The flow prior (df3's extension, ``fusion.flow_from_xcorr``): the cross-correlation's match offsets d_hist
+    (dx, dy per radius, where content of f_T was in f_{T-1}) -> the flow "keep moving as from T-1 to T", minus their
+    mean over radii at init; learned from there. [B, hw, 2R] -> [B, hw, 2]."""
+
+    def __init__(self, motion_dim: int):
+        super().__init__(motion_dim, 2, bias=False)
+        with torch.no_grad():
+            self.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
 
 
 @dataclass
@@ -56,11 +67,9 @@ class WarpBranch(nn.Module):
     is a plain MLP (default init, no identity path), as the paper writes it.
 
     ``motion_dim`` > 0 (df3's extension, off in the paper's formulation): the flow also reads the cross-correlation's
-    historical match offsets, Delta p = P(d_hist) + MLP_flow([q_patch, d_hist]), with P starting at the
-    constant-velocity prior -mean over radii of d_hist (content keeps moving as it moved from T-1 to T).
+    historical match offsets, Delta p = P(d_hist) + MLP_flow([q_patch, d_hist]), P the ``ConstantVelocityPrior``.
 
-    ``ego_flow`` [B, hw, 2] (model.action=flow): the flow the step's action implies for a static scene
-    (``EgoFlowField``), added to Delta p.
+    ``known_flow`` [B, hw, 2] (``ContextFusion``): a flow known from outside the images, added to Delta p.
     """
 
     def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0, shortcut: bool = True):
@@ -68,27 +77,23 @@ class WarpBranch(nn.Module):
         self.grid, self.shortcut = tuple(grid), bool(shortcut)
         self.mlp_flow = MLP([dim] + ([motion_dim] if motion_dim else []), hidden_dim, 2, zero_init=True)
         self.mlp_warp = MLP([dim], hidden_dim, dim, zero_init=self.shortcut)
-        self.prior = None
-        if motion_dim:  # (dx, dy) per radius -> (dx, dy): minus their mean
-            self.prior = nn.Linear(motion_dim, 2, bias=False)
-            with torch.no_grad():
-                self.prior.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
+        self.prior = ConstantVelocityPrior(motion_dim) if motion_dim else None
 
-    def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None, film=None,
-             ego_flow: torch.Tensor | None = None) -> torch.Tensor:
-        # q_patch: [B, hw, C], motion: [B, hw, 2R] or None, film: MLP_flow's (gamma, beta) [B, 1, hidden] or None,
-        # ego_flow: [B, hw, 2] or None -> flow [B, hw, 2] = (dx, dy) in patches
+    def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None,
+             known_flow: torch.Tensor | None = None) -> torch.Tensor:
+        # q_patch: [B, hw, C], motion: [B, hw, 2R] or None, known_flow: [B, hw, 2] or None
+        # -> flow [B, hw, 2] = (dx, dy) in patches
         if self.prior is None:
-            flow = self.mlp_flow(q_patch, film=film)
+            flow = self.mlp_flow(q_patch)
         else:
-            flow = self.prior(motion) + self.mlp_flow(q_patch, motion, film=film)
-        return flow if ego_flow is None else flow + ego_flow
+            flow = self.prior(motion) + self.mlp_flow(q_patch, motion)
+        return flow if known_flow is None else flow + known_flow
 
     def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None,
-                film=None, ego_flow: torch.Tensor | None = None, anchor: WarpAnchor | None = None) -> torch.Tensor:
+                known_flow: torch.Tensor | None = None, anchor: WarpAnchor | None = None) -> torch.Tensor:
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]. anchor (model.rollout_warp=anchor):
         # warp the anchor's observed frame by the composed flow instead of `last`, and update the anchor
-        flow = self.flow(q_patch, motion, film, ego_flow)
+        flow = self.flow(q_patch, motion, known_flow)
         if anchor is not None:
             if anchor.tokens is None:
                 anchor.tokens = last
@@ -99,42 +104,23 @@ class WarpBranch(nn.Module):
         return offset + self.mlp_warp(offset) if self.shortcut else self.mlp_warp(offset)
 
 
-def action_film(fusion: ContextFusion, action_dim: int, action_scale,
-                action_mode: str = "film") -> ActionFiLM | EgoFlowField | None:
-    """How a warp fusion reads the step's action, or None without actions: ``film`` (model.action=fusion) the FiLM
-    of its flow MLP (hidden layer) and gate (logits); ``field`` (model.action=flow) an ego-flow field added to
-    its flow."""
-    if not action_dim:
-        return None
-    if action_mode == "field":
-        return EgoFlowField(action_dim, fusion.grid, action_scale)
-    if action_mode != "film":
-        raise ValueError(f"action_mode={action_mode!r}: expected 'film' (model.action=fusion) or 'field' "
-                         "(model.action=flow)")
-    return ActionFiLM(action_dim, fusion.hidden_dim, {"flow": fusion.hidden_dim, "gate": fusion.dim}, action_scale)
-
-
 @register_fusion("warp")
 class WarpFusion(ContextFusion):
     """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x) (``shortcut=False``:
     mlp(x), and MLP_warp without its identity path)."""
 
-    supports_action = True
-    supports_anchor = True
+    has_warp = True
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0,
-                 shortcut: bool = True, action_dim: int = 0, action_scale=(2.0, 0.1), action_mode: str = "film"):
+                 shortcut: bool = True):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.warp = WarpBranch(dim, self.grid, self.hidden_dim, shortcut=self.shortcut)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim], self.hidden_dim, dim, zero_init=True)
-        self.action = action_film(self, action_dim, action_scale, action_mode)
 
-    def fuse_patch(self, q_patch, context, film=None, anchor=None):
-        # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None; anchor: WarpAnchor or None
+    def fuse_patch(self, q_patch, context, anchor=None, known_flow=None):
+        # q_patch: [B, hw, C]; context: [B, T, N, C]; anchor: WarpAnchor or None; known_flow: [B, hw, 2] or None
         # -> [B, hw, C]
-        film = film or {}
-        m_warp = self.warp(q_patch, self.patches(context)[:, -1], film=film.get("flow"), ego_flow=film.get("ego_flow"),
-                           anchor=anchor)
+        m_warp = self.warp(q_patch, self.patches(context)[:, -1], known_flow=known_flow, anchor=anchor)
         fused = m_warp + self.mlp_fuse(m_warp) if self.shortcut else self.mlp_fuse(m_warp)
-        return q_patch + self.gate(q_patch, film.get("gate")) * fused
+        return q_patch + self.gate(q_patch) * fused

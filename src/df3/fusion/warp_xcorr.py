@@ -15,24 +15,19 @@ from collections.abc import Sequence
 
 from df3.fusion.base import ContextFusion, register_fusion
 from df3.fusion.layers import MLP, Gate
-from df3.fusion.warp import WarpBranch, action_film
+from df3.fusion.warp import WarpBranch
 from df3.fusion.xcorr import XcorrBranch
 
 
 @register_fusion("warp_xcorr")
 class WarpXcorrFusion(ContextFusion):
-    """Motion-aware context fusion (MACF): coarse flow warping + fine-grained latent cross-correlation.
+    """Motion-aware context fusion (MACF): coarse flow warping + fine-grained latent cross-correlation."""
 
-    With ``action_dim`` the action of the forecast step FiLM-modulates MLP_flow's hidden layer and the gate's
-    logits (model.action=fusion) or adds its ego-flow field to the flow (model.action=flow; df3.fusion.base)."""
-
-    supports_action = True
-    supports_anchor = True
+    has_warp = True
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
                  radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0,
-                 flow_from_xcorr: bool = False, shortcut: bool = True, action_dim: int = 0,
-                 action_scale=(2.0, 0.1), action_mode: str = "film"):
+                 flow_from_xcorr: bool = False, shortcut: bool = True):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.flow_from_xcorr = bool(flow_from_xcorr)
         self.warp = WarpBranch(dim, self.grid, self.hidden_dim, 2 * len(radii) if flow_from_xcorr else 0,
@@ -40,15 +35,13 @@ class WarpXcorrFusion(ContextFusion):
         self.xcorr = XcorrBranch(dim, self.grid, self.hidden_dim, radii, tau)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)
-        self.action = action_film(self, action_dim, action_scale, action_mode)
 
-    def fuse_patch(self, q_patch, context, film=None, anchor=None):
-        # q_patch: [B, hw, C]; context: [B, T, N, C]; film: ActionFiLM's output or None; anchor: WarpAnchor or None
-        # (model.rollout_warp=anchor: the warp samples the rollout's observed frame) -> [B, hw, C]
-        film = film or {}
+    def fuse_patch(self, q_patch, context, anchor=None, known_flow=None):
+        # q_patch: [B, hw, C]; context: [B, T, N, C]; anchor: WarpAnchor or None (model.rollout_warp=anchor: the warp
+        # samples the rollout's observed frame); known_flow: [B, hw, 2] or None -> [B, hw, C]
         frames = self.patches(context)
         m_xcorr, offsets = self.xcorr(frames[:, -1], frames[:, -2])
-        m_warp = self.warp(q_patch, frames[:, -1], offsets if self.flow_from_xcorr else None, film=film.get("flow"),
-                           ego_flow=film.get("ego_flow"), anchor=anchor)
+        m_warp = self.warp(q_patch, frames[:, -1], offsets if self.flow_from_xcorr else None, known_flow=known_flow,
+                           anchor=anchor)
         fused = self.mlp_fuse(m_warp, m_xcorr)
-        return q_patch + self.gate(q_patch, film.get("gate")) * (m_warp + fused if self.shortcut else fused)
+        return q_patch + self.gate(q_patch) * (m_warp + fused if self.shortcut else fused)

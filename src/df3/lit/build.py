@@ -14,15 +14,30 @@ import inspect
 from collections.abc import Callable, Mapping
 from contextlib import nullcontext
 from copy import deepcopy
+from pathlib import Path
 
 import hydra
 import torch
 from hydra.errors import InstantiationException
 
-from df3.config import plain
+from df3.baselines.foresight import FeaturePCA, ForesightForecaster, resolve_layers
+from df3.lit.checkpoint import head_from_checkpoint, load_run, segmenter_from_checkpoint
 from df3.lit.common import build_backbone, window_of
+from df3.lit.foresight import build_head
+from df3.utils.cfg import plain
 
-DF3_MODEL = "df3.forecaster.DF3Forecaster"  # conf/model/df3.yaml
+DF3_MODELS = ("df3.forecaster.DF3Forecaster",  # conf/model/df3.yaml
+              "df3.actions.forecaster.ActionConditionedForecaster")  # conf/model/df3_actions.yaml
+FORESIGHT_MODEL = f"{ForesightForecaster.__module__}.{ForesightForecaster.__qualname__}"  # conf/model/foresight.yaml
+
+
+def require_foresight_model(cfg: Mapping, stage: str) -> None:
+    """Both stages of the baseline build its predictor's config (``model=foresight``); the stage group does not pick
+    the model group for the user, so a run that forgot it is told here, before anything is built."""
+    target = (cfg.get("model") or {}).get("_target_")
+    if target != FORESIGHT_MODEL:
+        raise ValueError(f"stage={stage} trains the DINO-Foresight-style baseline: pass model=foresight with it "
+                         f"(model._target_ is {target!r}, expected {FORESIGHT_MODEL!r})")
 
 
 class Parts:
@@ -47,15 +62,13 @@ class Parts:
 
 def _df3_model(parts: Parts) -> dict:
     model = parts.cfg.get("model") or {}
-    if model.get("_target_") != DF3_MODEL:
+    if model.get("_target_") not in DF3_MODELS:
         raise ValueError(f"stage={parts.cfg['stage']['name']} trains DF³: pass model=df3 with it (model._target_ is "
-                         f"{model.get('_target_')!r}, expected {DF3_MODEL!r})")
+                         f"{model.get('_target_')!r}, expected one of {DF3_MODELS})")
     return model
 
 
 def _foresight_model(parts: Parts) -> dict:
-    from df3.baselines.foresight_module import require_foresight_model
-
     require_foresight_model(parts.cfg, parts.cfg["stage"]["name"])
     return parts.cfg["model"]
 
@@ -68,8 +81,6 @@ def _forecaster(parts: Parts):
 
 def _head_checkpoint(parts: Parts):
     """(``stage.dpt``, PCA state, head state) of the baseline's step 1 (``stage.head_ckpt``), or None."""
-    from df3.baselines.foresight_module import head_from_checkpoint
-
     head_ckpt = parts.cfg["stage"].get("head_ckpt")
     return head_from_checkpoint(head_ckpt, parts.cfg) if head_ckpt else None
 
@@ -86,8 +97,6 @@ def _predictor(parts: Parts):
 
 def _frozen_head(parts: Parts):
     """Step 1's DPT head (``stage.head_ckpt``), frozen, or None: the baseline's read-out."""
-    from df3.baselines.foresight_module import build_head
-
     if parts["head_checkpoint"] is None:
         return None
     dpt, _, state = parts["head_checkpoint"]
@@ -98,15 +107,11 @@ def _frozen_head(parts: Parts):
 
 def _feature_layers(parts: Parts) -> list[int]:
     """The blocks whose features the baseline reads (model.layers, resolved on the backbone)."""
-    from df3.baselines.foresight import resolve_layers
-
     return resolve_layers(parts["backbone"], _foresight_model(parts).get("layers"))
 
 
 def _pca(parts: Parts):
     """The baseline's feature PCA (model.pca_dim components of the multi-layer features), unfitted."""
-    from df3.baselines.foresight import FeaturePCA
-
     dim = len(parts["feature_layers"]) * parts["backbone"].embed_dim
     return FeaturePCA(dim, min(int(_foresight_model(parts)["pca_dim"]), dim))
 
@@ -121,8 +126,6 @@ def _frozen_segmenter(parts: Parts):
     """Stage 2's read-out: the stage-1 segmenter of ``stage.segmenter_ckpt`` (its config and weights), frozen, or
     None. Its config is recorded as ``stage.segmenter_cfg`` in the run config, so that a forecasting checkpoint
     rebuilds it (``from_checkpoint``: the weights then come with the forecasting checkpoint)."""
-    from df3.lit.forecasting import segmenter_from_checkpoint
-
     stage = parts.cfg["stage"]
     seg_ckpt, state = stage.get("segmenter_ckpt"), None
     if seg_ckpt and not parts.from_checkpoint:
@@ -202,3 +205,35 @@ def build_module(cfg: Mapping, from_checkpoint: bool = False):
             torch.manual_seed(int(cfg.get("seed", 0)))  # file and must come back the same
         parts = Parts(cfg, from_checkpoint)
         return factory(**{n: parts[n] for n in wanted})
+
+
+HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_short", "eval_mid"]}
+
+
+EVAL_MODEL_KEYS = ("context_attention",)  # model keys an evaluation may change: none of them shapes a parameter
+
+
+def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both",
+                     model_overrides: Mapping | None = None):
+    """A ``ForecastingModule`` rebuilt from its checkpoint (weights_only=True; the stored config passes
+    allowlist above first). ``data_overrides`` and ``model_overrides`` (``EVAL_MODEL_KEYS`` only) are the user's
+    own (command line).
+
+    The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
+    the user gave; at the stored one it must already exist (``data.generate=false``)."""
+    if horizon not in HORIZON_SETS:
+        raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
+    run_cfg, ckpt = load_run(checkpoint, "checkpoint")
+    if (run_cfg.get("stage") or {}).get("name") != "forecasting" or not isinstance(run_cfg.get("data"), Mapping):
+        raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
+    user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
+    run_cfg["data"] = {**run_cfg["data"], **user, "val_sets": HORIZON_SETS[horizon], "generate": "root" in user}
+    model = {k: v for k, v in dict(model_overrides or {}).items() if v is not None}
+    if set(model) - set(EVAL_MODEL_KEYS):
+        raise ValueError(f"model.{sorted(set(model) - set(EVAL_MODEL_KEYS))[0]}: an evaluation may change only "
+                         f"{['model.' + k for k in EVAL_MODEL_KEYS]} of a checkpoint's model (the others shape its "
+                         "parameters)")
+    run_cfg["model"] = {**run_cfg["model"], **model}
+    module = build_module(run_cfg, from_checkpoint=True)
+    module.load_state_dict(ckpt["state_dict"])
+    return module, run_cfg

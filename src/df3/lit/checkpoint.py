@@ -12,15 +12,19 @@ with it).
 
 from __future__ import annotations
 
+import filecmp
+import inspect
 import os
 from collections.abc import Mapping
 from pathlib import Path
 
+import hydra
 import torch
 
 VERSION_KEY = "df3_config_version"  # next to ``cfg`` in a checkpoint's hyper_parameters
-CONFIG_VERSION = 3  # 1: before stored configs were checked (no key); 2: checked, carries the key;
-# 3: stage.module is a node (the LightningModule's _target_, its optimiser and scheduler as partials: df3.lit.build)
+CONFIG_VERSION = 4  # 1: before stored configs were checked (no key); 2: checked, carries the key;
+# 3: stage.module is a node (the LightningModule's _target_, its optimiser and scheduler as partials: df3.lit.build);
+# 4: the package's layout by purpose (lit/, eval/, deploy/, actions/), the action extension its own model class
 
 # Everything df3's conf/ builds by ``_target_`` (tests/test_checkpoint_security.py keeps this in step with conf/).
 ALLOWED_TARGETS = frozenset({
@@ -28,6 +32,7 @@ ALLOWED_TARGETS = frozenset({
     "df3.baselines.foresight.ForesightForecaster",
     "df3.data.datamodule.DF3DataModule",
     "df3.forecaster.DF3Forecaster",
+    "df3.actions.forecaster.ActionConditionedForecaster",
     "df3.lit.callbacks.Float32MatmulPrecision",
     "df3.losses.FeatureLoss",
     "df3.segmenter.EoMTSegmenter",
@@ -43,18 +48,31 @@ ALLOWED_TARGETS = frozenset({
     "lightning.pytorch.loggers.WandbLogger",
 })
 ALLOWED_MODULES = frozenset({  # stage.module._target_: the LightningModule of each stage
-    "df3.baselines.foresight_module.ForesightHeadModule",
-    "df3.baselines.foresight_module.ForesightModule",
+    "df3.lit.foresight.ForesightHeadModule",
+    "df3.lit.foresight.ForesightModule",
     "df3.lit.forecasting.ForecastingModule",
     "df3.lit.pretrain.PretrainModule",
     "df3.lit.segmentation.SegmentationModule",
 })
+# Version 4 moved classes: the only bridge from the paths older checkpoints store to today's (upgrade_stored_config).
+MOVED_TARGETS = {
+    "df3.baselines.foresight_module.ForesightHeadModule": "df3.lit.foresight.ForesightHeadModule",
+    "df3.baselines.foresight_module.ForesightModule": "df3.lit.foresight.ForesightModule",
+}
+# ... and state-dict keys: version 3's model.action=flow kept its ego-flow field inside the fusion
+MOVED_KEYS = {"forecaster.fusion.action.field": "forecaster.ego_flow.field"}
+ACTION_PLACEMENTS_V3 = {"flow": "df3.actions.forecaster.ActionConditionedForecaster"}  # v3's model.action -> class
 # Keys that would let a stored config fetch and run code, or choose where downloads are written.
 FORBIDDEN_KEYS = {
     "trust_remote_code": "runs Python code shipped with a model repository",
     "trust_repo": "runs Python code from a torch.hub repository",
     "cache_dir": "chooses where downloads are written",
 }
+# The constructor arguments df3.lit.build hands a stage module built (its PARTS; tests/test_build.py keeps the two
+# in step): an old stored stage's keys of these names are not the module node's.
+PART_NAMES = frozenset({"config", "backbone", "window", "stride", "forecaster", "head_checkpoint", "predictor",
+                        "frozen_head", "feature_layers", "pca", "segmenter", "frozen_segmenter", "vit", "loss",
+                        "val_sets", "train_mode", "num_targets", "actions"})
 LIGHTNING_SPECIAL_CKPT = ("last", "best", "hpc", "registry")  # ckpt_path values Lightning resolves itself
 
 
@@ -70,28 +88,29 @@ def read_checkpoint(path: str | Path, what: str) -> dict:
     return torch.load(path, map_location="cpu", weights_only=True)
 
 
-def check_stored_config(cfg: Mapping, source: str) -> None:
+def check_stored_config(cfg: Mapping, source: str, version: int = CONFIG_VERSION) -> None:
     """Refuse ``cfg`` (read from ``source``) unless every target in it is allowlisted; nothing is called here.
 
     Walks the whole tree, not just the nodes built today: Hydra instantiates nested ``_target_``s and keyword
-    arguments too (``fusion=cfg["fusion"]`` would build a ``_target_`` inside it)."""
+    arguments too (``fusion=cfg["fusion"]`` would build a ``_target_`` inside it). A config older than version 4 may
+    name a class by its path before the move (``MOVED_TARGETS``); ``upgrade_stored_config`` renames it."""
     stage = cfg.get("stage")
     module = stage.get("module") if isinstance(stage, Mapping) else None
     key = "stage.module"
     if isinstance(module, Mapping):  # version 3: a node
         module, key = module.get("_target_"), "stage.module._target_"
-    if module is not None and module not in ALLOWED_MODULES:
+    if module is not None and module not in ALLOWED_MODULES and not (version < 4 and module in MOVED_TARGETS):
         raise UntrustedConfigError(
             f"{source}: {key}={module!r} is not one of df3's stage modules {sorted(ALLOWED_MODULES)}; "
             "a checkpoint's config may only name df3's own classes. Nothing was built.")
-    _walk(cfg, "", source)
+    _walk(cfg, "", source, ALLOWED_TARGETS | (MOVED_TARGETS.keys() if version < 4 else set()))
 
 
-def _walk(node, key: str, source: str) -> None:
+def _walk(node, key: str, source: str, allowed) -> None:
     if isinstance(node, Mapping):
         for k, v in node.items():
             here = f"{key}.{k}" if key else str(k)
-            if k == "_target_" and here != "stage.module._target_" and v not in ALLOWED_TARGETS:
+            if k == "_target_" and here != "stage.module._target_" and v not in allowed:
                 raise UntrustedConfigError(
                     f"{source}: {here}={v!r} is not one of the classes df3 builds from a stored config "
                     f"({', '.join(sorted(ALLOWED_TARGETS))}). A checkpoint is data: its config may only name "
@@ -100,10 +119,10 @@ def _walk(node, key: str, source: str) -> None:
                 raise UntrustedConfigError(
                     f"{source}: {here}={v!r} {FORBIDDEN_KEYS[k]}; a stored config may not set it (expected it "
                     "absent, null or false). Nothing was built.")
-            _walk(v, here, source)
+            _walk(v, here, source, allowed)
     elif isinstance(node, (list, tuple)):
         for i, v in enumerate(node):
-            _walk(v, f"{key}[{i}]", source)
+            _walk(v, f"{key}[{i}]", source, allowed)
     elif isinstance(node, str) and "${" in node:
         raise UntrustedConfigError(
             f"{source}: {key}={node!r} is an interpolation. df3 stores configs resolved and does not resolve a "
@@ -121,28 +140,63 @@ def stored_config(ckpt: Mapping, path: str | Path, what: str) -> dict:
     if isinstance(version, bool) or not isinstance(version, int) or not 1 <= version <= CONFIG_VERSION:
         raise ValueError(f"{source}: hyper_parameters.{VERSION_KEY}={version!r}, but this df3 reads stored configs "
                          f"of versions 1 to {CONFIG_VERSION}: it was written by a newer df3; upgrade df3 to read it")
-    check_stored_config(cfg, source)
-    return upgrade_stored_config(dict(cfg), version)
+    check_stored_config(cfg, source, version)
+    return upgrade_stored_config(dict(cfg), version, source)
 
 
-def upgrade_stored_config(cfg: dict, version: int) -> dict:
+def upgrade_stored_config(cfg: dict, version: int, source: str = "stored config") -> dict:
     """A stored config of an older version in this version's form (called after the checks: nothing in it is
-    built here). Versions 1 and 2 name the stage's module by a string and keep its optimiser under
-    ``stage.optim``; version 3 makes ``stage.module`` a node with the optimiser and scheduler as partials and the
-    stage's flags that the module takes (the same values, so the same run)."""
+    built here; the same values, so the same run).
+
+    Versions 1 and 2 name the stage's module by a string and keep its optimiser under ``stage.optim``; version 3
+    makes ``stage.module`` a node with the optimiser and scheduler as partials and the stage's flags that the module
+    takes. Version 4 renames moved classes (``MOVED_TARGETS``) and reads version 3's ``model.action``: ``off`` is the
+    paper's forecaster, ``flow`` the action extension's own class (``ACTION_PLACEMENTS_V3``)."""
+    if version < 3:
+        cfg = _upgrade_stage_node(cfg)
+    if version < 4:
+        cfg = _rename_targets(cfg)
+        model = cfg.get("model")
+        if isinstance(model, Mapping) and model.get("_target_") == "df3.forecaster.DF3Forecaster":
+            model = dict(model)
+            action = model.pop("action", "off")
+            action = "off" if action in (None, False) else str(action)
+            scale = model.pop("action_scale", None)
+            model.pop("action_hidden_dim", None)
+            if action != "off":
+                if action not in ACTION_PLACEMENTS_V3:
+                    raise ValueError(f"{source}: model.action={action!r} was an action placement that df3 no longer "
+                                     f"builds (it reads {['off', *ACTION_PLACEMENTS_V3]}; CHANGELOG.md): read this "
+                                     "checkpoint with the df3 that wrote it")
+                model.update(_target_=ACTION_PLACEMENTS_V3[action], action_scale=scale or [2.0, 0.1])
+            cfg = {**cfg, "model": model}
+    return cfg
+
+
+def upgrade_state_dict(state: Mapping, version: int) -> dict:
+    """A checkpoint's state dict under this version's keys (``MOVED_KEYS`` for versions before 4)."""
+    if version >= 4:
+        return dict(state)
+    return {MOVED_KEYS.get(k, k): v for k, v in state.items()}
+
+
+def _rename_targets(node):
+    if isinstance(node, Mapping):
+        return {k: (MOVED_TARGETS.get(v, v) if k == "_target_" else _rename_targets(v)) for k, v in node.items()}
+    if isinstance(node, list):
+        return [_rename_targets(v) for v in node]
+    return node
+
+
+def _upgrade_stage_node(cfg: dict) -> dict:
     stage = cfg.get("stage")
-    if version >= 3 or not isinstance(stage, Mapping) or not isinstance(stage.get("module"), str):
+    if not isinstance(stage, Mapping) or not isinstance(stage.get("module"), str):
         return cfg
-    import inspect
-
-    import hydra
-
-    from df3.lit.build import PARTS  # lazy: df3.lit.build imports the modules, which import this one
-
     stage = dict(stage)
-    target, optim = stage.pop("module"), dict(stage.pop("optim", None) or {})
+    target, optim = MOVED_TARGETS.get(stage["module"], stage["module"]), dict(stage.pop("optim", None) or {})
+    stage.pop("module")
     takes = inspect.signature(hydra.utils.get_class(target).__init__).parameters  # allowlisted above
-    node = {"_target_": target, **{k: v for k, v in stage.items() if k in takes and k not in PARTS}}
+    node = {"_target_": target, **{k: v for k, v in stage.items() if k in takes and k not in PART_NAMES}}
     node["optimizer"] = {"_target_": "torch.optim.AdamW", "_partial_": True, "lr": optim.get("lr", 1e-3),
                          "weight_decay": optim.get("weight_decay", 0.05)}
     node["scheduler"] = {"_target_": "df3.lit.common.warmup_cosine", "_partial_": True,
@@ -153,7 +207,15 @@ def upgrade_stored_config(cfg: dict, version: int) -> dict:
 def load_run(path: str | Path, what: str) -> tuple[dict, dict]:
     """(checked run config, checkpoint dict) of a df3 checkpoint; ``what`` names the option it came from."""
     ckpt = read_checkpoint(path, what)
-    return stored_config(ckpt, path, what), ckpt
+    cfg = stored_config(ckpt, path, what)
+    if isinstance(ckpt.get("state_dict"), Mapping):
+        ckpt["state_dict"] = upgrade_state_dict(ckpt["state_dict"], config_version(ckpt))
+    return cfg, ckpt
+
+
+def config_version(ckpt: Mapping) -> int:
+    """The stored config's version (checkpoints written before the key existed are version 1)."""
+    return (ckpt.get("hyper_parameters") or {}).get(VERSION_KEY, 1)
 
 
 def check_resume(path: str | Path | None) -> None:
@@ -186,40 +248,6 @@ def _inside(file: str, folder: str) -> bool:
     return Path(os.path.abspath(folder)) in Path(os.path.abspath(file)).parents
 
 
-HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_short", "eval_mid"]}
-
-
-EVAL_MODEL_KEYS = ("context_attention",)  # model keys an evaluation may change: none of them shapes a parameter
-
-
-def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both",
-                     model_overrides: Mapping | None = None):
-    """A ``ForecastingModule`` rebuilt from its checkpoint (weights_only=True; the stored config passes
-    allowlist above first). ``data_overrides`` and ``model_overrides`` (``EVAL_MODEL_KEYS`` only) are the user's
-    own (command line).
-
-    The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
-    the user gave; at the stored one it must already exist (``data.generate=false``)."""
-    from df3.lit.build import build_module  # lazy: df3.lit.build imports the modules, which import this one
-
-    if horizon not in HORIZON_SETS:
-        raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
-    run_cfg, ckpt = load_run(checkpoint, "checkpoint")
-    if (run_cfg.get("stage") or {}).get("name") != "forecasting" or not isinstance(run_cfg.get("data"), Mapping):
-        raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
-    user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
-    run_cfg["data"] = {**run_cfg["data"], **user, "val_sets": HORIZON_SETS[horizon], "generate": "root" in user}
-    model = {k: v for k, v in dict(model_overrides or {}).items() if v is not None}
-    if set(model) - set(EVAL_MODEL_KEYS):
-        raise ValueError(f"model.{sorted(set(model) - set(EVAL_MODEL_KEYS))[0]}: an evaluation may change only "
-                         f"{['model.' + k for k in EVAL_MODEL_KEYS]} of a checkpoint's model (the others shape its "
-                         "parameters)")
-    run_cfg["model"] = {**run_cfg["model"], **model}
-    module = build_module(run_cfg, from_checkpoint=True)
-    module.load_state_dict(ckpt["state_dict"])
-    return module, run_cfg
-
-
 def checkpoint_file(path: str | Path) -> Path:
     """A forecasting checkpoint file, or ``forecaster.ckpt`` inside a checkpoint directory."""
     path = Path(path).expanduser()
@@ -232,3 +260,53 @@ def checkpoint_file(path: str | Path) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint={str(path)!r} does not exist")
     return path
+
+
+HEAD_STAGE = "foresight_head"  # the baseline's step 1 (conf/stage/foresight_head.yaml)
+
+
+def same_backbone(stored: Mapping, current: Mapping) -> bool:
+    """Whether a stored run's backbone config is this run's: every key equal, and the weights the same file, the
+    same bytes, or (a stored path that is not on this machine: a checkpoint made in another clone, such as the
+    shipped stage 1) a file of the same name."""
+    stored, current = dict(stored), dict(current)
+    a, b = stored.pop("checkpoint", None), current.pop("checkpoint", None)
+    if stored != current:
+        return False
+    if a is None or b is None or a == b:
+        return a == b
+    if Path(a).is_file() and Path(b).is_file():
+        return filecmp.cmp(a, b, shallow=False)
+    return not Path(a).exists() and Path(a).name == Path(b).name
+
+
+def segmenter_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[dict, dict]:
+    """(segmenter config, segmenter state dict) of a stage-1 checkpoint trained on the same backbone; its whole
+    stored config passes ``df3.lit.checkpoint``'s allowlist before anything of it is built."""
+    cfg, ckpt = load_run(path, "stage.segmenter_ckpt")
+    if "segmenter" not in cfg:
+        raise ValueError(f"{path} is not a df3 segmentation checkpoint (no hyper_parameters.cfg.segmenter)")
+    if not same_backbone(cfg.get("backbone", {}), backbone_cfg):
+        raise ValueError(f"segmenter checkpoint {path} was trained on backbone {cfg.get('backbone')}, but this run "
+                         f"uses {dict(backbone_cfg)}: its task queries cannot read these features")
+    state = {k[len("segmenter."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("segmenter.")}
+    return cfg["segmenter"], state
+
+
+def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, dict]:
+    """(``stage.dpt``, PCA state, head state) of a ``stage=foresight_head`` checkpoint made for this run's features."""
+    head_cfg, ckpt = load_run(path, "stage.head_ckpt")  # its stored config passes the allowlist first
+    if head_cfg.get("stage", {}).get("name") != HEAD_STAGE:
+        raise ValueError(f"stage.head_ckpt={str(path)!r} is not a stage={HEAD_STAGE} checkpoint (its stage.name is "
+                         f"{head_cfg.get('stage', {}).get('name')!r})")
+    if not same_backbone(head_cfg.get("backbone", {}), cfg["backbone"]):
+        raise ValueError(f"stage.head_ckpt={str(path)!r} was trained on backbone {head_cfg.get('backbone')}, but this "
+                         f"run uses {dict(cfg['backbone'])}: its PCA and head cannot read these features")
+    for key in ("layers", "pca_dim"):
+        theirs, ours = head_cfg.get("model", {}).get(key), cfg["model"].get(key)
+        if theirs != ours:
+            raise ValueError(f"stage.head_ckpt={str(path)!r} was trained with model.{key}={theirs}, this run has "
+                             f"model.{key}={ours}: set the same value in both steps")
+    state = ckpt["state_dict"]
+    part = lambda prefix: {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}  # noqa: E731
+    return dict(head_cfg["stage"].get("dpt") or {}), part("pca."), part("head.")

@@ -14,8 +14,8 @@ from torchmetrics import MeanMetric
 
 from df3.attention import ContextKV
 from df3.backbone import FrozenViT
+from df3.eval.metrics import SegmentationMetrics
 from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
-from df3.metrics import SegmentationMetrics
 
 
 def build_datamodule(cfg: Mapping, backbone, **overrides):

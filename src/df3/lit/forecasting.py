@@ -2,21 +2,19 @@
 
 Validation scores the paper's rows on the same samples in one pass: oracle (task queries on the true
 target features), copy-last (on the last context frame) and DF³ (on the forecast; t+3 autoregressively),
-all read out by one frozen stage-1 segmenter. An action-conditioned forecaster (``model.action`` != off) takes
+all read out by one frozen stage-1 segmenter. An action-conditioned forecaster (``model=df3_actions``) takes
 the batch's ``actions`` (``data.actions=true``), one per forecast step, in training and validation alike.
 """
 
 from __future__ import annotations
 
-import filecmp
 from collections.abc import Mapping
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
+from df3.actions.forecaster import is_conditioned
 from df3.data.windows import clip_windows, stitch_windows
-from df3.lit.checkpoint import load_run
 from df3.lit.common import (
     ContextCache,
     FeatureCache,
@@ -31,32 +29,10 @@ HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
 METHODS = ("oracle", "copy_last", "df3")
 
 
-def segmenter_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[dict, dict]:
-    """(segmenter config, segmenter state dict) of a stage-1 checkpoint trained on the same backbone; its whole
-    stored config passes ``df3.lit.checkpoint``'s allowlist before anything of it is built."""
-    cfg, ckpt = load_run(path, "stage.segmenter_ckpt")
-    if "segmenter" not in cfg:
-        raise ValueError(f"{path} is not a df3 segmentation checkpoint (no hyper_parameters.cfg.segmenter)")
-    if not same_backbone(cfg.get("backbone", {}), backbone_cfg):
-        raise ValueError(f"segmenter checkpoint {path} was trained on backbone {cfg.get('backbone')}, but this run "
-                         f"uses {dict(backbone_cfg)}: its task queries cannot read these features")
-    state = {k[len("segmenter."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("segmenter.")}
-    return cfg["segmenter"], state
-
-
-def same_backbone(stored: Mapping, current: Mapping) -> bool:
-    """Whether a stored run's backbone config is this run's: every key equal, and the weights the same file, the
-    same bytes, or (a stored path that is not on this machine: a checkpoint made in another clone, such as the
-    shipped stage 1) a file of the same name."""
-    stored, current = dict(stored), dict(current)
-    a, b = stored.pop("checkpoint", None), current.pop("checkpoint", None)
-    if stored != current:
-        return False
-    if a is None or b is None or a == b:
-        return a == b
-    if Path(a).is_file() and Path(b).is_file():
-        return filecmp.cmp(a, b, shallow=False)
-    return not Path(a).exists() and Path(a).name == Path(b).name
+def step_actions(name: str, actions: torch.Tensor | None, steps) -> dict:
+    """The keyword a forecaster takes the forecast steps' actions by: {} for the paper's (``actions`` None), else
+    ``{name: actions[:, steps]}`` (df3.actions.forecaster). actions: [B', T - 1 + K, A]."""
+    return {} if actions is None else {name: actions[:, steps]}
 
 
 def patch_cosine(pred: torch.Tensor, target: torch.Tensor, num_prefix: int) -> torch.Tensor:
@@ -87,9 +63,9 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         super().__init__(optimizer, scheduler, config)
         self.window, self.stride = tuple(window), tuple(stride)
         self.forecaster, self.backbone, self.loss = forecaster, forecaster.backbone, loss
-        if self.forecaster.conditioned and not actions:
-            raise ValueError(f"model.action={self.forecaster.action} forecasts from the ego's action of every step, "
-                             "read from the vehicle files: set data.actions=true")
+        if is_conditioned(self.forecaster) and not actions:
+            raise ValueError("model=df3_actions forecasts from the ego's action of every step, read from the vehicle "
+                             "files: set data.actions=true")
         self.segmenter = frozen_segmenter
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in val_sets if v in HORIZON_OF_VAL_SET]
         self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None)
@@ -134,12 +110,11 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
     def batch_actions(self, batch: Mapping, num_windows: int) -> torch.Tensor | None:
         """The batch's actions, one row per window like ``encode_clip``: [B', T - 1 + K, A] (step j: frame j to
         j + 1 of context + targets), or None for an observation-only forecaster (which ignores them)."""
-        if not self.forecaster.conditioned:
+        if not is_conditioned(self.forecaster):
             return None
         if "actions" not in batch:
-            raise ValueError(f"model.action={self.forecaster.action} needs the ego's action of every forecast step, "
-                             "but the batch has no 'actions': set data.actions=true (the reader then reads "
-                             "vehicle_sequence/)")
+            raise ValueError("model=df3_actions needs the ego's action of every forecast step, but the batch has no "
+                             "'actions': set data.actions=true (the reader then reads vehicle_sequence/)")
         return batch["actions"].repeat_interleave(num_windows, 0)
 
     def rollout_batch(self, batch: Mapping, context: torch.Tensor, num_windows: int) -> torch.Tensor:
@@ -147,8 +122,8 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         with the batch's actions when the forecaster is conditioned -> [B', K, N, C]."""
         steps = batch["target_frames"].shape[1]
         actions = self.batch_actions(batch, num_windows)
-        return self.forecaster.rollout(context, steps, None if actions is None else actions[:, -steps:],
-                                       self.context_kv(batch, context, num_windows))
+        return self.forecaster.rollout(context, steps, context_kv=self.context_kv(batch, context, num_windows),
+                                       **step_actions("actions", actions, slice(-steps, None)))
 
     # --- training ----------------------------------------------------------------------------------------
     def training_step(self, batch, batch_idx):
@@ -158,13 +133,15 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         kv = self.context_kv(batch, context, layout.num_windows)  # cached per-frame keys/values, or None
         T, K = context.shape[1], target.shape[1]
         if self.loss.supervise == "all":
-            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1),
-                                                     None if actions is None else actions[:, :T], kv)
+            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1), context_kv=kv,
+                                                     **step_actions("actions", actions, slice(None, T)))
         elif self.loss.supervise == "rollout":
-            pred = self.forecaster.rollout(context, K, None if actions is None else actions[:, T - 1:], kv)
+            pred = self.forecaster.rollout(context, K, context_kv=kv,
+                                           **step_actions("actions", actions, slice(T - 1, None)))
             true = target
         else:
-            pred, true = self.forecaster(context, None if actions is None else actions[:, T - 1], kv), target[:, 0]
+            pred = self.forecaster(context, context_kv=kv, **step_actions("action", actions, T - 1))
+            true = target[:, 0]
         losses = self.loss(pred, true)
         if self.loss.lambda_task:
             losses["task"] = self.task_distillation(pred, true)

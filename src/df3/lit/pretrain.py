@@ -22,8 +22,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
+from df3.eval.metrics import SegmentationMetrics
 from df3.lit.common import StageModule, check_finite, command_line
-from df3.metrics import SegmentationMetrics
 
 
 class PretrainModule(StageModule):

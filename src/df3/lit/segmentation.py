@@ -9,6 +9,7 @@ from pathlib import Path
 import torch
 
 from df3.data.windows import clip_windows, label_windows, stitch_windows
+from df3.eval.metrics import SegmentationMetrics
 from df3.lit.common import (
     FeatureCache,
     FrozenBackboneCheckpoint,
@@ -18,7 +19,6 @@ from df3.lit.common import (
     frame_keys,
     is_backbone_key,
 )
-from df3.metrics import SegmentationMetrics
 
 
 class SegmentationModule(FrozenBackboneCheckpoint, StageModule):

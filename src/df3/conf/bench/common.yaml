@@ -1,5 +1,5 @@
 # The keys every bench preset shares (not a preset itself: small.yaml and paper.yaml start from it, after the
-# schema df3.schemas.BenchSchema, which types them).
+# schema df3.utils.schemas.BenchSchema, which types them).
 # name -> pipeline (df3.bench.PIPELINES) and its options; `fusion` names an entry of bench.fusions
 methods:
   df3_concat: {pipeline: df3, fusion: concat}

@@ -1,7 +1,7 @@
 # The paper's setting: DINOv3 ViT-B/16 (random init: cost does not depend on the weights), L1 = block 8,
 # 768x1536 as two 768x768 windows, T=4 context frames, 100 task queries; the baseline at DINO-Foresight's size.
 defaults:
-  - bench_schema   # the keys and types (df3.schemas.BenchSchema): a misspelt key fails at composition
+  - bench_schema   # the keys and types (df3.utils.schemas.BenchSchema): a misspelt key fails at composition
   - common
   - _self_
 

@@ -2,7 +2,7 @@
 # for cost), 128x256 as two 128x128 windows. The baseline is scaled with the backbone width (192/768 of the
 # paper's hidden size, PCA and DPT widths; the same depth and heads).
 defaults:
-  - bench_schema   # the keys and types (df3.schemas.BenchSchema): a misspelt key fails at composition
+  - bench_schema   # the keys and types (df3.utils.schemas.BenchSchema): a misspelt key fails at composition
   - common
   - _self_
 

@@ -1,7 +1,7 @@
 # Real Cityscapes (users bring it): leftImg8bit_sequence/ and gtFine/ under paths.cityscapes_root
 # (CITYSCAPES_ROOT). mean/std come from the backbone's pretrained config, passed by the training CLI.
 defaults:
-  - data_schema   # the keys and types this group may hold (df3.schemas): a misspelt key fails at composition
+  - data_schema   # the keys and types this group may hold (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 _target_: df3.data.datamodule.DF3DataModule

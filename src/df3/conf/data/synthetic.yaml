@@ -1,7 +1,7 @@
 # The embedded default: a synthetic moving city in the Cityscapes layout, generated on first use
 # (DF3DataModule.prepare_data) at root; read by the same code as real Cityscapes.
 defaults:
-  - data_schema   # the keys and types this group may hold (df3.schemas): a misspelt key fails at composition
+  - data_schema   # the keys and types this group may hold (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 _target_: df3.data.datamodule.DF3DataModule

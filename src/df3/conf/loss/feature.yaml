@@ -3,7 +3,7 @@
 # token's positive is the same cell of the true target, the other cells of that frame are its negatives, logits
 # cosine / nce_temperature. lambda_nce: 0 drops it (a row of Table II). num_prefix_tokens is passed at instantiate time.
 defaults:
-  - feature_schema   # the keys and types this group may hold (df3.schemas): a misspelt key fails at composition
+  - feature_schema   # the keys and types this group may hold (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 _target_: df3.losses.FeatureLoss

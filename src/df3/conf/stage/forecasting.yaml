@@ -1,7 +1,7 @@
 # @package _global_
 # Stage 2: prediction queries + context fusion, feature loss; validation through a frozen stage-1 segmenter.
 defaults:
-  - forecasting_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - forecasting_schema   # the keys and types of this stage (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 stage:

@@ -1,11 +1,11 @@
 # @package _global_
 # Pass model=foresight with it (the stage group does not choose the model group; the module says so if it is missing).
-# The DINO-Foresight-style baseline, step 2 of 2 (df3.baselines.foresight_module.ForesightModule): the predictor
+# The DINO-Foresight-style baseline, step 2 of 2 (df3.lit.foresight.ForesightModule): the predictor
 # (smooth-L1 on PCA features) trains on forecasting batches in the PCA of step 1 (stage=foresight_head), whose DPT
 # head, frozen, reads out the oracle / copy-last / foresight rows. Without stage.head_ckpt the PCA is fitted on the
 # first pca_batches training batches and only feature cosine is reported. The fusion group is not used.
 defaults:
-  - foresight_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - foresight_schema   # the keys and types of this stage (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 stage:
@@ -20,7 +20,7 @@ stage:
   # the LightningModule, built by df3.lit.build with its parts: the predictor (model=foresight), step 1's frozen head;
   # the optimiser and scheduler arrive as partials
   module:
-    _target_: df3.baselines.foresight_module.ForesightModule
+    _target_: df3.lit.foresight.ForesightModule
     pca_batches: ${stage.pca_batches}
     optimizer:
       _target_: torch.optim.AdamW

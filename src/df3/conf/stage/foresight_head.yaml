@@ -1,12 +1,12 @@
 # @package _global_
 # Pass model=foresight with it (the stage group does not choose the model group; the module says so if it is missing).
-# The DINO-Foresight-style baseline, step 1 of 2 (df3.baselines.foresight_module.ForesightHeadModule), as that paper
+# The DINO-Foresight-style baseline, step 1 of 2 (df3.lit.foresight.ForesightHeadModule), as that paper
 # trains its read-out before forecasting: the PCA of the multi-layer features (fitted on the first pca_batches
 # training batches) and the DPT head, trained with cross-entropy on the PCA-reconstructed true features of the
 # annotated training frames DF³'s task queries learn on, for the same schedule (schedule.segmentation). Its
 # checkpoint is step 2's stage.head_ckpt (stage=foresight); model.layers and model.pca_dim must match there.
 defaults:
-  - foresight_head_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - foresight_head_schema   # the keys and types of this stage (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 stage:
@@ -23,7 +23,7 @@ stage:
   # the LightningModule, built by df3.lit.build with its parts: the backbone, model.layers and model.pca_dim's PCA;
   # the optimiser and scheduler arrive as partials
   module:
-    _target_: df3.baselines.foresight_module.ForesightHeadModule
+    _target_: df3.lit.foresight.ForesightHeadModule
     pca_batches: ${stage.pca_batches}
     dpt: ${stage.dpt}
     optimizer:

@@ -1,7 +1,7 @@
 # @package _global_
 # Stage 0 (embedded default only): pretrain the small ViT on single frames of the synthetic world.
 defaults:
-  - pretrain_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - pretrain_schema   # the keys and types of this stage (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 stage:

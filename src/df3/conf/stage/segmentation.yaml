@@ -1,7 +1,7 @@
 # @package _global_
 # Stage 1: task queries + heads on true L1 features of annotated frames.
 defaults:
-  - segmentation_schema   # the keys and types of this stage (df3.schemas): a misspelt key fails at composition
+  - segmentation_schema   # the keys and types of this stage (df3.utils.schemas): a misspelt key fails at composition
   - _self_
 
 stage:

@@ -7,7 +7,7 @@ import json
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, fields
 
-from df3.config import plain
+from df3.utils.cfg import plain
 
 FORMAT_VERSION = 3  # 3: street furniture a patch wide, narrower street; 2: forward-driving street; 1: side-scroller
 OBJECT_CLASSES = ("car", "truck", "bus", "person", "rider")  # "rider" = a cyclist: rider on a bicycle

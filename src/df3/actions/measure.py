@@ -1,10 +1,10 @@
-"""Action-conditioned DF³, measured (issue 16, docs/actions.md): does knowing what the ego will do pay?
+"""Action-conditioned DF³, measured (docs/actions.md): does knowing what the ego will do pay?
 
-``df3-actions`` (``python -m df3.cli.actions``) trains stage 2 three times on the embedded default, observation-only
-(``model.action=off``) and with the action at the prediction queries and in the fusion, and calls ``measure`` here:
+``df3-actions`` trains stage 2 once per row of ``actions.runs`` on the embedded default (the paper's forecaster,
+``off``, and the action-conditioned one, ``flow``) and calls ``measure`` here:
 
 - on the world's own val set, at t+1 and t+3: oracle, copy-last, ``warp_ego`` (f_T moved by the flow of the
-  commanded camera motion, which on logged data is the logged one: df3.ceiling) and each model, in mIoU and
+  commanded camera motion, which on logged data is the logged one: df3.eval.ceiling) and each model, in mIoU and
   MO-mIoU, with the share of the copy-last -> oracle gap closed and paired bootstrap intervals of the differences
   that decide the question (conditioned - observation-only, conditioned - warp_ego);
 - on the counterfactual set (df3.data.synthetic.counterfactual: the same snippets driven as logged, braking to a
@@ -12,7 +12,7 @@
   models given that drive's actions and, as a control, the logged ones (so it is the action, not the context,
   that moves the forecast), and ``warp_ego`` moved by that drive's camera motion;
 - the GFLOPs of imagining one more candidate action against one full forecast (``forecast_candidates``; counted by
-  df3.bench.candidate_flops, the one place, which df3-bench reports with ``bench.action=queries``);
+  df3.bench.measures.candidate_flops, which df3-bench reports with ``bench.action=flow``);
 - a figure of one snippet's forecasts under the candidate drives beside the futures rendered under them
   (``candidate_figure``: ``candidate_samples`` -> df3.viz.candidate_actions_figure).
 
@@ -29,15 +29,21 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
+from df3.actions.forecaster import is_conditioned
 from df3.bench import candidate_flops, candidate_table
-from df3.ceiling import cell_flows, snippet_index
 from df3.data import synthetic
 from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS, CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.synthetic.counterfactual import COUNTERFACTUAL_DIR, COUNTERFACTUAL_MARKER
 from df3.data.windows import clip_windows, stitch_windows
+from df3.eval.ceiling import cell_flows, snippet_index
+from df3.eval.metrics import (
+    bootstrap_difference,
+    bootstrap_gap_closed,
+    sample_confusions,
+    scores_from_confusion,
+)
 from df3.fusion.warp import warp
-from df3.metrics import bootstrap_difference, bootstrap_gap_closed, sample_confusions, scores_from_confusion
 
 BASE_ROWS = ("oracle", "copy_last", "warp_ego")
 LOGGED = "@logged"  # suffix of a conditioned model's row given the logged actions on a counterfactual drive
@@ -60,14 +66,14 @@ def _encode(module, frames: torch.Tensor) -> torch.Tensor:
     # their names with the logged ones)
     windows, layout = clip_windows(frames, module.window, module.stride)
     if layout.num_windows != 1:
-        raise ValueError("the action measurement scores whole frames (one window, as df3.ceiling)")
+        raise ValueError("the action measurement scores whole frames (one window, as df3.eval.ceiling)")
     return module.backbone.encode_context(windows)
 
 
 @torch.no_grad()
 def ego_flows(batch: dict, world, snippets: dict, patch: int, ego_speed=None) -> torch.Tensor:
     """The world's exact ego flow of each sample of an eval batch, from its last context frame to its last target
-    frame, in cells [B, 2, h, w] (``df3.ceiling.cell_flows``' ``warp_ego``). ``snippets``: ``snippet_index(world)``;
+    frame, in cells [B, 2, h, w] (``df3.eval.ceiling.cell_flows``' ``warp_ego``). ``snippets``: ``snippet_index(world)``;
     ``ego_speed(split, index)``: the camera's per-frame speed of a counterfactual drive, None for the logged one."""
     flows = []
     for b in range(len(batch["city"])):
@@ -112,7 +118,7 @@ def score_set(modules: Mapping, dataset: CityscapesSequences, world: synthetic.S
                   "warp_ego": torch.cat([last[:, :P], moved.flatten(2).transpose(1, 2)], 1)}
         for name, module in modules.items():
             tokens[name] = module.rollout_batch(batch, context, 1)[:, -1]
-            if logged is not None and module.forecaster.conditioned:
+            if logged is not None and is_conditioned(module.forecaster):
                 tokens[name + LOGGED] = module.rollout_batch({**batch, "actions": batches[1]["actions"]}, context,
                                                              1)[:, -1]
         layout = clip_windows(batch["frames"][:, :1], ref.window, ref.stride)[1]
@@ -143,7 +149,7 @@ def comparisons(modules: Mapping, observation_only: str | None, counterfactual: 
     counterfactual drive vs itself given the logged actions."""
     out = []
     for name, module in modules.items():
-        if not module.forecaster.conditioned:
+        if not is_conditioned(module.forecaster):
             continue
         if observation_only:
             out.append((name, observation_only))
@@ -198,7 +204,7 @@ def measure(modules: Mapping, observation_only: str | None = "off", horizons: Se
                                                              draws)
     if flops:
         result["flops"] = {n: candidate_flops(m.backbone, m.forecaster, m.segmenter, m.window)
-                           for n, m in modules.items() if m.forecaster.conditioned}
+                           for n, m in modules.items() if is_conditioned(m.forecaster)}
     return result
 
 
@@ -219,8 +225,8 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
     .counterfactual), so one context pass serves all K of them: ``rollout_candidates`` (``forecast_candidates`` on the
     context's stream). ``module``: an action-conditioned ForecastingModule on the synthetic world.
     """
-    if not module.forecaster.conditioned:
-        raise ValueError("candidate_samples: an observation-only model (model.action=off) takes no candidate actions")
+    if not is_conditioned(module.forecaster):
+        raise ValueError("candidate_samples: the paper's observation-only model (model=df3) takes no candidate actions")
     if module.segmenter is None:
         raise ValueError("candidate_samples: the model has no stage-1 segmenter (stage.segmenter_ckpt) to read out")
     from df3.data.cityscapes import HORIZONS

@@ -6,13 +6,13 @@ terminal-block keys/values of each frame are cached too). t+1 is ``forecast_stre
 a copy of the stream's context, exactly as ``DF3Forecaster.rollout`` does, so the stream itself only ever holds
 true frames. Until T frames have arrived there is no forecast: a result says it is warming up instead.
 
-An action-conditioned forecaster (``model.action`` != off) takes, with each frame, the ego's commanded action of
+An action-conditioned forecaster (``model=df3_actions``, df3.actions.forecaster) takes, with each frame, the ego's commanded action of
 the forecast steps ahead (``push(frame, action=...)``: displacement m and heading change rad per step,
 df3.data.vehicle), and can imagine K candidate actions from the same context (``push(..., candidates=...)``,
 ``imagine``): one shared context pass, then the K query passes, fusions and read-outs as one batch; a planner
-hook scores them (``df3.planner.CostMapPlanner``).
+hook scores them (``df3.deploy.planner.CostMapPlanner``).
 
-The frames ``df3-predict`` streams through it come from ``df3.frames`` (a video file or a folder of frames).
+The frames ``df3-predict`` streams through it come from ``df3.deploy.frames`` (a video file or a folder of frames).
 """
 
 from __future__ import annotations
@@ -29,10 +29,14 @@ import cv2
 import numpy as np
 import torch
 
+from df3.actions.forecaster import is_conditioned
 from df3.data.transforms import apply_to_image, full_frame, normalize
 from df3.data.vehicle import ACTION_DIM, ACTION_NAMES
 from df3.data.windows import WindowLayout, split_windows, stitch_windows
-from df3.device import resolve_device, resolve_dtype
+from df3.lit.build import build_module, load_forecasting
+from df3.lit.checkpoint import checkpoint_file
+from df3.utils.cfg import plain
+from df3.utils.device import resolve_device, resolve_dtype
 
 SIZE_CHANGE_POLICIES = ("resize", "reject")
 TIMING_KEYS = ("preprocess", "encode", "forecast", "segmentation", "hooks", "total")
@@ -76,7 +80,7 @@ PlannerHook = Callable[[StreamResult], Any]
 """A planner hook: called with every ``StreamResult`` (ready or not, in frame order) right after the forecast.
 
 Whatever it returns is stored in ``result.hooks[name]`` (name = the hook's ``name`` attribute, else its
-``__name__``, else its class name). A hook must not modify the result's tensors. ``df3.planner.CostMapPlanner``
+``__name__``, else its class name). A hook must not modify the result's tensors. ``df3.deploy.planner.CostMapPlanner``
 is the example: image-space cost maps at t+1 and t+3.
 """
 
@@ -169,8 +173,6 @@ class StreamingForecaster:
     def from_checkpoint(cls, path: str | Path, **kwargs) -> StreamingForecaster:
         """From a forecasting checkpoint (df3-train's ``<run>/checkpoints/last.ckpt``) or a directory holding
         ``forecaster.ckpt`` (the demo's ``outputs/demo/checkpoints``); the frozen backbone comes from its config."""
-        from df3.lit.checkpoint import checkpoint_file, load_forecasting
-
         module, _ = load_forecasting(checkpoint_file(path), horizon="short")
         return cls.from_module(module, **kwargs)
 
@@ -180,9 +182,6 @@ class StreamingForecaster:
 
         The segmenter is ``cfg.segmenter`` unless ``stage.segmenter_ckpt``/``stage.segmenter_cfg`` name one.
         """
-        from df3.config import plain
-        from df3.lit.build import build_module
-
         cfg = plain(cfg)
         cfg["stage"] = dict(cfg.get("stage") or {})
         if not cfg["stage"].get("segmenter_ckpt"):
@@ -237,9 +236,9 @@ class StreamingForecaster:
         [steps, A] -> [steps, A]; with ``candidates`` [K, A] or [K, steps, A] -> [K, steps, A]. None stays None."""
         if action is None:
             return None
-        if not self.forecaster.conditioned:
-            raise ValueError(f"push({what}=...): this forecaster has model.action=off (observation only); it takes no "
-                             "actions")
+        if not is_conditioned(self.forecaster):
+            raise ValueError(f"push({what}=...): this forecaster is the paper's (model=df3, observation only); it takes "
+                             "no actions")
         a = torch.as_tensor(np.asarray(action, dtype=np.float32) if not isinstance(action, torch.Tensor) else action)
         a = a.float().to(self.device)
         steps, dims = self.horizons[-1], (1 if candidates else 0)
@@ -261,9 +260,8 @@ class StreamingForecaster:
         if not self.state.ready:
             return {}
         steps, nw = self.horizons[-1], self.state.frames[-1].shape[0]
-        if actions is not None:
-            actions = actions.expand(nw, -1, -1)  # [steps, A] -> [nw, steps, A]
-        tokens = self.forecaster.rollout_stream(self.state, steps, actions)  # [nw, steps, N, C]
+        extra = {} if actions is None else {"actions": actions.expand(nw, -1, -1)}  # [steps, A] -> [nw, steps, A]
+        tokens = self.forecaster.rollout_stream(self.state, steps, **extra)  # [nw, steps, N, C]
         return {h: tokens[:, h - 1] for h in self.horizons}
 
     def imagine(self, candidates: torch.Tensor) -> dict[int, torch.Tensor]:
@@ -297,8 +295,8 @@ class StreamingForecaster:
         [steps, A] (``step_actions``). candidates: K candidate actions to imagine as well, [K, A] or [K, steps, A].
         """
         t0 = self._sync()
-        if self.forecaster.conditioned and action is None:
-            raise ValueError(f"push(frame, action=...): this forecaster has model.action={self.forecaster.action}; "
+        if is_conditioned(self.forecaster) and action is None:
+            raise ValueError("push(frame, action=...): this forecaster is action-conditioned (model=df3_actions); "
                              f"give the ego's action of the next steps ({', '.join(ACTION_NAMES)}), e.g. df3-predict "
                              "actions=<folder of *_vehicle.json | CSV with speed, yawRate>")
         actions = self.step_actions(action)
@@ -347,7 +345,7 @@ class StreamingForecaster:
         return {"image_size": list(self.image_size), "window": list(self.window), "stride": list(self.stride),
                 "num_windows": self.layout.num_windows, "num_context": self.num_context,
                 "horizons": list(self.horizons), "context_attention": self.forecaster.context_attention,
-                "action": self.forecaster.action,
+                "action_conditioned": is_conditioned(self.forecaster),
                 "device": str(self.device), "dtype": str(self.autocast_dtype or "float32").removeprefix("torch.")}
 
 

@@ -1,7 +1,7 @@
 """An example planner hook: image-space cost maps from the current and forecast segmentations.
 
 The paper couples DF³ to a planner (ViPlanner in MATRiX) through its forecast features; this is the smallest
-stand-in that shows the interface (``df3.stream.PlannerHook``). Each pixel gets a traversal cost from its class:
+stand-in that shows the interface (``df3.deploy.stream.PlannerHook``). Each pixel gets a traversal cost from its class:
 free space (road, sidewalk) 0, obstacles (the moving-object classes) 1, everything else ``other_cost``; the cost
 map is that cost pooled over a coarse grid of image cells (``mean``: the share of a cell that is blocked;
 ``max``: a cell is as bad as its worst pixel). A planner would read ``costs[3]`` to route around where the

@@ -19,32 +19,20 @@ Lightning.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 
 from df3.baselines.dpt import DPTHead
-from df3.baselines.foresight import FeaturePCA, ForesightForecaster, image_features
+from df3.baselines.foresight import FeaturePCA, image_features
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
 from df3.data.windows import clip_windows, label_windows, stitch_windows
-from df3.lit.checkpoint import load_run
+from df3.eval.metrics import SegmentationMetrics
+from df3.lit.checkpoint import HEAD_STAGE
 from df3.lit.common import FrozenBackboneCheckpoint, PaperRows, StageModule, check_finite
-from df3.lit.forecasting import HORIZON_OF_VAL_SET, same_backbone
-from df3.metrics import SegmentationMetrics
+from df3.lit.forecasting import HORIZON_OF_VAL_SET
 
 ROWS = ("oracle", "copy_last", "foresight")  # all read out by the same DPT head
-HEAD_STAGE = "foresight_head"
-MODEL_TARGET = f"{ForesightForecaster.__module__}.{ForesightForecaster.__qualname__}"  # conf/model/foresight.yaml
-
-
-def require_foresight_model(cfg: Mapping, stage: str) -> None:
-    """Both stages of the baseline build its predictor's config (``model=foresight``); the stage group does not pick
-    the model group for the user, so a run that forgot it is told here, before anything is built."""
-    target = (cfg.get("model") or {}).get("_target_")
-    if target != MODEL_TARGET:
-        raise ValueError(f"stage={stage} trains the DINO-Foresight-style baseline: pass model=foresight with it "
-                         f"(model._target_ is {target!r}, expected {MODEL_TARGET!r})")
 
 
 def build_head(backbone, num_layers: int, dpt: Mapping | None) -> DPTHead:
@@ -58,25 +46,6 @@ def read_out(head: DPTHead, pca: FeaturePCA, feats: torch.Tensor, grid, size) ->
 
     A forecast is already a PCA reconstruction; projecting it again leaves it as it is (orthonormal components)."""
     return head(pca.inverse(pca.transform(feats)), grid, size)
-
-
-def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, dict]:
-    """(``stage.dpt``, PCA state, head state) of a ``stage=foresight_head`` checkpoint made for this run's features."""
-    head_cfg, ckpt = load_run(path, "stage.head_ckpt")  # its stored config passes the allowlist first
-    if head_cfg.get("stage", {}).get("name") != HEAD_STAGE:
-        raise ValueError(f"stage.head_ckpt={str(path)!r} is not a stage={HEAD_STAGE} checkpoint (its stage.name is "
-                         f"{head_cfg.get('stage', {}).get('name')!r})")
-    if not same_backbone(head_cfg.get("backbone", {}), cfg["backbone"]):
-        raise ValueError(f"stage.head_ckpt={str(path)!r} was trained on backbone {head_cfg.get('backbone')}, but this "
-                         f"run uses {dict(cfg['backbone'])}: its PCA and head cannot read these features")
-    for key in ("layers", "pca_dim"):
-        theirs, ours = head_cfg.get("model", {}).get(key), cfg["model"].get(key)
-        if theirs != ours:
-            raise ValueError(f"stage.head_ckpt={str(path)!r} was trained with model.{key}={theirs}, this run has "
-                             f"model.{key}={ours}: set the same value in both steps")
-    state = ckpt["state_dict"]
-    part = lambda prefix: {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}  # noqa: E731
-    return dict(head_cfg["stage"].get("dpt") or {}), part("pca."), part("head.")
 
 
 class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 from df3.attention import attention_entropy, context_block, query_block
 from df3.backbone import FrozenViT
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
-from df3.metrics import SegmentationMetrics
+from df3.eval.metrics import SegmentationMetrics
 
 
 def layer_scale(backbone: FrozenViT) -> float:

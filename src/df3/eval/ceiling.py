@@ -44,16 +44,16 @@ from df3.data.cityscapes import (
 )
 from df3.data.datamodule import collate
 from df3.data.windows import stitch_windows
-from df3.fusion.warp import warp
-from df3.lit.forecasting import patch_cosine
-from df3.metrics import (
+from df3.eval.metrics import (
     SegmentationMetrics,
     bootstrap_gap_closed,
     labels_at,
     sample_confusions,
     scores_from_confusion,
 )
-from df3.results import gap_closed
+from df3.eval.results import gap_closed
+from df3.fusion.warp import warp
+from df3.lit.forecasting import patch_cosine
 
 ROWS = ("oracle", "copy_last", "warp_ego", "warp_true", "df3")
 
@@ -164,7 +164,7 @@ def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size
             confusions_seen[name].append(sample_confusions(pred, label_seen))
             if name != "oracle":
                 cosines[name].append(patch_cosine(t, target, P))
-    rows = []  # the project's row format (df3.results), one per ROWS entry
+    rows = []  # the project's row format (df3.eval.results), one per ROWS entry
     for name in ROWS:
         m, ms = metrics[name].compute(), metrics_seen[name].compute()
         row = {"method": name, "horizon": horizon, "miou": float(m["miou"]), "mo_miou": float(m["mo_miou"]),
@@ -194,7 +194,7 @@ def label_ceilings(world: synthetic.SyntheticCityConfig, split: str = "val", sni
     - ``l1``: mean L1 distance of the per-cell class shares [20, h, w] to frame ``to_t``'s (0 identical, 2 disjoint);
     - ``scores``: mIoU / MO-mIoU at the frame's resolution of each row, on all pixels and on the pixels visible in
       the source frame (``seen``, seen_before). Cell rows are per-cell class shares upsampled like a prediction
-      (df3.metrics.labels_at): ``oracle_cells`` (frame to_t's own shares: the best any per-cell read-out can do),
+      (df3.eval.metrics.labels_at): ``oracle_cells`` (frame to_t's own shares: the best any per-cell read-out can do),
       ``copy_last``, ``warp_cells`` (shares warped by the cell-averaged flow), ``warp_pixels_then_pool``; pixel
       rows are scored as they are: ``copy_last_pixels``, ``warp_pixels`` (the exact labels warped by the exact
       flow, whose oracle is 100)."""

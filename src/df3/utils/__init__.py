@@ -1,0 +1,1 @@
+"""Small utilities every layer may use: plain configs, the run device, the live heap, the typed config schemas."""
