@@ -1,5 +1,6 @@
-"""Action-conditioned forecasting (issue 16, docs/actions.md): actions in Cityscapes' vehicle files, model.action
-off / queries / fusion, counterfactual drives, imagining K candidate actions, the stream and df3-predict."""
+"""Action-conditioned forecasting (df3.actions, docs/actions.md): actions in Cityscapes' vehicle files, the paper's
+forecaster untouched by the extension, the ego-flow field, counterfactual drives, imagining K candidate actions,
+the stream and df3-predict."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from conftest import tiny_backbone
+from df3.actions.forecaster import ActionConditionedForecaster
 from df3.data import synthetic as S
 from df3.data.cityscapes import CityscapesSequences, DatasetError
 from df3.data.vehicle import (
@@ -38,13 +40,13 @@ TINY_WORLD = {"num_sequences": {"train": 1, "val": 1}, "image_size": [64, 64], "
 
 
 # --------------------------------------------------------------------------------------------------------
-# model.action=off is today's model
+# the paper's forecaster is the model before actions; the extension starts as it
 # --------------------------------------------------------------------------------------------------------
 def seeded_forecasts(forecaster_cls, backbone_fn, **kwargs) -> dict:
     """Seeded forecasts (forward, rollout, forward_all) and state-dict keys of a perturbed tiny forecaster.
 
-    tests/golden/forecaster_before_actions.json holds this function's output at commit c0c40c2, before
-    model.action existed (run with that commit's src/ on the path)."""
+    tests/golden/forecaster_before_actions.json holds this function's output at commit c0c40c2, before action
+    conditioning existed (run with that commit's src/ on the path)."""
     bb = backbone_fn("dinov3", context_layer=2, seed=0)
     out = {}
     for attn in ("joint", "frame"):
@@ -62,15 +64,12 @@ def seeded_forecasts(forecaster_cls, backbone_fn, **kwargs) -> dict:
                          [float(x) for x in v.flatten()[::997][:8]]]
                      for k, v in (("forward", f1), ("rollout", f3), ("forward_all", fa))}
         out[attn]["keys"] = sorted(fc.state_dict())
-        out[attn]["tensors"] = (f1, f3, fa)
     return out
 
 
-def test_action_off_is_the_model_before_actions():
+def test_the_paper_forecaster_is_the_model_before_actions():
     golden = json.loads(GOLDEN.read_text())
     now = seeded_forecasts(DF3Forecaster, tiny_backbone)
-    explicit = seeded_forecasts(DF3Forecaster, tiny_backbone, action="off")
-    yaml_off = seeded_forecasts(DF3Forecaster, tiny_backbone, action=False)  # YAML 1.1 reads a bare off as False
     for attn in ("joint", "frame"):
         assert now[attn]["keys"] == golden[attn]["keys"]  # a checkpoint of the old model loads strictly
         for key in ("forward", "rollout", "forward_all"):
@@ -78,24 +77,18 @@ def test_action_off_is_the_model_before_actions():
             assert now[attn][key][0] == pytest.approx(total, rel=1e-5, abs=1e-3)
             assert now[attn][key][1] == pytest.approx(absolute, rel=1e-6)
             assert now[attn][key][2] == pytest.approx(values, rel=1e-5, abs=1e-6)
-        for other in (explicit, yaml_off):  # bit-identical in this process
-            assert other[attn]["keys"] == now[attn]["keys"]
-            assert all(torch.equal(a, b) for a, b in zip(now[attn]["tensors"], other[attn]["tensors"]))
 
 
-@pytest.mark.parametrize("placement", ["queries", "fusion", "flow"])
 @pytest.mark.parametrize("context_attention", ["joint", "frame"])
-def test_a_new_action_model_starts_as_the_observation_only_model(placement, context_attention):
+def test_a_new_action_model_starts_as_the_observation_only_model(context_attention):
     bb = tiny_backbone("dinov3", context_layer=2)
     torch.manual_seed(1)
     off = DF3Forecaster(bb, (64, 64), fusion=FUSION, context_attention=context_attention).eval()
     torch.manual_seed(1)
-    on = DF3Forecaster(bb, (64, 64), fusion=FUSION, context_attention=context_attention, action=placement).eval()
+    on = ActionConditionedForecaster(bb, (64, 64), fusion=FUSION, context_attention=context_attention).eval()
     shared = off.state_dict()
-    assert all(torch.equal(v, on.state_dict()[k]) for k, v in shared.items())  # drawn as with action=off
-    extra = sorted(set(on.state_dict()) - set(shared))
-    assert extra and all(k.startswith("action_embedding." if placement == "queries" else "fusion.action.")
-                         for k in extra)
+    assert all(torch.equal(v, on.state_dict()[k]) for k, v in shared.items())  # drawn as the paper's model
+    assert sorted(set(on.state_dict()) - set(shared)) == ["ego_flow.field"]
     ctx = torch.randn(2, 4, off.num_tokens, 64)
     actions = 3 * torch.rand(2, 4, 2)
     with torch.no_grad():
@@ -106,79 +99,39 @@ def test_a_new_action_model_starts_as_the_observation_only_model(placement, cont
 
 def test_action_errors_name_the_key():
     bb = tiny_backbone("dinov3", context_layer=2)
-    off = DF3Forecaster(bb, (64, 64), fusion=FUSION)
-    on = DF3Forecaster(bb, (64, 64), fusion=FUSION, action="queries")
-    ctx = torch.randn(1, 4, off.num_tokens, 64)
-    with pytest.raises(ValueError, match="model.action=off"):
-        off(ctx, torch.zeros(1, 2))
-    with pytest.raises(ValueError, match="model.action=queries needs the action.*data.actions=true"):
+    on = ActionConditionedForecaster(bb, (64, 64), fusion=FUSION)
+    ctx = torch.randn(1, 4, on.num_tokens, 64)
+    with pytest.raises(ValueError, match="model=df3_actions\\) needs the action.*data.actions=true"):
         on(ctx)
     with pytest.raises(ValueError, match=r"actions of shape \(1, 2, 2\), expected \(1, 3, 2\)"):
         on.rollout(ctx, 3, torch.zeros(1, 2, 2))
-    with pytest.raises(ValueError, match="model.action='sideways'; expected one of"):
-        DF3Forecaster(bb, (64, 64), fusion=FUSION, action="sideways")
-    with pytest.raises(ValueError, match="fusion=concat has no flow branch.*model.action=queries"):
-        DF3Forecaster(bb, (64, 64), fusion={"name": "concat"}, action="fusion")
-    with pytest.raises(ValueError, match="model.action=flow .*fusion=xcorr has no flow branch"):
-        DF3Forecaster(bb, (64, 64), fusion={"name": "xcorr"}, action="flow")
-    with pytest.raises(ValueError, match="model.action=off.*candidate"):
-        off.rollout_candidates(ctx, torch.zeros(1, 2, 1, 2))
+    with pytest.raises(ValueError, match="fusion=concat has none"):
+        ActionConditionedForecaster(bb, (64, 64), fusion={"name": "concat"})
+    with pytest.raises(ValueError, match="fusion=xcorr has none"):
+        ActionConditionedForecaster(bb, (64, 64), fusion={"name": "xcorr"})
+    with pytest.raises(ValueError, match=r"model.action_scale=\[1.0\]: expected 2 positive values"):
+        ActionConditionedForecaster(bb, (64, 64), fusion=FUSION, action_scale=[1.0])
+    with pytest.raises(ValueError, match="known flow is added to a warp branch, but fusion=concat has none"):
+        DF3Forecaster(bb, (64, 64), fusion={"name": "concat"})(ctx, known_flow=torch.zeros(1, 16, 2))
 
 
 # --------------------------------------------------------------------------------------------------------
 # the action moves the forecast
 # --------------------------------------------------------------------------------------------------------
-def test_a_larger_displacement_shifts_the_forecast_further():
-    """A constructed case on a world of pure ego motion in token space (content scrolls one cell per frame):
-    MACF's flow branch driven by the action alone. The FiLM's beta feeds dx = 2 * GELU(d / 2 m) patches into the
-    warp, the gate is open and every learned residual zero, so the forecast is f_T moved by that flow; it moves
-    further the further the action says the ego drives, and not at all when it stands."""
-    bb = tiny_backbone("dinov3", context_layer=2)
-    torch.manual_seed(0)
-    fc = DF3Forecaster(bb, (64, 256), fusion={"name": "warp", "gate_init": 30.0}, action="fusion").eval()
-    h, w = fc.grid
-    hidden = fc.fusion.hidden_dim
-    with torch.no_grad():
-        flow, embed = fc.fusion.warp.mlp_flow, fc.fusion.action.embed
-        for layer in (flow.fc1, flow.fc2, embed.fc1, embed.fc2):
-            layer.weight.zero_()
-            layer.bias.zero_()
-        flow.fc2.weight[0, 0] = 1.0  # dx = the FiLM's beta of hidden unit 0 (the hidden layer itself is 0)
-        embed.fc1.weight[0, 0] = 1.0  # embedding unit 0 = GELU(displacement / action_scale[0])
-        embed.fc2.weight[hidden, 0] = 2.0  # beta_flow[0] (gamma_flow comes first, then beta_flow)
-    canvas = F.avg_pool2d(torch.randn(1, 64, h, w + 8), (1, 3), 1, (0, 1))  # smooth along x
-    frames = torch.stack([canvas[..., 4 - t: 4 - t + w] for t in range(4)], 1)  # [1, T, C, h, w]: moving right
-    tokens = frames.flatten(3).transpose(2, 3)  # [1, T, hw, C]
-    ctx = torch.cat([torch.randn(1, 4, fc.num_prefix, 64), tokens], 2)
-    last = tokens[:, -1].transpose(1, 2).unflatten(2, (h, w))  # [1, C, h, w]
-    candidates = torch.linspace(0, 4, 401)
-
-    def shift(displacement: float) -> float:
-        with torch.no_grad():
-            patch = fc(ctx, torch.tensor([[displacement, 0.0]]))[:, fc.num_prefix:].transpose(1, 2).unflatten(2, (h, w))
-            errors = [(patch - warp(last, torch.tensor([s, 0.0]).view(1, 2, 1, 1).expand(1, 2, h, w))).square().mean()
-                      for s in candidates]
-        return float(candidates[int(torch.stack(errors).argmin())])
-
-    shifts = [shift(d) for d in (0.0, 1.0, 2.0, 4.0)]
-    assert shifts[0] == 0.0  # standing still: copy-last
-    assert shifts == sorted(shifts) and len(set(shifts)) == 4  # further with every metre
-    assert shifts == pytest.approx([2 * F.gelu(torch.tensor(d / 2)).item() for d in (0.0, 1.0, 2.0, 4.0)], abs=0.011)
-
-
 def test_the_ego_flow_field_moves_the_forecast_by_the_action_times_the_field():
-    """model.action=flow on the same constructed world: every learned flow and residual zero, the gate open, and
-    the field 0.5 cells per unit of displacement / action_scale in x at every cell: the forecast is f_T moved by
-    displacement / 2 m x 0.5 cells, exactly the flow the field and the action give, and by none at a stop."""
+    """A constructed case on a world of pure ego motion in token space (content scrolls one cell per frame):
+    every learned flow and residual zero, the gate open, and the field 0.5 cells per unit of displacement /
+    action_scale in x at every cell: the forecast is f_T moved by displacement / 2 m x 0.5 cells, exactly the flow
+    the field and the action give, and by none at a stop."""
     bb = tiny_backbone("dinov3", context_layer=2)
     torch.manual_seed(0)
-    fc = DF3Forecaster(bb, (64, 256), fusion={"name": "warp", "gate_init": 30.0}, action="flow").eval()
+    fc = ActionConditionedForecaster(bb, (64, 256), fusion={"name": "warp", "gate_init": 30.0}).eval()
     h, w = fc.grid
     with torch.no_grad():
         for layer in (fc.fusion.warp.mlp_flow.fc1, fc.fusion.warp.mlp_flow.fc2):
             layer.weight.zero_()
             layer.bias.zero_()
-        fc.fusion.action.field[0, :, 0] = 0.5 / fc.fusion.action.GAIN  # dx per unit of displacement / 2 m
+        fc.ego_flow.field[0, :, 0] = 0.5 / fc.ego_flow.GAIN  # dx per unit of displacement / 2 m
     canvas = F.avg_pool2d(torch.randn(1, 64, h, w + 8), (1, 3), 1, (0, 1))
     frames = torch.stack([canvas[..., 4 - t: 4 - t + w] for t in range(4)], 1)
     ctx = torch.cat([torch.randn(1, 4, fc.num_prefix, 64), frames.flatten(3).transpose(2, 3)], 2)
@@ -195,14 +148,13 @@ def test_the_ego_flow_field_moves_the_forecast_by_the_action_times_the_field():
 # --------------------------------------------------------------------------------------------------------
 # imagine before acting
 # --------------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("placement,rollout_warp", [("queries", "chain"), ("fusion", "chain"), ("flow", "chain"),
-                                                    ("flow", "anchor")])
+@pytest.mark.parametrize("rollout_warp", ["chain", "anchor"])
 @pytest.mark.parametrize("context_attention", ["joint", "frame"])
-def test_k_candidate_scoring_equals_k_separate_forecasts(placement, rollout_warp, context_attention):
+def test_k_candidate_scoring_equals_k_separate_forecasts(rollout_warp, context_attention):
     bb = tiny_backbone("dinov3", context_layer=2)
     torch.manual_seed(3)
-    fc = DF3Forecaster(bb, (64, 64), fusion=FUSION, context_attention=context_attention, action=placement,
-                       rollout_warp=rollout_warp).eval()
+    fc = ActionConditionedForecaster(bb, (64, 64), fusion=FUSION, context_attention=context_attention,
+                                     rollout_warp=rollout_warp).eval()
     with torch.no_grad():
         for p in fc.trainable_parameters():
             p.add_(0.05 * torch.randn_like(p))
@@ -423,13 +375,13 @@ def test_odometry_from_a_vehicle_folder_or_a_csv(tmp_path):
 # --------------------------------------------------------------------------------------------------------
 # the LightningModule, the stream, the planner and df3-predict
 # --------------------------------------------------------------------------------------------------------
-def conditioned_module(tmp: Path, placement: str = "queries"):
+def conditioned_module(tmp: Path):
     from df3.lit.build import build_module
 
-    cfg = tiny_cfg(tmp, "model.context_attention=frame", f"model.action={placement}", "data.actions=true")
+    cfg = tiny_cfg(tmp, "model=df3_actions", "model.context_attention=frame", "data.actions=true")
     torch.manual_seed(0)
     module = build_module({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
-    with torch.no_grad():  # a trained-looking action embedding: the actions must change the forecast
+    with torch.no_grad():  # a trained-looking ego-flow field: the actions must change the forecast
         for p in module.forecaster.trainable_parameters():
             p.add_(0.05 * torch.randn_like(p))
     return module, cfg
@@ -438,10 +390,10 @@ def conditioned_module(tmp: Path, placement: str = "queries"):
 def test_the_forecasting_module_threads_actions_and_names_data_actions(tmp_path):
     from df3.lit.build import build_module
 
-    cfg = tiny_cfg(tmp_path, "model.action=fusion")
-    with pytest.raises(ValueError, match="model.action=fusion .*set data.actions=true"):
+    cfg = tiny_cfg(tmp_path, "model=df3_actions")
+    with pytest.raises(ValueError, match="model=df3_actions forecasts .*set data.actions=true"):
         build_module(cfg)
-    module, _ = conditioned_module(tmp_path, "fusion")
+    module, _ = conditioned_module(tmp_path)
     nw = 3  # 64x128 frames in three 64x64 windows
     batch = {"frames": torch.randn(2, 4, 3, 64, 128), "target_frames": torch.randn(2, 3, 3, 64, 128)}
     with pytest.raises(ValueError, match="no 'actions': set data.actions=true"):
@@ -463,13 +415,10 @@ def test_a_checkpoint_written_before_actions_loads_strictly(tmp_path):
     path = tmp_path / "old.ckpt"
     module = save_forecasting_checkpoint(tiny_cfg(tmp_path, "model.context_attention=frame"), path)
     ckpt = torch.load(path, weights_only=True)
-    stored = ckpt["hyper_parameters"]["cfg"]
-    for key in ("action", "action_scale", "action_hidden_dim"):  # the config as df3 stored it before actions
-        stored["model"].pop(key)
-    stored["data"].pop("actions")
+    ckpt["hyper_parameters"]["cfg"]["data"].pop("actions")  # the config as df3 stored it before actions
     torch.save(ckpt, path)
     loaded, run_cfg = load_forecasting(path)  # strict: no key missing or unexpected
-    assert "action" not in run_cfg["model"] and loaded.forecaster.action == "off"
+    assert type(loaded.forecaster) is DF3Forecaster
     ctx = torch.randn(3, 4, module.forecaster.num_tokens, 64)
     with torch.no_grad():
         assert torch.equal(loaded.forecaster.rollout(ctx, 3), module.forecaster.rollout(ctx, 3))
@@ -502,7 +451,7 @@ def test_the_stream_imagines_k_candidates_like_k_streams_and_the_planner_scores_
     assert torch.allclose(r.imagined[1][1], r.forecasts[1], atol=1e-5)  # candidate 1 is the commanded action
     assert not torch.allclose(r.imagined[3][0], r.imagined[3][2], atol=1e-3)
     assert scored["best"] == int(scored["score"].argmin())
-    with pytest.raises(ValueError, match="push\\(frame, action=...\\).*model.action=queries"):
+    with pytest.raises(ValueError, match="push\\(frame, action=...\\).*model=df3_actions"):
         stream.push(frames[4])
     with pytest.raises(ValueError, match=r"push\(candidates=...\) of shape \(3, 2, 2\); expected \[K, 3, 2\]"):
         stream.push(frames[4], action, torch.zeros(3, 2, 2))
@@ -533,7 +482,7 @@ def test_df3_predict_takes_actions_from_a_csv_or_a_vehicle_folder(tmp_path):
     for actions in (table, vehicles):
         report = predict({**base, "output": str(tmp_path / f"out_{actions.name}"), "actions": str(actions)})
         assert report["error"] is None and sum(f["ready"] for f in report["frames"]) == 3
-        assert report["actions"] == str(actions) and report["stream"]["action"] == "queries"
+        assert report["actions"] == str(actions) and report["stream"]["action_conditioned"]
     with pytest.raises(ValueError, match="action-conditioned .*give actions="):
         predict({**base, "output": str(tmp_path / "none")})
     short = tmp_path / "short.csv"
@@ -552,13 +501,13 @@ def test_training_reads_actions_into_the_conditioned_checkpoint(tmp_path):
     from test_pipeline import TINY, compose_train
 
     train(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}", "trainer.max_steps=2",
-                         "model.action=fusion", "data.actions=true", "data.val_sets=[eval_short]",
+                         "model=df3_actions", "data.actions=true", "data.val_sets=[eval_short]",
                          f"paths.output_dir={tmp_path / 'run'}"]))  # in this process: the console scripts are tested in test_pipeline
     summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert summary["global_step"] == 2 and 0 < summary["metrics"]["val/short/df3/feature_cos"] <= 1
     ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"
     sd = torch.load(ckpt, weights_only=True)["state_dict"]
-    assert any(k.startswith("forecaster.fusion.action.") for k in sd)
+    assert "forecaster.ego_flow.field" in sd
     # a conditioned model without data.actions=true is refused by name: test_the_forecasting_module_threads_actions...
 
 
@@ -571,26 +520,26 @@ def test_the_measurement_runs_on_a_tiny_world(tmp_path):
     from test_pipeline import TINY, compose_train
 
     modules = {}
-    for placement in ("off", "queries"):
+    for name, model in (("off", "df3"), ("flow", "df3_actions")):
         cfg = plain(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}",
                                    f"paths.output_dir={tmp_path / 'run'}", "data.actions=true",
-                                   f"model.action={placement}", "model.context_attention=frame"]))
+                                   f"model={model}", "model.context_attention=frame"]))
         torch.manual_seed(0)
-        modules[placement] = build_module({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
-    modules["queries"].segmenter.load_state_dict(modules["off"].segmenter.state_dict())  # one read-out
+        modules[name] = build_module({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
+    modules["flow"].segmenter.load_state_dict(modules["off"].segmenter.state_dict())  # one read-out
     data = modules["off"].run_config["data"]
     S.generate(data["synthetic"], data["root"])
     S.write_counterfactuals(data["synthetic"], data["root"], horizons=("short",), alternatives=("logged", "stop"))
     result = measure(modules, "off", ("short",), ("stop",), draws=20)
     rows = [r["method"] for r in result["logged"]["short"]["rows"]]
-    assert rows == ["oracle", "copy_last", "warp_ego", "off", "queries"]
+    assert rows == ["oracle", "copy_last", "warp_ego", "off", "flow"]
     stop = result["counterfactual"]["short"]["stop"]
-    assert [r["method"] for r in stop["rows"]][-1] == "queries" + LOGGED
-    assert {(d["a"], d["b"]) for d in stop["differences"]} == {("queries", "off"), ("queries", "warp_ego"),
-                                                               ("queries", "queries" + LOGGED)}
-    flops = result["flops"]["queries"]  # df3.bench.candidate_flops, on meta copies: the modules stay where they are
+    assert [r["method"] for r in stop["rows"]][-1] == "flow" + LOGGED
+    assert {(d["a"], d["b"]) for d in stop["differences"]} == {("flow", "off"), ("flow", "warp_ego"),
+                                                               ("flow", "flow" + LOGGED)}
+    flops = result["flops"]["flow"]  # df3.bench.measures.candidate_flops, on meta copies: the modules stay put
     assert 0 < flops["t+1"]["extra_candidate"] < flops["t+1"]["full_forecast"]
-    assert next(modules["queries"].forecaster.parameters()).device.type == "cpu"
+    assert next(modules["flow"].forecaster.parameters()).device.type == "cpu"
     out = write_measurement(result, tmp_path / "m")
     assert "counterfactual drive `stop`" in (out / "actions.md").read_text() == format_measurement(result) + "\n"
     assert json.loads((out / "actions.json").read_text())["logged"]["short"]["samples"] == 2
@@ -598,7 +547,7 @@ def test_the_measurement_runs_on_a_tiny_world(tmp_path):
 
 def test_df3_actions_draws_the_forecasts_under_each_drive(tmp_path):
     """The command's path on an untrained tiny model (actions.reuse=true: its checkpoint, no training): the
-    counterfactual set, the tables, and actions_candidates_<placement>.png, one row per drive."""
+    counterfactual set, the tables, and actions_candidates_<run>.png, one row per drive."""
     import cv2
     from hydra import compose, initialize_config_dir
 
@@ -610,19 +559,19 @@ def test_df3_actions_draws_the_forecasts_under_each_drive(tmp_path):
 
     out = tmp_path / "actions"
     cfg = plain(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}",
-                               f"paths.output_dir={tmp_path / 'run'}", "data.actions=true", "model.action=queries",
+                               f"paths.output_dir={tmp_path / 'run'}", "data.actions=true", "model=df3_actions",
                                "model.context_attention=frame", "data.synthetic.num_sequences.train=1"]))
-    save_forecasting_checkpoint(cfg, out / "checkpoints" / "forecaster_queries.ckpt")
+    save_forecasting_checkpoint(cfg, out / "checkpoints" / "forecaster_flow.ckpt")
     S.generate(cfg["data"]["synthetic"], cfg["data"]["root"])
     with initialize_config_dir(conf_dir(), version_base="1.3"):
         actions = compose("actions", overrides=[f"actions.output_dir={out}", "actions.reuse=true",
-                                                "actions.placements=[queries]", "actions.horizons=[mid]",
+                                                "actions.runs=[flow]", "actions.horizons=[mid]",
                                                 "actions.alternatives=[stop]", "actions.bootstrap_draws=20",
                                                 "actions.figure_snippet=1", f"paths.data_dir={tmp_path / 'data'}"])
     result = run_actions(actions)
-    figure = out / "actions_candidates_queries.png"
-    assert result["figures"] == [str(figure)] and result["flops"]["queries"]["t+3"]["extra_candidate"] > 0
-    assert [r["method"] for r in result["counterfactual"]["mid"]["stop"]["rows"]][-1] == "queries" + "@logged"
+    figure = out / "actions_candidates_flow.png"
+    assert result["figures"] == [str(figure)] and result["flops"]["flow"]["t+3"]["extra_candidate"] > 0
+    assert [r["method"] for r in result["counterfactual"]["mid"]["stop"]["rows"]][-1] == "flow" + "@logged"
     H, W = cfg["data"]["image_size"]
     # rows: logged, stop; columns: context, rendered t+1, forecast t+1, rendered t+3, true t+3, forecast t+3
     assert cv2.imread(str(figure)).shape == (2 * round(PANEL_PX * H / W) + TITLE_PX, 6 * PANEL_PX, 3)

@@ -219,16 +219,16 @@ def test_peak_heap_by_stage_names_the_stages_of_a_forecast():
 
 
 def test_candidate_actions_share_one_context_and_cost_less_than_k_forecasts(tmp_path):
-    """bench.action=queries: the DF³ methods become action-conditioned, and the report (printed and bench.json)
-    holds the GFLOPs of one full forecast of a new frame and of K candidate actions from one shared context (issue
-    16); with action off it holds nothing of the kind."""
-    cfg = tiny_cfg("bench.action=queries", "bench.only=[df3_warp_xcorr,df3_streaming,copy_last]",
+    """bench.action=flow: the DF³ methods become action-conditioned, and the report (printed and bench.json)
+    holds the GFLOPs of one full forecast of a new frame and of K candidate actions from one shared context; with
+    action off it holds nothing of the kind."""
+    cfg = tiny_cfg("bench.action=flow", "bench.only=[df3_warp_xcorr,df3_streaming,copy_last]",
                    "bench.measure=[flops,params]")
     report = run_bench(cfg, tmp_path / "bench.json", echo=False)
     written = json.loads((tmp_path / "bench.json").read_text())["methods"]
     for name in ("df3_warp_xcorr", "df3_streaming"):
         c = written[name]["candidate_actions"]
-        assert c["action"] == "queries"
+        assert c["action"] == "flow"
         for h in ("t+1", "t+3"):
             v = c[h]
             full, cands = v["full_forecast"], {int(k): g for k, g in v["candidates"].items()}
@@ -245,11 +245,13 @@ def test_candidate_actions_share_one_context_and_cost_less_than_k_forecasts(tmp_
     assert methods["df3_warp_xcorr"]["candidate_actions"]["t+1"]["full_forecast_from_scratch"] == pytest.approx(
         methods["df3_warp_xcorr"]["gflops"])
     assert "candidate_actions" not in methods["copy_last"]
-    assert "Candidate actions (model.action=queries" in markdown(report)
+    assert "Candidate actions (model=df3_actions" in markdown(report)
     off = run_bench({**tiny_cfg(), "only": ["df3_streaming"], "measure": ["flops"]}, echo=False)
     assert "candidate_actions" not in off["methods"]["df3_streaming"] and "Candidate actions" not in markdown(off)
-    with pytest.raises(ValueError, match="bench.methods.df3_concat: .*no flow branch"):
-        build(tiny_cfg("bench.action=fusion"), ["df3_concat"], "meta")
+    with pytest.raises(ValueError, match="bench.methods.df3_concat: .*fusion=concat has none"):
+        build(tiny_cfg("bench.action=flow"), ["df3_concat"], "meta")
+    with pytest.raises(ValueError, match="bench.action='queries'; expected one of"):
+        build(tiny_cfg("bench.action=queries"), ["df3_warp_xcorr"], "meta")
 
 
 def test_forecaster_report_counts_attention_on_the_meta_device():

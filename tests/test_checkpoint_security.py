@@ -174,7 +174,7 @@ def test_the_crafted_nodes_are_real_attacks(tmp_path, victim):
 
 def test_genuine_checkpoints_carry_the_schema_version_and_load(runs):
     ckpt = torch.load(runs["fc"], weights_only=True)
-    assert ckpt["hyper_parameters"][VERSION_KEY] == CONFIG_VERSION == 3
+    assert ckpt["hyper_parameters"][VERSION_KEY] == CONFIG_VERSION == 4
     module, run_cfg = load_forecasting(runs["fc"], horizon="short")
     assert module.segmenter is not None and run_cfg["data"]["generate"] is False
 
@@ -186,7 +186,7 @@ def test_checkpoints_from_before_the_version_key_load_and_newer_ones_are_named(r
     for (k, a), b in zip(module.state_dict().items(), genuine.state_dict().values()):
         assert torch.equal(a, b), k
     new = craft(runs["fc"], tmp_path / "v9.ckpt", "seed", 0, version=9)
-    with pytest.raises(ValueError, match=rf"{VERSION_KEY}=9, but this df3 reads .* versions 1 to 3.*upgrade df3"):
+    with pytest.raises(ValueError, match=rf"{VERSION_KEY}=9, but this df3 reads .* versions 1 to 4.*upgrade df3"):
         load_forecasting(new)
 
 

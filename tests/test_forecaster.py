@@ -149,7 +149,7 @@ def test_an_anchored_rollout_warps_the_observed_frame_and_equals_chain_at_t1():
         anchored.fusion.warp(*_warp_inputs(anchored, ctx), anchor=anchor)  # step 1 fills the anchor
         second = torch.cat([ctx[:, 1:], a[:, :1]], 1)
         q, _ = anchored.structured_pass(second)
-        by_hand = anchored._readout(q, second, anchor=anchor)
+        by_hand = anchored.readout(q, second, anchor=anchor)
     assert torch.allclose(by_hand, a[:, 1], atol=1e-5)
     concat = DF3Forecaster(chain.backbone, chain.image_size, fusion={"name": "concat"}, rollout_warp="anchor")
     assert concat.new_anchor() is None  # no warp branch, nothing to anchor: the chained rollout
@@ -231,7 +231,7 @@ def test_structured_pass_runs_block_by_block_and_matches_the_cached_form(monkeyp
         n = len(fc.backbone.terminal_blocks)
         assert calls == ["_context_block", "_query_block"] * (n - 1) + ["_context_kv", "_query_block"]
         kvs, _ = fc.context_pass(ctx.flatten(1, 2), fc.num_context, "joint")  # all blocks' keys/values first
-        torch.testing.assert_close(out, fc._readout(fc.query_pass(kvs, ctx.shape[0]), ctx))
+        torch.testing.assert_close(out, fc.readout(fc.query_pass(kvs, ctx.shape[0]), ctx))
 
 
 def test_compiled_terminal_passes_give_the_same_forecast():

@@ -253,5 +253,5 @@ def test_an_anchored_warp_samples_the_observed_frame_by_the_composed_flow():
     assert torch.allclose(moved[:, :, 2:], observed.unflatten(1, (4, 6))[:, :, :-2], atol=1e-5)
     assert anchor.tokens is observed
     assert torch.allclose(anchor.flow.unflatten(1, (4, 6))[:, :, 2:], torch.tensor([2.0, 0.0]), atol=1e-5)
-    with pytest.raises(ValueError, match="fusion 'concat' has no warp branch to anchor"):
+    with pytest.raises(ValueError, match="fusion 'concat' has no warp branch: a WarpAnchor"):
         build_fusion({"name": "concat"}, 16, (4, 6), 1, 4)(q, q[:, :1], torch.randn(2, 4, 25, 16), anchor=WarpAnchor())

@@ -184,8 +184,8 @@ def test_rollout_and_task_distillation_training_and_their_key_checks(tmp_path, d
 
     calls, original = [], DF3Forecaster.rollout
     monkeypatch.setattr(DF3Forecaster, "rollout",
-                        lambda self, context, steps, *actions: calls.append((self.training, steps))
-                        or original(self, context, steps, *actions))
+                        lambda self, context, steps, **kw: calls.append((self.training, steps))
+                        or original(self, context, steps, **kw))
     cfg = compose_train(["stage=forecasting", *TINY, f"paths.data_dir={data_dir}", f"paths.output_dir={tmp_path}",
                          f"stage.segmenter_ckpt={seg_ckpt}", "loss.supervise=rollout", "data.num_targets=3",
                          "loss.lambda_task=0.5",

@@ -6,8 +6,8 @@ let the h*w patches drown the handful of prefix tokens the paper also supervises
 
 L_nce is df3's reading: the paper sets lambda_nce = 0.5 but never defines the term. Here every forecast patch token
 must pick its own cell of the same sample's true target (positive) among that frame's other cells (negatives),
-logits cosine / nce_temperature (0.1). The term is not neutral (on the embedded default its weight trades mIoU
-against MO-mIoU, README), so Table II carries a ``loss.lambda_nce=0`` row (experiments/README.md).
+logits cosine / nce_temperature (0.1). The term is not neutral (docs/forecaster.md), so Table II carries a
+``loss.lambda_nce=0`` row (experiments/README.md).
 """
 
 from __future__ import annotations

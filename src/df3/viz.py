@@ -20,6 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from df3.data.cityscapes import PALETTE
+from df3.data.transforms import denormalize
 
 DPI = 100
 PANEL_PX = 256  # width of one image panel
@@ -57,8 +58,6 @@ def overlay(image: np.ndarray, class_map, alpha: float = 0.5) -> np.ndarray:
 
 def to_image(frame: torch.Tensor, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
     """A normalised frame [3, H, W] back to RGB uint8 [H, W, 3]."""
-    from df3.data.transforms import denormalize
-
     x = denormalize(frame.detach().float().cpu(), mean, std).clamp(0, 1)
     return (x.permute(1, 2, 0).numpy() * 255 + 0.5).astype(np.uint8)
 

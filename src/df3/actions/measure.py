@@ -32,7 +32,7 @@ from torch.utils.data import DataLoader
 from df3.actions.forecaster import is_conditioned
 from df3.bench import candidate_flops, candidate_table
 from df3.data import synthetic
-from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS, CityscapesSequences
+from df3.data.cityscapes import CLASS_NAMES, HORIZONS, MOVING_CLASS_IDS, CityscapesSequences
 from df3.data.datamodule import collate
 from df3.data.synthetic.counterfactual import COUNTERFACTUAL_DIR, COUNTERFACTUAL_MARKER
 from df3.data.windows import clip_windows, stitch_windows
@@ -44,6 +44,7 @@ from df3.eval.metrics import (
     scores_from_confusion,
 )
 from df3.fusion.warp import warp
+from df3.viz import candidate_actions_figure, to_image
 
 BASE_ROWS = ("oracle", "copy_last", "warp_ego")
 LOGGED = "@logged"  # suffix of a conditioned model's row given the logged actions on a counterfactual drive
@@ -229,8 +230,6 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
         raise ValueError("candidate_samples: the paper's observation-only model (model=df3) takes no candidate actions")
     if module.segmenter is None:
         raise ValueError("candidate_samples: the model has no stage-1 segmenter (stage.segmenter_ckpt) to read out")
-    from df3.data.cityscapes import HORIZONS
-    from df3.viz import to_image
 
     data = module.run_config["data"]
     root = Path(data["root"])
@@ -278,8 +277,6 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
 def candidate_figure(module, path: str | Path, horizon: str = "mid", alternatives: Sequence[str] | None = None,
                      index: int = 0) -> Path:
     """The candidate-actions figure of docs/actions.md for ``module`` (``candidate_samples``), written to ``path``."""
-    from df3.viz import candidate_actions_figure
-
     context, rows = candidate_samples(module, horizon, alternatives, index)
     return candidate_actions_figure(context, rows, path)
 
@@ -318,7 +315,7 @@ def format_measurement(result: Mapping) -> str:
         costs = "; ".join(f"{n}: encode a frame {f['encode_frame']:.3f}, its context pass {f['context_pass']:.3f}, "
                           f"one read-out {f['readout']:.3f}" for n, f in result["flops"].items())
         out += ["### GFLOPs of imagining candidate actions (one window, FlopCounterMode on the meta device; "
-                "df3.bench.candidate_flops)", "", f"A new frame, the earlier T-1 in the stream ({costs}); K "
+                "df3.bench.measures.candidate_flops)", "", f"A new frame, the earlier T-1 in the stream ({costs}); K "
                 "candidates from its one shared context: forecast_candidates + K read-outs.", "",
                 *candidate_table(result["flops"]), ""]
     return "\n".join(out)

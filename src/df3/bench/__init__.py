@@ -13,9 +13,9 @@ included: EoMT task queries for DF³ and copy-last, the DPT head for the DINO-Fo
 * Peak memory: on a GPU ``torch.cuda.max_memory_allocated`` during the forward minus what was allocated before it,
   plus the method's resident weights, inputs and state; on a CPU a fresh ``python -m df3.bench --peak-rss METHOD``
   process per method (see ``MEMORY_MEASURE``).
-* Candidate actions (``bench.action=queries|fusion``, docs/actions.md): the DF³ methods become action-conditioned
-  (``model.action``) and each gets the GFLOPs of one full forecast of a new frame and of K candidate actions
-  imagined from its one shared context (``candidate_flops``, the one place this is counted).
+* Candidate actions (``bench.action=flow``, docs/actions.md): the DF³ methods become action-conditioned
+  (df3.actions.forecaster, ``model=df3_actions``) and each gets the GFLOPs of one full forecast of a new frame and of
+  K candidate actions imagined from its one shared context (``candidate_flops``, the one place this is counted).
 
 Importing this module imports torch only; df3's models are imported when a pipeline is built.
 """

@@ -14,6 +14,8 @@ from df3.backbone import FrozenViT, param_count
 from df3.bench.measures import flops_of
 from df3.config import CONF_DIR
 from df3.forecaster import DF3Forecaster
+from df3.fusion.xcorr import XcorrBranch
+from df3.utils.heap import glibc_live_heap
 
 TINY_IMAGE = (128, 128)  # the embedded default's frames (conf/data/synthetic.yaml): 16x16 cells of patch 8
 
@@ -22,9 +24,6 @@ def xcorr_peak_heap_mib(grid=(48, 48), dim=768, radii=(1, 2, 4, 8)) -> float | N
     """Peak live CPU heap (glibc mallinfo2, sampled after every op) of the cross-correlation branch, forward +
     backward, B=1, over what was live before. None where glibc is not the allocator."""
     from torch.utils._python_dispatch import TorchDispatchMode
-
-    from df3.fusion.xcorr import XcorrBranch
-    from df3.utils.heap import glibc_live_heap
 
     live = glibc_live_heap()
     if live is None:

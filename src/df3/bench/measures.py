@@ -11,8 +11,7 @@ from collections.abc import Iterable, Mapping
 import torch
 from torch import nn
 
-from df3.actions.forecaster import is_conditioned
-from df3.bench.pipelines import DF3Pipeline, Pipeline, StageMeter, describe_setting
+from df3.bench.pipelines import DF3Pipeline, Pipeline, StageMeter, describe_setting, is_conditioned
 from df3.data.vehicle import ACTION_DIM
 from df3.data.windows import clip_windows
 

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from df3.bench.pipelines import StageMeter, build
+from df3.utils.heap import glibc_live_heap
 
 MEMORY_MEASURE = {
     "cpu": "peak_rss_mb: peak resident set size during a forward (VmHWM, reset through /proc/self/clear_refs "
@@ -98,8 +99,6 @@ def peak_heap_child(cfg: Mapping, name: str) -> dict:
     is the heap once weights, inputs and state are in place. Live bytes, not RSS: what the allocator keeps after
     freeing is not in it. None without glibc."""
     from torch.utils._python_dispatch import TorchDispatchMode
-
-    from df3.utils.heap import glibc_live_heap  # torch-free helper; this module imports df3 lazily
 
     live = glibc_live_heap()
     if live is None:

@@ -11,16 +11,9 @@ from contextlib import contextmanager
 import torch
 from torch import nn
 
-from df3.actions.forecaster import ActionConditionedForecaster, is_conditioned
-from df3.backbone import FrozenViT
-from df3.baselines.copy_last import CopyLast
-from df3.baselines.dpt import DPTHead
-from df3.baselines.foresight import ForesightForecaster
 from df3.data.cityscapes import NUM_CLASSES
 from df3.data.vehicle import ACTION_DIM
 from df3.data.windows import clip_windows, split_windows, stitch_windows
-from df3.forecaster import DF3Forecaster
-from df3.segmenter import EoMTSegmenter
 
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
           "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
@@ -126,6 +119,7 @@ class EoMTReadOutPipeline(Pipeline):
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
         seg = dict(cfg["segmenter"] or {})
+        from df3.segmenter import EoMTSegmenter  # lazy: df3.bench imports torch only
         self.segmenter = EoMTSegmenter(backbone, self.window, num_classes=self.num_classes, **seg).eval()
 
     def _task(self, tokens: torch.Tensor, meter: StageMeter) -> torch.Tensor:
@@ -133,7 +127,21 @@ class EoMTReadOutPipeline(Pipeline):
             return self.segmenter.semantic_logits(tokens, self.window)
 
 
-BENCH_FORECASTERS = {"off": DF3Forecaster, "flow": ActionConditionedForecaster}  # bench.action
+BENCH_ACTIONS = ("off", "flow")  # bench.action: the paper's forecaster, or the action-conditioned one
+
+
+def forecaster_class(action: str):
+    """The forecaster class of ``bench.action``."""
+    from df3.actions.forecaster import ActionConditionedForecaster  # lazy: df3.bench imports torch only
+    from df3.forecaster import DF3Forecaster  # lazy: df3.bench imports torch only
+
+    return {"off": DF3Forecaster, "flow": ActionConditionedForecaster}[action]
+
+
+def is_conditioned(forecaster) -> bool:
+    from df3.actions.forecaster import is_conditioned  # lazy: df3.bench imports torch only
+
+    return is_conditioned(forecaster)
 
 
 class DF3Pipeline(EoMTReadOutPipeline):
@@ -148,10 +156,10 @@ class DF3Pipeline(EoMTReadOutPipeline):
         if name not in fusions:
             raise ValueError(f"bench method fusion={name!r} is not in bench.fusions ({sorted(fusions)})")
         action = "off" if cfg["action"] in (None, False) else str(cfg["action"])
-        if action not in BENCH_FORECASTERS:
-            raise ValueError(f"bench.action={cfg['action']!r}; expected one of {sorted(BENCH_FORECASTERS)} (off: the "
+        if action not in BENCH_ACTIONS:
+            raise ValueError(f"bench.action={cfg['action']!r}; expected one of {list(BENCH_ACTIONS)} (off: the "
                              "paper's forecaster; flow: the action-conditioned one, df3.actions.forecaster)")
-        self.forecaster = BENCH_FORECASTERS[action](backbone, self.window, num_context=self.num_context,
+        self.forecaster = forecaster_class(action)(backbone, self.window, num_context=self.num_context,
                                                     fusion=dict(fusions[name]),
                                                     context_attention=spec.get("context_attention", "joint"),
                                                     compile=cfg["compile"]).eval()
@@ -233,6 +241,7 @@ class CopyLastPipeline(EoMTReadOutPipeline):
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
+        from df3.baselines.copy_last import CopyLast  # lazy: df3.bench imports torch only
         self.forecaster = CopyLast()
 
     def modules(self):
@@ -252,8 +261,10 @@ class ForesightPipeline(Pipeline):
 
     def __init__(self, cfg, spec, backbone):
         super().__init__(cfg, spec, backbone)
+        from df3.baselines.foresight import ForesightForecaster  # lazy: df3.bench imports torch only
         self.forecaster = ForesightForecaster(backbone, self.window, num_context=self.num_context,
                                               **dict(cfg["foresight"] or {})).eval()
+        from df3.baselines.dpt import DPTHead  # lazy: df3.bench imports torch only
         self.head = DPTHead(backbone.embed_dim, num_layers=len(self.forecaster.layers), num_classes=self.num_classes,
                             patch_size=backbone.patch_size, **dict(cfg["dpt"] or {})).eval()
 
@@ -351,6 +362,7 @@ def method_setting(cfg: Mapping, spec: Mapping) -> dict:
 
 
 def build_backbone(cfg: Mapping) -> nn.Module:
+    from df3.backbone import FrozenViT  # lazy: df3.bench imports torch only
     return FrozenViT(**dict(cfg["backbone"]))
 
 
@@ -369,7 +381,7 @@ def build(cfg: Mapping, names: Iterable[str], device) -> dict[str, Pipeline]:
                 backbones[key] = build_backbone(setting)
             try:
                 pipes[n] = PIPELINES[methods[n]["pipeline"]](setting, methods[n], backbones[key])
-            except ValueError as e:  # e.g. bench.action=fusion on a fusion without a flow branch
+            except ValueError as e:  # e.g. bench.action=flow on a fusion without a warp branch
                 raise ValueError(f"bench.methods.{n}: {e}") from e
     return pipes
 

@@ -218,8 +218,7 @@ def markdown(report: Mapping) -> str:
         lines.append("")
     cands = {n: r["candidate_actions"] for n, r in report["methods"].items() if r.get("candidate_actions")}
     if cands:
-        actions = ", ".join(sorted({c["action"] for c in cands.values()}))
-        lines += [f"Candidate actions (model.action={actions}; GFLOPs per new frame, the earlier T-1 frames in the "
+        lines += ["Candidate actions (model=df3_actions; GFLOPs per new frame, the earlier T-1 frames in the "
                   "stream; K candidates from one shared context: forecast_candidates + K read-outs):", "",
                   *candidate_table(cands), ""]
     train = {n: r["train_gflops"] for n, r in report["methods"].items() if r.get("train_gflops")}

@@ -14,6 +14,11 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from df3.config import CONF_DIR
+from df3.data.datamodule import DF3DataModule
+from df3.deploy.stream import StreamingForecaster, latency_summary
+from df3.lit.build import build_module
+from df3.lit.common import build_datamodule
+from df3.utils.cfg import plain
 
 
 def stream_latency(overrides: Sequence[str] = (), frames: int = 40, device: str = "cpu", dtype: str | None = None,
@@ -23,8 +28,6 @@ def stream_latency(overrides: Sequence[str] = (), frames: int = 40, device: str 
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = compose("train", overrides=["backbone.checkpoint=null", "paths.output_dir=.", *overrides])
     torch.manual_seed(seed)
-    from df3.deploy.stream import StreamingForecaster, latency_summary
-
     stream = StreamingForecaster.from_config(cfg, device=device, dtype=dtype)
     rng = np.random.default_rng(seed)
     records = []
@@ -37,8 +40,6 @@ def stream_latency(overrides: Sequence[str] = (), frames: int = 40, device: str 
 def dataloader_throughput(root: str | Path, batches: int = 30, batch_size: int = 8, num_workers: int = 0,
                           warmup: int = 3, synthetic: Mapping | None = None) -> float:  # fmt: skip
     """Samples/s of forecasting training batches (augmentation on), by default on the embedded default world."""
-    from df3.data.datamodule import DF3DataModule
-
     dm = DF3DataModule(root, source="synthetic", synthetic=synthetic, train_mode="forecasting",
                        batch_size=batch_size, num_workers=num_workers, val_sets=[])  # fmt: skip
     dm.prepare_data()
@@ -75,10 +76,6 @@ def cache_step_times(steps: int = 20, overrides: Sequence[str] = ()) -> dict:
     frame's keys/values at every terminal block too (``stage.context_cache=true``). Real optimiser steps of the
     ForecastingModule on the demo configuration: a warm-up pass fills the caches, then the variants' steps
     alternate so drift on a shared machine hits them alike."""
-    from df3.lit.build import build_module
-    from df3.lit.common import build_datamodule
-    from df3.utils.cfg import plain
-
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         cfg = plain(compose("train", overrides=["experiment=demo", "stage=forecasting", "data.augment=false",
                                                 "data.num_workers=0", "paths.output_dir=.", *overrides]))

@@ -18,33 +18,34 @@ import torch
 from omegaconf import DictConfig
 
 from df3.actions.forecaster import is_conditioned
+from df3.actions.measure import candidate_figure, format_measurement, measure, write_measurement
+from df3.cli.pipeline import _stage
 from df3.config import conf_dir
+from df3.data import synthetic
+from df3.data.cityscapes import HORIZONS
+from df3.lit.build import load_forecasting
 
 log = logging.getLogger("df3.actions")
 
 
 def run_actions(cfg: DictConfig) -> dict:
-    from df3.actions.measure import candidate_figure, format_measurement, measure, write_measurement
-    from df3.cli.pipeline import _stage
-    from df3.data import synthetic
-    from df3.data.cityscapes import HORIZONS
-    from df3.lit.build import load_forecasting
-
     t0 = time.time()
     a = cfg.actions
     out = Path(a.output_dir).resolve()
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    runs = {str(name): [str(o) for o in overrides] for name, overrides in a.runs.items()}
-    if not runs:
-        raise ValueError("actions.runs is empty: name at least one run, e.g. {flow: [model=df3_actions]}")
+    runs = [str(name) for name in a.runs]
+    unknown = [n for n in runs if n not in a.run_overrides]
+    if not runs or unknown or len(set(runs)) != len(runs):
+        raise ValueError(f"actions.runs={runs}: expected each of {sorted(a.run_overrides)} at most once "
+                         "(actions.run_overrides says what each trains with)")
     modules = {}
-    for name, overrides in runs.items():
+    for name in runs:
         saved = out / "checkpoints" / f"forecaster_{name}.ckpt"
         if a.get("reuse") and saved.is_file():  # measure again without training again
             log.info("%s: reusing %s (actions.reuse=true)", name, saved)
             modules[name] = load_forecasting(saved)[0]
             continue
-        res = _stage(f"forecasting_{name}", [*a.forecasting, *overrides, *a.overrides,
+        res = _stage(f"forecasting_{name}", [*a.forecasting, *a.run_overrides[name], *a.overrides,
                                              f"stage.segmenter_ckpt={a.segmenter_ckpt}"], out)
         shutil.copyfile(res["checkpoint"], out / "checkpoints" / f"forecaster_{name}.ckpt")
         modules[name] = res["module"]
@@ -63,10 +64,10 @@ def run_actions(cfg: DictConfig) -> dict:
                 figures.append(str(candidate_figure(module, out / f"actions_candidates_{name}.png", horizon, drives,
                                                     int(a.figure_snippet))))
     minutes = (time.time() - t0) / 60
-    result.update(minutes=round(minutes, 2), torch_threads=torch.get_num_threads(), runs=list(runs),
+    result.update(minutes=round(minutes, 2), torch_threads=torch.get_num_threads(), runs=runs,
                   figures=figures, command="python -m df3.cli.actions " + " ".join(_overrides()))
     header = (f"# action-conditioned DF³ (python -m df3.cli.actions)\n\nworld {data['root']}; runs "
-              f"{list(runs)}; {minutes:.1f} min, {result['torch_threads']} torch threads")
+              f"{runs}; {minutes:.1f} min, {result['torch_threads']} torch threads")
     write_measurement(result, out, header)
     print(header + "\n\n" + format_measurement(result) + "".join(f"\nwrote {f}" for f in figures), flush=True)
     return result

@@ -2,10 +2,10 @@
 
 import argparse
 
+from df3.bench.forecaster import forecaster_report, format_report
+
 
 def main(argv: list[str] | None = None) -> None:
-    from df3.bench.forecaster import forecaster_report, format_report
-
     parser = argparse.ArgumentParser(prog="python -m df3.cli.forecaster_report", description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=20)
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads for the latency (default: torch's)")

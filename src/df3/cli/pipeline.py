@@ -13,6 +13,7 @@ import torch
 from hydra import compose
 from omegaconf import DictConfig, OmegaConf
 
+from df3.bench import run_bench
 from df3.cli.runner import train
 from df3.data.cityscapes import HORIZONS
 from df3.data.windows import stitch_windows
@@ -74,7 +75,7 @@ def _stage(name: str, overrides: Sequence[str], out: Path) -> dict:
 
 
 def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: float, floors: Mapping) -> list[dict]:
-    """The demo's floors (issue 13: headroom, DF³ learns the future, still fast), each with its value and whether
+    """The demo's floors (headroom, DF³ learns the future, still fast), each with its value and whether
     it is met. rows: the demo's rows; ceilings: df3.eval.ceiling results (warp_true), one per horizon."""
     by = {(r["horizon"], r["method"]): r for r in rows}
     checks = [{"floor": f"finishes in under {floors['minutes']} min", "value": round(minutes, 2),
@@ -203,8 +204,6 @@ def _extensions(run_cfg: Mapping) -> str:
 
 def _efficiency(run_cfg: Mapping) -> dict:
     """GFLOPs and parameters per forecast of each row's method at the demo's size (df3-bench, meta device)."""
-    from df3.bench import run_bench
-
     cfg = compose(config_name="bench", overrides=["bench=small", "bench.measure=[flops,params]",
                                                   "bench.only=[df3_warp_xcorr,df3_streaming,copy_last,foresight]"])
     bench = OmegaConf.to_container(cfg.bench, resolve=True)

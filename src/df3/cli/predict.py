@@ -20,6 +20,11 @@ from omegaconf import DictConfig
 
 from df3.actions.forecaster import is_conditioned
 from df3.config import conf_dir
+from df3.data.vehicle import OdometryError, read_odometry, stream_actions
+from df3.deploy.frames import FrameSource
+from df3.deploy.stream import StreamingForecaster, latency_summary
+from df3.utils.cfg import plain
+from df3.viz import stream_frame
 
 log = logging.getLogger("df3.predict")
 VIDEO_FORMATS = (("prediction.mp4", "mp4v"), ("prediction.avi", "MJPG"))  # tried in order
@@ -49,12 +54,6 @@ def _progress(enabled: bool):
 def predict(cfg: DictConfig | dict) -> dict:
     """Run the stream over ``cfg.input``; return what stream.json holds."""
     import cv2
-
-    from df3.data.vehicle import stream_actions
-    from df3.deploy.frames import FrameSource
-    from df3.deploy.stream import StreamingForecaster, latency_summary
-    from df3.utils.cfg import plain
-    from df3.viz import stream_frame
 
     cfg = plain(cfg)
     checkpoint = cfg.get("checkpoint") or cfg.get("checkpoint_dir")
@@ -118,8 +117,6 @@ def predict(cfg: DictConfig | dict) -> dict:
 
 def _odometry(cfg: dict, source) -> tuple[object, float | None]:
     """(odometry [F, 2] of ``cfg.actions`` or None, seconds per input frame) with their checks."""
-    from df3.data.vehicle import OdometryError, read_odometry
-
     if not cfg.get("actions"):
         return None, None
     odometry = read_odometry(cfg["actions"])

@@ -3,10 +3,10 @@
 import argparse
 from pathlib import Path
 
+from df3.eval.results import collect_runs, write_report
+
 
 def main(argv=None) -> None:
-    from df3.eval.results import collect_runs, write_report
-
     p = argparse.ArgumentParser(prog="df3-report", description=__doc__)
     p.add_argument("root", help="a run folder or a Hydra multirun folder (searched for results.json)")
     p.add_argument("--out", default=None, help="where to write report.md and the CSVs (default: ROOT)")

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import traceback
+import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -17,10 +18,26 @@ from omegaconf import DictConfig, OmegaConf
 
 from df3.eval.results import rows_table, write_results
 from df3.lit.build import build_module, load_forecasting
+from df3.lit.checkpoint import check_resume
 from df3.lit.common import build_datamodule
 from df3.utils.cfg import plain
 
 log = logging.getLogger("df3")
+
+
+class DropVendorTips(logging.Filter):
+    """Lightning logs a tip to install a cloud logger with every Trainer it builds; df3's console leaves it out."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("💡 Tip")
+
+
+logging.getLogger("lightning.pytorch.utilities.rank_zero").addFilter(DropVendorTips())
+# Lightning's warnings that say nothing about a df3 run: the frozen backbone and stage 1 are in eval mode on purpose,
+# the demo's epochs are shorter than the logging interval, and a deprecation inside Lightning's own code.
+for message in (r"Found \d+ module\(s\) in eval mode", r"The number of training batches .* is smaller than the logging",
+                r"`isinstance\(treespec, LeafSpec\)` is deprecated"):
+    warnings.filterwarnings("ignore", message=message)
 
 
 def build_trainer(cfg: Mapping, with_callbacks: bool = True, **overrides) -> L.Trainer:
@@ -41,8 +58,6 @@ def output_dir(cfg: Mapping) -> Path:
 
 def train(cfg: DictConfig | Mapping) -> dict:
     """Fit one stage; write metrics.json (and results.json/md for forecasting) into the run directory."""
-    from df3.lit.checkpoint import check_resume
-
     cfg = plain(cfg)
     check_resume(cfg.get("ckpt_path"))  # a file: checked before anything is built or written
     L.seed_everything(cfg["seed"], workers=True)

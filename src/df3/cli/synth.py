@@ -21,6 +21,7 @@ from collections.abc import Sequence
 
 from omegaconf import OmegaConf
 
+from df3.bench.timing import dataloader_throughput
 from df3.config import CONF_DIR
 from df3.data.synthetic import (
     SyntheticCityConfig,
@@ -78,8 +79,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     if options["stats_only"]:
         return
     if options["bench"]:
-        from df3.bench.timing import dataloader_throughput
-
         dataloader_throughput(root, synthetic=cfg)
 
 

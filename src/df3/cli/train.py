@@ -3,13 +3,12 @@
 import hydra
 from omegaconf import DictConfig
 
+from df3.cli.runner import run_recording_failures, train
 from df3.config import conf_dir
 
 
 @hydra.main(config_path=conf_dir(), config_name="train", version_base="1.3")
 def main(cfg: DictConfig) -> None:
-    from df3.cli.runner import run_recording_failures, train
-
     run_recording_failures(train, cfg)
 
 

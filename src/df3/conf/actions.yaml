@@ -9,7 +9,8 @@ task_name: actions
 actions:
   output_dir: outputs/actions
   segmenter_ckpt: ${df3_asset:tiny_segmenter_synthetic.ckpt}  # the shipped stage 1 (docs/segmenter.md)
-  runs:                                  # row name -> its overrides; "off" first: the observation-only baseline
+  runs: ["off", flow]                    # the rows trained and measured, in order ("off" first: the paper's model)
+  run_overrides:                         # what each row trains with
     "off": [model=df3]
     flow: [model=df3_actions]
   overrides: []                          # added to every run, e.g. ["data.synthetic.seed=3"]

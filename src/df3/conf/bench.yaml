@@ -3,7 +3,7 @@
 #   df3-bench bench=small                                 # everything, on this machine
 #   df3-bench bench=paper bench.repeats=2 bench.warmup=1 bench.only=[df3_warp_xcorr,df3_streaming,foresight]
 #   df3-bench bench=published bench.measure=[flops,params]   # also the baseline as DINO-Foresight publishes it
-#   df3-bench bench=small bench.action=queries bench.measure=[flops,params]   # + GFLOPs of each extra candidate action
+#   df3-bench bench=small bench.action=flow bench.measure=[flops,params]   # + GFLOPs of each extra candidate action
 # Writes bench.json + bench.md to the Hydra run dir, or bench.output=PATH/bench.json.
 defaults:
   - _self_

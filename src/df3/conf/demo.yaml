@@ -16,7 +16,7 @@ demo:
   pretrain_overrides: [experiment=pretrain_tiny]
   segmentation: [experiment=demo, stage=segmentation, stage.feature_cache=true, data.augment=false]
   forecasting: [experiment=demo, stage=forecasting, stage.feature_cache=true, stage.context_cache=true, data.augment=false]
-  floors:                   # issue 13's floors 4-6, checked and printed by the demo (mIoU and MO-mIoU each)
+  floors:                   # the demo's floors, checked and printed (mIoU and MO-mIoU each)
     minutes: 15
     oracle: {miou: 65, mo_miou: 50}                       # stage-1 task queries on the true features, t+1
     copy_last_share_of_oracle: {miou: 80, mo_miou: 70}    # at most: forecasting must matter

@@ -23,4 +23,5 @@ model:           # overrides of the checkpoint's model config (null = keep the c
   context_attention: null   # joint|frame|causal: the same weights on another context (no parameters depend on
                             # it); e.g. a joint model trained with loss.supervise=all saw the frame-causal context:
                             # model.context_attention=causal scores it on the context it was trained on
+  rollout_warp: null        # chain|anchor: what a t+3 rollout's warp samples (no parameters depend on it)
 output_dir: ${paths.output_dir}

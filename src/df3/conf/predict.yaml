@@ -22,6 +22,6 @@ png: false                 # also write every output frame to frames/<index>.png
 tile_width: 640            # each tile of the output video is at most this wide (null = the input's width)
 alpha: 0.5                 # segmentation overlay opacity
 progress: true             # a progress bar (rich)
-actions: null              # action-conditioned checkpoints (model.action != off): a folder of *_vehicle.json files or a CSV
-                           # with columns speed (m/s), yawRate (rad/s), one row per input frame (docs/actions.md)
+actions: null              # action-conditioned checkpoints (model=df3_actions): a folder of *_vehicle.json files
+                           # or a CSV with columns speed (m/s), yawRate (rad/s), one row per input frame (docs/actions.md)
 action_dt: null            # seconds between two input frames (one forecast step); null = 1 / fps (fps=, or the video's)

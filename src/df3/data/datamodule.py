@@ -68,7 +68,7 @@ class DF3DataModule(L.LightningDataModule):
     DINO-Foresight scores) or `model` (labels resized to `image_size` with nearest neighbour: the fast path).
     Training labels are always at `image_size`. `generate=False`: the synthetic world must already be at `root`
     (a root read from a checkpoint is never written to). `actions`: forecasting and eval items carry the ego's
-    action of every step, read from Cityscapes' ``vehicle_sequence/`` (df3.data.vehicle; ``model.action``).
+    action of every step, read from Cityscapes' ``vehicle_sequence/`` (df3.data.vehicle; ``model=df3_actions``).
     """
 
     def __init__(

@@ -267,7 +267,7 @@ class StreamingForecaster:
     def imagine(self, candidates: torch.Tensor) -> dict[int, torch.Tensor]:
         """Forecasts under K candidate action sequences from the stream's context: horizon -> [K, nw, N, C]
         ({} while warming up). candidates: [K, steps, A] (``step_actions(..., candidates=True)``). One context pass
-        (the stream's) serves every candidate: ``DF3Forecaster.forecast_candidates``."""
+        (the stream's) serves every candidate: ``ActionConditionedForecaster.forecast_candidates``."""
         if not self.state.ready:
             return {}
         nw = self.state.frames[-1].shape[0]
@@ -282,7 +282,7 @@ class StreamingForecaster:
         tokens = torch.cat(list(token_sets))  # [S * nw, N, C]
         scores = self.segmenter.semantic_logits(tokens, self.window)  # [S * nw, K, h, w]
         layout = WindowLayout(len(token_sets), self.layout.size, self.layout.window, self.layout.origins)
-        # max(1).indices: the argmax over classes, 3-4x faster than argmax(1) on CPU for [S, K, H, W]
+        # max(1).indices: the argmax over classes, faster than argmax(1) on CPU for [S, K, H, W]
         maps = stitch_windows(scores.float(), layout).max(1).indices.to(torch.uint8).cpu().numpy()  # [S, H', W']
         if maps.shape[1:] != tuple(size):
             maps = np.stack([cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_NEAREST) for m in maps])

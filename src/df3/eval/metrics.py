@@ -131,13 +131,13 @@ def sample_confusions(preds: torch.Tensor, target: torch.Tensor, num_classes: in
 def _paired_bootstrap(statistic, S: int, draws: int, seed: int, level: float) -> dict:
     """``statistic(weights)`` -> [D] on all S samples (weights [1, S] of ones) and on ``draws`` resamples of them
     with replacement (weights [draws, S]: how often each sample was drawn; one draw shared by every row the
-    statistic compares) -> {"value", "low", "high", "draws", "level"}. All draws in one batched pass: a Python loop
-    over draws took most of the demo's ceiling rows."""
+    statistic compares) -> {"value", "low", "high", "draws", "level"}. All draws in one batched pass, no Python
+    loop over draws."""
     g = torch.Generator().manual_seed(seed)
     index = torch.randint(S, (draws, S), generator=g)  # the same draws as one randint(S, (S,)) per draw
     ones = torch.ones(draws, S, dtype=torch.float64)
     weights = torch.zeros_like(ones).scatter_add_(1, index, ones)
-    values = statistic(weights).float()  # float32, as the per-draw Python floats were
+    values = statistic(weights).float()  # float32, as a resample-by-resample score is
     values = values[~values.isnan()]
     q = torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=values.dtype)
     low, high = (torch.quantile(values, q).tolist() if values.numel() else (float("nan"),) * 2)

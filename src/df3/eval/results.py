@@ -7,10 +7,14 @@
 from __future__ import annotations
 
 import csv
+import inspect
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
+
+from df3.fusion import FUSIONS
+from df3.losses import FeatureLoss
 
 METHOD_NAMES = {"oracle": "Oracle (upper bound)", "copy_last": "Copy-last", "df3": "DF³", "foresight": "DINO-Foresight-style"}
 
@@ -122,20 +126,12 @@ def _radii(run: Mapping) -> tuple[int, ...] | None:
 
 def _default(fusion: str, key: str):
     """A fusion constructor's default for ``key`` (the fusion registry is the one source of its keys)."""
-    import inspect
-
-    from df3.fusion import FUSIONS
-
     cls = FUSIONS.get(fusion)
     param = None if cls is None else inspect.signature(cls).parameters.get(key)
     return None if param is None else param.default
 
 
 def _default_nce() -> float:
-    import inspect
-
-    from df3.losses import FeatureLoss
-
     return inspect.signature(FeatureLoss).parameters["lambda_nce"].default
 
 

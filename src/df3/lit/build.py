@@ -210,7 +210,7 @@ def build_module(cfg: Mapping, from_checkpoint: bool = False):
 HORIZON_SETS = {"short": ["eval_short"], "mid": ["eval_mid"], "both": ["eval_short", "eval_mid"]}
 
 
-EVAL_MODEL_KEYS = ("context_attention",)  # model keys an evaluation may change: none of them shapes a parameter
+EVAL_MODEL_KEYS = ("context_attention", "rollout_warp")  # model keys an evaluation may change: none shapes a parameter
 
 
 def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both",

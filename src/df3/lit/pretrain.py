@@ -22,6 +22,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
+from df3.data.synthetic import FORMAT_VERSION
 from df3.eval.metrics import SegmentationMetrics
 from df3.lit.common import StageModule, check_finite, command_line
 
@@ -115,8 +116,6 @@ def export_backbone(vit: nn.Module, path: str | Path, cfg: Mapping, dtype: torch
     def _world_format(data: Mapping) -> int | None:  # the generator format of the world it was trained on
         if data.get("source") != "synthetic":
             return None
-        from df3.data.synthetic import FORMAT_VERSION
-
         return FORMAT_VERSION
 
     path = Path(path)

@@ -12,9 +12,9 @@ methods:
   foresight: {pipeline: foresight}                               # DINO-Foresight-style, all T frames
   foresight_cached: {pipeline: foresight_cached}                 # the same with earlier frames' features cached
 only: null                 # a list of method names to run a subset
-action: "off"              # model.action of the DF³ methods (docs/actions.md; a method may set its own): queries,
-                           # fusion or flow (these two: fusions with a flow branch, warp, warp_xcorr) conditions them on the step's action
-                           # and adds the GFLOPs of one full forecast and of K candidate actions from one shared context
+action: "off"              # the DF³ methods' forecaster (a method may set its own; docs/actions.md): off (the paper's
+                           # forecaster) or flow (the action-conditioned one, df3.actions.forecaster; fusions with a
+                           # warp branch): adds the GFLOPs of one full forecast and of K candidate actions
 candidates: {ks: [1, 2, 4], steps: [1, 3]}   # that table's candidate counts K and forecast steps (t+1, t+3)
 measure: [flops, params, latency, memory]
 batch_size: 1

@@ -1,11 +1,6 @@
-# DF³ in the paper's setting (bench=paper: DINOv3 ViT-B/16, 768x1536 as two 768x768 windows) beside the
-# DINO-Foresight-style baseline twice, one table of ratios each:
-#   foresight            on DF³'s backbone and token count (like for like; the bench=paper comparison)
-#   foresight_published  as DINO-Foresight publishes it: DINOv2 ViT-B/14 with 4 registers at 448x896 in one
-#                        window (32x64 patches + 5 prefix tokens), features of blocks 3, 6, 9, 12, the same
-#                        predictor and DPT head (PCA 1152, 12 layers, hidden 1152, 8 heads; DPT 256)
-# and the cached variants of both. The paper's accuracy rows for DINO-Foresight are that paper's own, so its
-# efficiency row most likely is too: docs/benchmarks.md.
+# DF³ in the paper's setting (bench=paper) beside the DINO-Foresight-style baseline twice, one table of ratios each:
+# on DF³'s backbone and token count (foresight, like for like) and as DINO-Foresight publishes it
+# (foresight_published), with the cached variants of both (docs/benchmarks.md).
 defaults:
   - paper
 
@@ -14,6 +9,8 @@ targets_preset: published   # the targets (vs `foresight`) are the bench=paper o
 only: [df3_warp_xcorr, df3_streaming, foresight, foresight_cached, foresight_published, foresight_published_cached]
 ratios_vs: [foresight, foresight_published]
 methods:
+  # as DINO-Foresight publishes it: DINOv2 ViT-B/14 + 4 registers at 448x896 in one window (32x64 patches + 5 prefix
+  # tokens), features of blocks 3, 6, 9, 12; bench=paper's predictor and DPT head
   foresight_published:
     pipeline: foresight
     backbone:

@@ -30,4 +30,5 @@ missing: strict                   # strict: a snippet with a missing frame raise
 pin_memory: true
 label_frames: annotated           # real Cityscapes labels only the 20th frame of each snippet
 num_targets: 1                    # forecasting training: target frames after the context (> 1 with loss.supervise=rollout)
-actions: false                    # ego actions per step from vehicle_sequence/ (Cityscapes' vehicle_sequence package); model.action != off
+actions: false                    # ego actions per step from vehicle_sequence/ (Cityscapes' vehicle_sequence package):
+                                  # model=df3_actions needs them

@@ -27,7 +27,8 @@ missing: strict
 pin_memory: false
 label_frames: any                 # stage 1 / pretraining draw any labelled frame of a training snippet
 num_targets: 1                    # forecasting training: target frames after the context (> 1 with loss.supervise=rollout)
-actions: false                    # ego actions per step from vehicle_sequence/ (the world writes them): model.action != off needs them
+actions: false                    # ego actions per step from vehicle_sequence/ (the world writes them):
+                                  # model=df3_actions needs them
 synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
   seed: 0
   num_sequences: {train: 48, val: 48}

@@ -1,8 +1,6 @@
 # @package _global_
-# Table I: DINOv3 ViT-B/16 on Cityscapes, 768x1536 processed as two 768x768 windows, the paper's
-# hyper-parameters (AdamW 5e-5, cosine + warm-up, 400 epochs, radii {1,2,4,8}, λ_huber = λ_nce = 0.5), the loss
-# on every context step (Eq. 8: t = 1..T, loss.supervise=all), scored at the labels' native 1024x2048.
-# Needs a GPU, the real dataset and the real weights; see experiments/README.md for the two commands.
+# Table I: DINOv3 ViT-B/16 on Cityscapes (768x1536 as two 768x768 windows) with the paper's hyper-parameters,
+# scored at the labels' native 1024x2048. Needs a GPU, the real dataset and weights (experiments/README.md).
 defaults:
   - override /backbone: dinov3_vitb16
   - override /data: cityscapes
@@ -15,7 +13,7 @@ window:
   stride: [768, 768]
 schedule:
   segmentation: {epochs: 50, lr: 1.0e-4}
-  forecasting: {epochs: 400, lr: 5.0e-5}
+  forecasting: {epochs: 400, lr: 5.0e-5}   # AdamW, cosine + warm-up (conf/stage/forecasting.yaml)
 data:
   image_size: [768, 1536]
   batch_size: 2

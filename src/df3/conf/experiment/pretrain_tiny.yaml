@@ -1,8 +1,6 @@
 # @package _global_
-# How src/df3/assets/tiny_dinov3_synthetic.safetensors was made: a DINOv3-architecture ViT (patch 8, 192 wide,
-# 6 blocks, RoPE, 4 registers, layer scale) trained from scratch on single frames of the synthetic world
-# (its own world: seed 1, 150 training snippets, any labelled frame of a snippet per draw; the demo's world is
-# seed 0, so the demo's validation frames were never seen).
+# How src/df3/assets/tiny_dinov3_synthetic.safetensors is made: conf/backbone/tiny.yaml's DINOv3-architecture ViT
+# trained from scratch on single frames of a synthetic world of its own (seed 1; the demo's is seed 0).
 #   OMP_NUM_THREADS=1 df3-train experiment=pretrain_tiny stage.export=src/df3/assets/tiny_dinov3_synthetic.safetensors
 defaults:
   - override /stage: pretrain
@@ -21,6 +19,6 @@ data:
   val_sets: [segmentation]
   label_frames: any           # a random labelled frame of a snippet per draw (single frames: no time)
   synthetic:
-    seed: 1
+    seed: 1                   # not the demo's world (seed 0): the demo's validation frames stay unseen
     num_sequences: {train: 150, val: 16}
     label_all_frames: true

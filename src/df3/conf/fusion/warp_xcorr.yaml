@@ -1,6 +1,6 @@
 # MACF, the paper's fusion (DF³): flow warp branch + multi-radius latent cross-correlation, sigmoid-gated residual.
 name: warp_xcorr
-radii: [1, 2, 4, 8]   # cross-correlation search radii in patches; the paper's sweep: [1] .. [1, 2, 4, 8, 16]
+radii: [1, 2, 4, 8]   # cross-correlation search radii in patches; Table III varies them: [1] .. [1, 2, 4, 8, 16]
 tau: 0.1              # initial softmax temperature of every radius (learned per radius, log-parametrised)
 hidden_dim: null      # width of the fusion MLPs; null = embed_dim // 2
 gate_init: 4.0        # gate bias at init: sigmoid(4) = 0.98, the residual starts open (untrained = copy-last)

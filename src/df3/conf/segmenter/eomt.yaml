@@ -1,8 +1,6 @@
-# EoMT-style task queries on the frozen terminal blocks (df3.segmenter.EoMTSegmenter).
-# The training code passes backbone=<the FrozenViT> and image_size=[H, W] (the window) at instantiate time.
-# The label set (its 19 classes) is the data's: df3.data.cityscapes.NUM_CLASSES, the segmenter's and its loss's default.
-# Values follow EoMT (Kerssies et al., CVPR 2025). On CPU (the demo, tests) use fewer queries and points, e.g.
-#   segmenter.num_queries=16 segmenter.loss.num_points=1024
+# EoMT-style task queries on the frozen terminal blocks (df3.segmenter.EoMTSegmenter), values as in EoMT (Kerssies et
+# al., CVPR 2025); backbone and image_size (the window) are passed at instantiate time, the 19 classes are the data's
+# (df3.data.cityscapes.NUM_CLASSES). On a CPU use fewer, e.g. segmenter.num_queries=16 segmenter.loss.num_points=1024
 _target_: df3.segmenter.EoMTSegmenter
 num_queries: 100            # task queries Q
 num_upscale_blocks: null    # null = max(1, log2(patch_size) - 2) 2x ScaleBlocks: masks at 1/4 for patch 16

@@ -1,9 +1,7 @@
 # @package _global_
-# Pass model=foresight with it (the stage group does not choose the model group; the module says so if it is missing).
-# The DINO-Foresight-style baseline, step 2 of 2 (df3.lit.foresight.ForesightModule): the predictor
-# (smooth-L1 on PCA features) trains on forecasting batches in the PCA of step 1 (stage=foresight_head), whose DPT
-# head, frozen, reads out the oracle / copy-last / foresight rows. Without stage.head_ckpt the PCA is fitted on the
-# first pca_batches training batches and only feature cosine is reported. The fusion group is not used.
+# The DINO-Foresight-style baseline, step 2 of 2 (df3.lit.foresight.ForesightModule): the predictor learns in step
+# 1's PCA, whose frozen DPT head reads out the oracle / copy-last / foresight rows. Pass model=foresight with it
+# (the stage group does not choose the model group); the fusion group is not used.
 defaults:
   - foresight_schema   # the keys and types of this stage (df3.utils.schemas): a misspelt key fails at composition
   - _self_
@@ -16,7 +14,7 @@ stage:
   val_sets: [eval_short, eval_mid]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/short/foresight/feature_cos
   head_ckpt: null           # a stage=foresight_head checkpoint (its PCA and DPT head); null: feature cosine only
-  pca_batches: 8            # without head_ckpt only
+  pca_batches: 8            # without head_ckpt only: the PCA is fitted on this many training batches
   # the LightningModule, built by df3.lit.build with its parts: the predictor (model=foresight), step 1's frozen head;
   # the optimiser and scheduler arrive as partials
   module:

@@ -1,10 +1,7 @@
 # @package _global_
-# Pass model=foresight with it (the stage group does not choose the model group; the module says so if it is missing).
-# The DINO-Foresight-style baseline, step 1 of 2 (df3.lit.foresight.ForesightHeadModule), as that paper
-# trains its read-out before forecasting: the PCA of the multi-layer features (fitted on the first pca_batches
-# training batches) and the DPT head, trained with cross-entropy on the PCA-reconstructed true features of the
-# annotated training frames DF³'s task queries learn on, for the same schedule (schedule.segmentation). Its
-# checkpoint is step 2's stage.head_ckpt (stage=foresight); model.layers and model.pca_dim must match there.
+# The DINO-Foresight-style baseline, step 1 of 2 (df3.lit.foresight.ForesightHeadModule): the PCA of the multi-layer
+# features and the DPT head on the true features of annotated frames; its checkpoint is stage=foresight's
+# stage.head_ckpt (same model.layers and model.pca_dim). Pass model=foresight with it.
 defaults:
   - foresight_head_schema   # the keys and types of this stage (df3.utils.schemas): a misspelt key fails at composition
   - _self_
@@ -16,7 +13,7 @@ stage:
   train_mode: segmentation          # what the training loader yields (data.train_mode reads it)
   val_sets: [segmentation]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/miou
-  pca_batches: 8
+  pca_batches: 8            # the PCA is fitted on this many training batches
   dpt:                      # DPTHead kwargs (the paper: features 256, out_channels 128, 256, 512, 512)
     features: 256
     out_channels: [128, 256, 512, 512]
