@@ -340,7 +340,8 @@ def test_counterfactual_drives_change_only_the_future(tmp_path):
     hard = S.alternative_speed(speeds["logged"], "stop", d, 1.0)
     assert np.all(hard[d:] == 0) and np.array_equal(hard[:d], speeds["logged"][:d])  # ...down to a standstill
     kw = dict(image_size=(64, 64), actions=True)
-    logged = CityscapesSequences(S.counterfactual_root(root, "short", "logged"), "val", "eval", horizon="short", **kw)[0]
+    logged = CityscapesSequences(S.counterfactual_root(root, "short", "logged"), "val", "eval", horizon="short",
+                                 **kw)[0]
     stop = CityscapesSequences(S.counterfactual_root(root, "short", "stop"), "val", "eval", horizon="short", **kw)[0]
     assert torch.equal(logged["frames"], stop["frames"]) and torch.equal(logged["actions"][:3], stop["actions"][:3])
     assert stop["actions"][3, 0] < logged["actions"][3, 0]  # the forecast step: braking covers less ground
@@ -500,9 +501,10 @@ def test_training_reads_actions_into_the_conditioned_checkpoint(tmp_path):
     from df3.cli.runner import train
     from test_pipeline import TINY, compose_train
 
+    # in this process: the console scripts are tested in test_pipeline
     train(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp_path / 'data'}", "trainer.max_steps=2",
                          "model=df3_actions", "data.actions=true", "data.val_sets=[eval_short]",
-                         f"paths.output_dir={tmp_path / 'run'}"]))  # in this process: the console scripts are tested in test_pipeline
+                         f"paths.output_dir={tmp_path / 'run'}"]))
     summary = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert summary["global_step"] == 2 and 0 < summary["metrics"]["val/short/df3/feature_cos"] <= 1
     ckpt = tmp_path / "run" / "checkpoints" / "last.ckpt"

@@ -21,7 +21,8 @@ from df3.data.cityscapes import NUM_CLASSES
 TINY_OVERRIDES = [
     "bench.backbone.model_kwargs={embed_dim:48,depth:4,num_heads:2}", "bench.backbone.context_layer=2",
     "bench.image_size=[64,128]", "bench.window=[64,64]", "bench.segmenter.num_queries=10",
-    "bench.foresight={pca_dim:48,depth:2,hidden_dim:48,num_heads:4}", "bench.dpt={features:16,out_channels:[8,16,32,32]}",
+    "bench.foresight={pca_dim:48,depth:2,hidden_dim:48,num_heads:4}",
+    "bench.dpt={features:16,out_channels:[8,16,32,32]}",
     "bench.fusions.xcorr.radii=[1,2]", "bench.fusions.warp_xcorr.radii=[1,2]",
 ]
 
@@ -151,7 +152,8 @@ def test_small_preset_entry_point_writes_the_report(tmp_path, monkeypatch):
 def test_bench_module_imports_torch_only_and_refuses_unknown_methods():
     code = ("import sys, df3.bench; heavy = [m for m in ('timm', 'transformers', 'hydra', 'lightning', 'omegaconf') "
             "if m in sys.modules]; print(heavy)")
-    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "[]"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip() == "[]"
     with pytest.raises(ValueError, match="unknown methods"):
         run_bench({**tiny_cfg(), "only": ["df3_nope"]}, echo=False)
 
@@ -203,7 +205,8 @@ def test_training_flops_count_the_frozen_passes_once():
     encode = (stages["embed"] + stages["context_blocks"]) / cfg["num_context"]  # one frame, both windows
     forecast = stages["forecast_terminal"] + stages["fusion"]
     # T+1 frozen encodes, the forecast pass once, its query rows and fusion twice more (backward)
-    assert (cfg["num_context"] + 1) * encode + forecast < train["forecasting"] < (cfg["num_context"] + 1) * encode + 3 * forecast
+    assert ((cfg["num_context"] + 1) * encode + forecast < train["forecasting"]
+            < (cfg["num_context"] + 1) * encode + 3 * forecast)
     assert train["segmentation"] > encode + 3 * stages["task"] * 0.9
     assert count_train_flops(pipes["foresight"], batch=1) is None
 

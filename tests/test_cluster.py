@@ -66,7 +66,8 @@ def test_slurm_launcher_writes_the_sbatch_script_of_the_trainer(tmp_path):
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir()
     # stand-ins: submitit looks for srun before it builds the job; sbatch keeps the script, then refuses
-    for name, body in {"srun": "exit 1", "sbatch": 'cp "$1" "$SBATCH_COPY"\necho "sbatch: no SLURM here" >&2\nexit 1'}.items():
+    for name, body in {"srun": "exit 1",
+                       "sbatch": 'cp "$1" "$SBATCH_COPY"\necho "sbatch: no SLURM here" >&2\nexit 1'}.items():
         (bin_dir / name).write_text(f"#!/bin/sh\n{body}\n")
         (bin_dir / name).chmod(0o755)
     copy = tmp_path / "job.sbatch"

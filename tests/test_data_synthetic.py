@@ -179,7 +179,8 @@ def test_equal_configs_written_in_another_key_order_give_the_same_world():
     """world_id ignores key order, so the plan must too (a config round-tripped through sorted JSON once drew other
     object classes: the warp ceilings rebuilt the world that way)."""
     cfg = S.default_config()
-    shuffled = S.SyntheticCityConfig.from_dict({**cfg.to_dict(), "class_weights": dict(sorted(cfg.class_weights.items()))})
+    shuffled = S.SyntheticCityConfig.from_dict({**cfg.to_dict(),
+                                                "class_weights": dict(sorted(cfg.class_weights.items()))})
     assert list(shuffled.class_weights) != list(cfg.class_weights) and S.world_id(shuffled) == S.world_id(cfg)
     a, b = S.plan_of(cfg, "val", 0), S.plan_of(shuffled, "val", 0)
     assert [(o.kind, o.width) for o in a.objects] == [(o.kind, o.width) for o in b.objects]

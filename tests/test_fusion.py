@@ -200,7 +200,8 @@ def test_an_untrained_fusion_forecasts_about_copy_last(name):
 
 @pytest.mark.parametrize("name", sorted(FUSIONS))
 def test_without_the_shortcut_an_untrained_fusion_is_the_queries_not_copy_last(name):
-    """fusion.shortcut=false: no f_T - q term and no identity path, so the untrained residual is 0 and the forecast is q."""
+    """fusion.shortcut=false: no f_T - q term and no identity path, so the untrained residual is 0 and the forecast
+    is q."""
     fusion = build_fusion({"name": name, "shortcut": False}, 16, (4, 6), 2, 4)
     ctx = torch.randn(2, 4, 26, 16)
     q_patch, q_prefix = torch.randn(2, 24, 16), torch.randn(2, 2, 16)
@@ -209,7 +210,8 @@ def test_without_the_shortcut_an_untrained_fusion_is_the_queries_not_copy_last(n
     assert torch.allclose(patch, q_patch, atol=1e-6)
     assert (patch - ctx[:, -1, 2:]).abs().mean() > 0.5  # far from copy-last
     with_shortcut = build_fusion({"name": name}, 16, (4, 6), 2, 4)
-    assert (with_shortcut(q_patch, q_prefix, ctx)[0] - ctx[:, -1, 2:]).abs().mean() < 0.1 * (patch - ctx[:, -1, 2:]).abs().mean()
+    assert ((with_shortcut(q_patch, q_prefix, ctx)[0] - ctx[:, -1, 2:]).abs().mean()
+            < 0.1 * (patch - ctx[:, -1, 2:]).abs().mean())
 
 
 def test_prefix_extrapolator_can_forecast_constant_velocity():

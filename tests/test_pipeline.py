@@ -114,7 +114,8 @@ def test_forecasting_train_then_eval_cli(tmp_path, data_dir, seg_ckpt):
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
         causal = evaluate(plain(compose("eval", overrides=[f"checkpoint={ckpt}", "horizon=mid",
                                                            "model.context_attention=causal",
-                                                           f"output_dir={tmp_path / 'ev_causal'}", "paths.output_dir=."])))
+                                                           f"output_dir={tmp_path / 'ev_causal'}",
+                                                           "paths.output_dir=."])))
         with pytest.raises(ValueError, match="model.num_context: an evaluation may change only"):
             evaluate(plain(compose("eval", overrides=[f"checkpoint={ckpt}", "+model.num_context=3",
                                                       f"output_dir={tmp_path / 'bad'}", "paths.output_dir=."])))
@@ -263,7 +264,8 @@ def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monk
                         lambda self, batch, i: seen.append(batch) or original(self, batch, i))
     baseline = [*TINY, f"paths.data_dir={data_dir}", "backbone.model_kwargs.depth=4", "model.layers=[1,2,3,4]",
                 "model.pca_dim=32", "trainer.max_steps=2"]
-    step1 = train(compose_train(["model=foresight", "stage=foresight_head", *baseline, f"paths.output_dir={tmp_path / 'head'}",
+    step1 = train(compose_train(["model=foresight", "stage=foresight_head", *baseline,
+                                 f"paths.output_dir={tmp_path / 'head'}",
                                  "data.label_frames=annotated", "stage.pca_batches=1", "stage.dpt.features=16",
                                  "stage.dpt.out_channels=[8,16,32,32]"]))
     assert step1["global_step"] == 2 and len(seen) == 2 and bool(step1["module"].pca.fitted)
@@ -289,7 +291,8 @@ def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monk
 
 def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
     """df3-demo end to end on a much smaller preset: both stages, the rows, floors, efficiency and figures."""
-    small = [*TINY, "backbone.model_kwargs.depth=4", f"paths.data_dir={data_dir}", "schedule.segmentation.epochs=1", "schedule.forecasting.epochs=1",
+    small = [*TINY, "backbone.model_kwargs.depth=4", f"paths.data_dir={data_dir}", "schedule.segmentation.epochs=1",
+             "schedule.forecasting.epochs=1",
              "schedule.segmentation.val_every=1", "schedule.forecasting.val_every=1"]
     # typed as df3-train overrides on df3-demo's own command line: they reach every stage
     out = run_cli("df3-demo", *small, "demo.output_dir=demo", "demo.segmenter_ckpt=null", cwd=tmp_path).stdout

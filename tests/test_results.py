@@ -1,4 +1,5 @@
-"""Results files and df3-report: the scoring resolution is stated, and Table II holds both readings and the λ_nce row."""
+"""Results files and df3-report: the scoring resolution is stated, and Table II holds both readings and the λ_nce
+row."""
 
 import json
 

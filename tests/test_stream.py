@@ -92,7 +92,8 @@ def test_a_checkpoint_streams_like_the_module_it_was_saved_from(tmp):
     """The frozen backbone is not in the file: it is rebuilt from the run config (seeded like training, so that a
     random-init one comes back too); queries, fusion and segmenter come from the file."""
     module = save_forecasting_checkpoint(tiny_cfg(tmp, "model.context_attention=frame"), tmp / "rt" / "fc.ckpt")
-    direct, loaded = StreamingForecaster.from_module(module), StreamingForecaster.from_checkpoint(tmp / "rt" / "fc.ckpt")
+    direct, loaded = (StreamingForecaster.from_module(module),
+                      StreamingForecaster.from_checkpoint(tmp / "rt" / "fc.ckpt"))
     assert loaded.backbone is not direct.backbone and loaded.describe() == direct.describe()
     for frame in moving_shapes(5):
         a, b = direct.push(frame), loaded.push(frame)
@@ -192,7 +193,8 @@ def test_size_change_is_resized_or_rejected(tmp):
 def test_unreadable_inputs_name_path_and_cause(tmp):
     bad = tmp / "bad.mp4"
     bad.write_text("not a video")
-    with pytest.raises(FrameReadError, match=r"cv2.VideoCapture could not open input='.*bad.mp4' \(isOpened\(\) is False\)"):
+    with pytest.raises(FrameReadError,
+                       match=r"cv2.VideoCapture could not open input='.*bad.mp4' \(isOpened\(\) is False\)"):
         FrameSource(bad)
     with pytest.raises(FileNotFoundError, match="missing.mp4' does not exist"):
         FrameSource(tmp / "missing.mp4")

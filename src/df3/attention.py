@@ -347,7 +347,8 @@ def context_kv(block: nn.Module, ctx: torch.Tensor, rope: Rope | None, num_frame
 
 
 def query_block(
-    block: nn.Module, queries: torch.Tensor, rope: Rope | None, ctx_kv: ContextKV, query_mask: torch.Tensor | None = None
+    block: nn.Module, queries: torch.Tensor, rope: Rope | None, ctx_kv: ContextKV,
+    query_mask: torch.Tensor | None = None
 ) -> torch.Tensor:
     """Query rows of the structured mask: queries attend to [queries ; context] keys.
 

@@ -57,7 +57,8 @@ class StreamingContext:
         return torch.stack(self.frames, 1)
 
     def push(self, l1_tokens: torch.Tensor, kv: list[ContextKV] | None = None) -> None:
-        """Append one frame's L1 tokens [B, N, C] (and, in frame mode, its keys/values), dropping the oldest beyond T."""
+        """Append one frame's L1 tokens [B, N, C] (and, in frame mode, its keys/values), dropping the oldest
+        beyond T."""
         self.frames = [*self.frames, l1_tokens][-self.num_context:]
         if kv is not None:
             self.kv = [*self.kv, kv][-self.num_context:]

@@ -31,7 +31,8 @@ class FeatureLoss(nn.Module):
         lambda_task: weight of ``task_distillation`` (df3's extension, 0 = the paper's feature-only objective),
             added by the training loop, which holds the frozen segmenter (``stage.segmenter_ckpt``).
         supervise: ``last`` (the forecast of frame T+1 only: ``forecaster(context)``), ``all`` (the paper's Eq. 8,
-            every context step t = 1..T forecasting frame t+1: ``forecaster.forward_all(frames)``) or ``rollout`' (df3's extension: the K target frames of
+            every context step t = 1..T forecasting frame t+1: ``forecaster.forward_all(frames)``) or ``rollout`'
+            (df3's extension: the K target frames of
             ``data.num_targets`` forecast autoregressively, ``forecaster.rollout(context, K)``, gradients through
             the fed-back forecasts, as the mid-term protocol runs it); read by the training loop, the loss
             accepts both shapes.

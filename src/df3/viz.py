@@ -349,7 +349,8 @@ def planner_figure(frames: Sequence[np.ndarray], results: Sequence, path: str | 
     """docs/deployment.md's figure: frames streamed through a forecaster with ``CostMapPlanner`` attached.
 
     ``frames`` [F] RGB uint8 [H, W, 3] and the stream's ``results`` [F] (``StreamingForecaster.push``, horizons
-    1 and H = ``horizon``, a ``cost_map`` hook). One row per shown frame t: the frame with its segmentation, DF³'s forecast
+    1 and H = ``horizon``, a ``cost_map`` hook).
+    One row per shown frame t: the frame with its segmentation, DF³'s forecast
     segmentations at t+1 and t+H, the true frame t+H's own segmentation (oracle), then the cost maps of t, t+1,
     t+H and the oracle t+H. ``colors`` quantises the PNG (None: full colour). ``python -m df3.cli.planner`` makes
     it from a checkpoint.

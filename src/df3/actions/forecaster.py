@@ -148,7 +148,8 @@ class ActionConditionedForecaster(DF3Forecaster):
                              f"[B={B}, K, steps, {ACTION_DIM}]")
         K, steps = actions.shape[1:3]
         self._check_action(actions, (B, K, steps), "forecast_candidates(state, actions)")
-        flows = self.ego_flow.per_step(actions.flatten(0, 1))  # [B*K, steps, hw, 2], candidate-minor like repeat_interleave
+        # [B*K, steps, hw, 2], candidate-minor like repeat_interleave
+        flows = self.ego_flow.per_step(actions.flatten(0, 1))
         rep = lambda x: x.repeat_interleave(K, 0)  # noqa: E731  [B, ...] -> [B*K, ...]
         q = self.query_pass([ContextKV(rep(kv.k), rep(kv.v)) for kv in self.stream_kvs(state)], B * K)
         anchor = self.new_anchor()

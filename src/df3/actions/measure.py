@@ -74,7 +74,8 @@ def _encode(module, frames: torch.Tensor) -> torch.Tensor:
 @torch.no_grad()
 def ego_flows(batch: dict, world, snippets: dict, patch: int, ego_speed=None) -> torch.Tensor:
     """The world's exact ego flow of each sample of an eval batch, from its last context frame to its last target
-    frame, in cells [B, 2, h, w] (``df3.eval.ceiling.cell_flows``' ``warp_ego``). ``snippets``: ``snippet_index(world)``;
+    frame, in cells [B, 2, h, w] (``df3.eval.ceiling.cell_flows``' ``warp_ego``).
+    ``snippets``: ``snippet_index(world)``;
     ``ego_speed(split, index)``: the camera's per-frame speed of a counterfactual drive, None for the logged one."""
     flows = []
     for b in range(len(batch["city"])):
@@ -197,7 +198,8 @@ def measure(modules: Mapping, observation_only: str | None = "off", horizons: Se
             result["counterfactual"][h] = {}
             for alt in alternatives:
                 def speed(split, index, alt=alt, d=d):
-                    return synthetic.alternative_speed(synthetic.plan_of(world, split, index).ego_speed, alt, d, spec["decel"])
+                    return synthetic.alternative_speed(synthetic.plan_of(world, split, index).ego_speed, alt, d,
+                                                       spec["decel"])
                 ds = CityscapesSequences(synthetic.counterfactual_root(root, h, alt), spec["split"], "eval", horizon=h,
                                          **kwargs)
                 conf = score_set(modules, ds, world, speed, logged, batch_size)
@@ -246,8 +248,8 @@ def candidate_samples(module, horizon: str = "mid", alternatives: Sequence[str] 
                   augment=False, actions=True)
     items = []
     for alt in alternatives:
-        ds = CityscapesSequences(synthetic.counterfactual_root(root, horizon, alt), spec["split"], "eval", horizon=horizon,
-                                 **kwargs)
+        ds = CityscapesSequences(synthetic.counterfactual_root(root, horizon, alt), spec["split"], "eval",
+                                 horizon=horizon, **kwargs)
         if not 0 <= index < len(ds):
             raise IndexError(f"candidate_samples: snippet {index}; the counterfactual set holds {len(ds)} val snippets")
         items.append(ds[index])

@@ -67,7 +67,8 @@ def forecaster_report(repeats: int = 20, threads: int | None = None, heap: bool 
         out["vitb_queries"] = fc.prediction_queries.numel()
         out["vitb_fusion"] = param_count(fc.fusion, trainable_only=True)
         out["vitb_gflops_forward"] = flops_of(fc, ctx) / 1e9
-        out["vitb_gflops_forward_all"] = flops_of(fc.forward_all, torch.empty(1, fc.num_context + 1, *ctx.shape[2:])) / 1e9
+        out["vitb_gflops_forward_all"] = flops_of(fc.forward_all,
+                                                  torch.empty(1, fc.num_context + 1, *ctx.shape[2:])) / 1e9
         out["vitb_gflops_encode"] = flops_of(bb.encode, torch.empty(1, 3, 768, 768)) / 1e9
         fc_frame = DF3Forecaster(bb, (768, 768), fusion=fusion, **{**model, "context_attention": "frame"})
         out["vitb_gflops_forward_frame"] = flops_of(fc_frame, ctx) / 1e9

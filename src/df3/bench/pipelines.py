@@ -348,7 +348,8 @@ def selected_methods(cfg: Mapping) -> dict[str, dict]:
         methods = {k: methods[k] for k in only}
     for name, spec in methods.items():
         if spec.get("pipeline") not in PIPELINES:
-            raise ValueError(f"bench.methods.{name}.pipeline={spec.get('pipeline')!r}; expected one of {sorted(PIPELINES)}")
+            raise ValueError(f"bench.methods.{name}.pipeline={spec.get('pipeline')!r}; "
+                             f"expected one of {sorted(PIPELINES)}")
     return methods
 
 

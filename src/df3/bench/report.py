@@ -128,7 +128,8 @@ def run_bench(cfg: Mapping, output: str | Path | None = None, echo: bool = True)
         vs = t.get("vs", base_name)
         ratio = comparisons.get(vs, {}).get(t["method"], {}).get(t["metric"])
         targets[key] = {"method": t["method"], "metric": t["metric"], "vs": vs, "max": t["max"],
-                        "paper": t.get("paper"), "ratio": ratio, "met": None if ratio is None else bool(ratio <= t["max"])}
+                        "paper": t.get("paper"), "ratio": ratio,
+                        "met": None if ratio is None else bool(ratio <= t["max"])}
     report = {"device": describe_device(device), "preset": cfg["preset"], "batch_size": batch,
               "window_batch": cfg.get("window_batch"),
               "image_size": list(cfg["image_size"]), "window": list(cfg["window"] or cfg["image_size"]),
@@ -237,6 +238,7 @@ def markdown(report: Mapping) -> str:
             else:
                 verdict = f"{t['ratio']:.3f} <= {t['max']}: " + ("met" if t["met"] else "MISSED")
             paper = "" if t.get("paper") is None else f" (paper: {t['paper']})"
-            lines.append(f"- {key} ({t['method']} / {t.get('vs', report['ratios_vs'])} {t['metric']}): {verdict}{paper}")
+            lines.append(f"- {key} ({t['method']} / {t.get('vs', report['ratios_vs'])} {t['metric']}): "
+                         f"{verdict}{paper}")
         lines.append("")
     return "\n".join(lines)

@@ -1,6 +1,6 @@
 """df3-actions (python -m df3.cli.actions): train observation-only and action-conditioned DF³ on the embedded
-default, measure them and draw the forecasts under candidate actions (df3.actions.measure; docs/actions.md). Overrides are
-Hydra's, e.g.
+default, measure them and draw the forecasts under candidate actions (df3.actions.measure; docs/actions.md).
+Overrides are Hydra's, e.g.
 
     df3-actions                                                   # the measurement docs/actions.md quotes
     python -m df3.cli.actions 'actions.overrides=[trainer.max_steps=2]' actions.output_dir=/tmp/a   # a smoke run

@@ -1,5 +1,5 @@
-"""python -m df3.cli.ceiling: the warp ceilings of a forecasting checkpoint on its synthetic world (df3.eval.ceiling), or
-the same question on the exact labels (``--labels N``)."""
+"""python -m df3.cli.ceiling: the warp ceilings of a forecasting checkpoint on its synthetic world (df3.eval.ceiling),
+or the same question on the exact labels (``--labels N``)."""
 
 import argparse
 import json

@@ -164,7 +164,8 @@ def run_demo(cfg: DictConfig) -> dict:
             f.write("\n## headroom: warping f_T by the world's true motion (python -m df3.cli.ceiling)\n\n"
                     + "\n\n".join(format_ceilings(c) for c in ceilings) + "\n")
     print("\n".join([rows_table(rows), "", f"segmenter: {stage1}", f"DF³ as trained here: {run['extensions']}",
-                      f"finished in {minutes:.1f} min wall time, {run['torch_threads']} torch threads; results in {out}",
+                      f"finished in {minutes:.1f} min wall time, {run['torch_threads']} torch threads; "
+                      f"results in {out}",
                       "floors:", *floors,
                       *(["", *(format_ceilings(c) for c in ceilings)] if ceilings else [])]), flush=True)
     if d.strict and not all(c["met"] for c in checks):
@@ -188,7 +189,8 @@ def _extensions(run_cfg: Mapping) -> str:
     fusion, loss = run_cfg["fusion"], run_cfg["loss"]
     parts = [f"fusion {fusion['name']} radii {fusion.get('radii')}"]
     if loss.get("supervise") == "rollout":
-        parts.append(f"df3 extension: {run_cfg['data']['num_targets']}-step rollout supervision (loss.supervise=rollout)")
+        parts.append(f"df3 extension: {run_cfg['data']['num_targets']}-step rollout supervision "
+                     "(loss.supervise=rollout)")
     elif loss.get("supervise") == "last":
         parts.append("supervised on frame T+1 only (loss.supervise=last; the paper: every context step, =all)")
     if loss.get("lambda_nce") != 0.5:

@@ -42,7 +42,8 @@ for message in (r"Found \d+ module\(s\) in eval mode", r"The number of training 
 
 def build_trainer(cfg: Mapping, with_callbacks: bool = True, **overrides) -> L.Trainer:
     loggers = [hydra.utils.instantiate(c) for c in (cfg.get("logger") or {}).values() if c]
-    callbacks = [hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c] if with_callbacks else []
+    callbacks = ([hydra.utils.instantiate(c) for c in (cfg.get("callbacks") or {}).values() if c]
+                 if with_callbacks else [])
     if not loggers:
         callbacks = [c for c in callbacks if type(c).__name__ != "LearningRateMonitor"]
     if not cfg["trainer"].get("enable_progress_bar", True):  # e.g. trainer=debug: no bar, so no bar callback

@@ -32,7 +32,8 @@ def main(argv: list[str] | None = None) -> None:
     d.add_argument("--batches", type=int, default=30)
     d.add_argument("--batch-size", type=int, default=8)
     d.add_argument("--num-workers", type=int, default=0)
-    c = sub.add_parser("cache", help="stage-2 step time without caches, with the L1 feature cache and with the context cache too (demo config)")
+    c = sub.add_parser("cache", help="stage-2 step time without caches, with the L1 feature cache and with the "
+                                     "context cache too (demo config)")
     c.add_argument("overrides", nargs="*", help="train config overrides on top of experiment=demo stage=forecasting")
     c.add_argument("--steps", type=int, default=20)
     c.add_argument("--out", default=None, help="also write the JSON here")

@@ -299,7 +299,8 @@ class CityscapesSequences(Dataset):
             )
         if mode == "forecasting" and self.target_strides is not None and (
                 not self.target_strides or min(self.target_strides) <= 0
-                or (self.num_context - 1) * max(self.train_strides) + self.num_targets * max(self.target_strides) > span):
+                or (self.num_context - 1) * max(self.train_strides)
+                + self.num_targets * max(self.target_strides) > span):
             raise ValueError(
                 f"data.target_strides={list(self.target_strides)} with train_strides {list(self.train_strides)}, "
                 f"num_context={self.num_context} and num_targets={self.num_targets} do not fit a {span + 1}-frame "

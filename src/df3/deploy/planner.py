@@ -14,7 +14,8 @@ cars will be, rather than where they are.
 
 Imagine before acting (an action-conditioned forecaster, docs/actions.md): push K candidate actions with a frame,
 ``stream.push(frame, action, candidates=[K, steps, 2])``; the stream forecasts all K from one shared context pass
-(``ActionConditionedForecaster.forecast_candidates``), and the hook prices each candidate's forecasts, one batch of K maps:
+(``ActionConditionedForecaster.forecast_candidates``), and the hook prices each candidate's forecasts, one batch of
+K maps:
 
     result.hooks["cost_map"]["candidates"]   # {"costs": {1: [K, 8, 16], 3: [K, 8, 16]}, "score": [K], "best": k}
 

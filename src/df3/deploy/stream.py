@@ -6,9 +6,9 @@ terminal-block keys/values of each frame are cached too). t+1 is ``forecast_stre
 a copy of the stream's context, exactly as ``DF3Forecaster.rollout`` does, so the stream itself only ever holds
 true frames. Until T frames have arrived there is no forecast: a result says it is warming up instead.
 
-An action-conditioned forecaster (``model=df3_actions``, df3.actions.forecaster) takes, with each frame, the ego's commanded action of
-the forecast steps ahead (``push(frame, action=...)``: displacement m and heading change rad per step,
-df3.data.vehicle), and can imagine K candidate actions from the same context (``push(..., candidates=...)``,
+An action-conditioned forecaster (``model=df3_actions``, df3.actions.forecaster) takes, with each frame, the ego's
+commanded action of the forecast steps ahead (``push(frame, action=...)``: displacement m and heading change rad
+per step, df3.data.vehicle), and can imagine K candidate actions from the same context (``push(..., candidates=...)``,
 ``imagine``): one shared context pass, then the K query passes, fusions and read-outs as one batch; a planner
 hook scores them (``df3.deploy.planner.CostMapPlanner``).
 
@@ -237,8 +237,8 @@ class StreamingForecaster:
         if action is None:
             return None
         if not is_conditioned(self.forecaster):
-            raise ValueError(f"push({what}=...): this forecaster is the paper's (model=df3, observation only); it takes "
-                             "no actions")
+            raise ValueError(f"push({what}=...): this forecaster is the paper's (model=df3, observation only); "
+                             "it takes no actions")
         a = torch.as_tensor(np.asarray(action, dtype=np.float32) if not isinstance(action, torch.Tensor) else action)
         a = a.float().to(self.device)
         steps, dims = self.horizons[-1], (1 if candidates else 0)
@@ -335,7 +335,8 @@ class StreamingForecaster:
         self.frame_index += 1
         return result
 
-    def run(self, frames: Iterable[np.ndarray | torch.Tensor], actions: Iterable | None = None) -> Iterator[StreamResult]:
+    def run(self, frames: Iterable[np.ndarray | torch.Tensor],
+            actions: Iterable | None = None) -> Iterator[StreamResult]:
         """``push`` every frame of an iterable (with its action, from an iterable of them), yielding each result."""
         actions = iter(actions) if actions is not None else None
         for frame in frames:

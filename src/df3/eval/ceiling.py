@@ -72,12 +72,13 @@ def _frame_geometry(world_json: str, split: str, index: int, t: int,
                     ego_speed: tuple[float, ...] | None = None) -> tuple[synthetic.SnippetPlan, dict]:
     """(plan, surface / depth / billboard maps) of one rendered frame; cached: both horizons score frame 19."""
     speed = None if ego_speed is None else np.array(ego_speed)
-    renderer = synthetic.renderer_of(synthetic.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index, speed)
+    renderer = synthetic.renderer_of(synthetic.SyntheticCityConfig.from_dict(json.loads(world_json)), split, index,
+                                     speed)
     return renderer.plan, renderer.frame(t)
 
 
-def cell_flows(world: synthetic.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int,
-               patch: int, ego_speed: np.ndarray | None = None, seen: bool = False) -> dict[str, torch.Tensor]:  # fmt: skip
+def cell_flows(world: synthetic.SyntheticCityConfig, split: str, index: int, to_t: int, from_t: int, patch: int,
+               ego_speed: np.ndarray | None = None, seen: bool = False) -> dict[str, torch.Tensor]:  # fmt: skip
     """The flows of frame ``to_t`` since ``from_t`` that the two warp rows use, averaged over each patch cell, in
     cells: {"warp_ego": [1, 2, h, w], "warp_true": [1, 2, h, w]}; with ``seen``, also "seen": [H, W] bool, the pixels
     of frame ``to_t`` whose content was visible in frame ``from_t`` (seen_before, from the same true flow).
@@ -98,7 +99,8 @@ def cell_flows(world: synthetic.SyntheticCityConfig, split: str, index: int, to_
 
 @torch.no_grad()
 def warp_ceilings(module, horizon: str = "short", split: str = "val", batch_size: int = 8) -> dict:
-    """Rows ``{method, horizon, miou, mo_miou, feature_cos, per_class}`` for ``ROWS`` on ``split`` of the module's world.
+    """Rows ``{method, horizon, miou, mo_miou, feature_cos, per_class}`` for ``ROWS`` on ``split`` of the module's
+    world.
 
     module: a ForecastingModule with a segmenter, trained on ``data.source=synthetic``.
     """
@@ -252,11 +254,13 @@ def format_label_ceilings(result: Mapping) -> str:
     """The label ceilings as a table: mIoU / MO-mIoU and the share of the copy-last -> oracle gap each row closes
     (cell rows against oracle_cells, pixel rows against the exact labels, 100), on all and on visible pixels."""
     r = result
-    lines = [f"label ceilings, t+{(r['to_t'] - r['from_t']) // 3} (frame {r['from_t']} -> {r['to_t']}), {r['snippets']} "
+    lines = [f"label ceilings, t+{(r['to_t'] - r['from_t']) // 3} (frame {r['from_t']} -> {r['to_t']}), "
+             f"{r['snippets']} "
              f"{r['split']} snippets, {r['patch']}-px cells; 'visible': the {100 * r['visible_share']:.1f} % of "
              f"labelled pixels whose content was visible in frame {r['from_t']}",
              f"pixels labelled wrong: copy-last {100 * r['pixel_errors']['copy_last']:.1f} %, the exact warp "
-             f"{100 * r['pixel_errors']['warp_pixels']:.1f} %, {100 * r['pixel_errors']['warp_pixels_at_unseen']:.0f} % of "
+             f"{100 * r['pixel_errors']['warp_pixels']:.1f} %, "
+             f"{100 * r['pixel_errors']['warp_pixels_at_unseen']:.0f} % of "
              f"the exact warp's errors at pixels not visible in frame {r['from_t']}",
              "| row | mIoU | MO-mIoU | gap closed % | visible: mIoU | MO-mIoU | gap closed % | L1 of cell shares |",
              "|---|---|---|---|---|---|---|---|"]  # fmt: skip
@@ -267,7 +271,8 @@ def format_label_ceilings(result: Mapping) -> str:
                      else ({"miou": 100.0, "mo_miou": 100.0}, rows["copy_last_pixels"]))
         if name in ("oracle_cells", "copy_last", "copy_last_pixels"):
             return "–"
-        return " / ".join(f"{100 * (rows[name][k] - base[k]) / max(top[k] - base[k], 1e-9):.0f}" for k in ("miou", "mo_miou"))
+        return " / ".join(f"{100 * (rows[name][k] - base[k]) / max(top[k] - base[k], 1e-9):.0f}"
+                          for k in ("miou", "mo_miou"))
 
     for name in LABEL_ROWS:
         a, v = r["scores"]["all"][name], r["scores"]["seen"][name]
@@ -307,6 +312,7 @@ def format_ceilings(result: Mapping) -> str:
                  closed(result.get("gap_closed", {}), r["method"], "mo_miou")]
         if seen:
             cells += [f"{r['seen']['miou']:.1f}", f"{r['seen']['mo_miou']:.1f}",
-                      closed(seen["gap_closed"], r["method"], "miou"), closed(seen["gap_closed"], r["method"], "mo_miou")]
+                      closed(seen["gap_closed"], r["method"], "miou"),
+                      closed(seen["gap_closed"], r["method"], "mo_miou")]
         lines.append("| " + " | ".join([*cells, cos]) + " |")
     return "\n".join(lines)

@@ -71,7 +71,8 @@ class SegmentationMetrics(MulticlassConfusionMatrix):
     ``update(preds, target)``: preds [B, H, W] class ids or [B, K, h, w] scores (argmax taken), target
     [B, H, W]. Scores at another resolution than the target are upsampled bilinearly to it first: a target at its
     native resolution (``data.score_at=native``, Cityscapes' 1024x2048) is scored as DINO-Foresight scores it,
-    logits to the label, never the label to the logits. ``class_names`` and ``moving_class_ids`` default to Cityscapes' for 19 classes (otherwise
+    logits to the label, never the label to the logits.
+    ``class_names`` and ``moving_class_ids`` default to Cityscapes' for 19 classes (otherwise
     generic names and no moving classes).
     """
 

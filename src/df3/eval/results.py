@@ -16,7 +16,8 @@ from pathlib import Path
 from df3.fusion import FUSIONS
 from df3.losses import FeatureLoss
 
-METHOD_NAMES = {"oracle": "Oracle (upper bound)", "copy_last": "Copy-last", "df3": "DF³", "foresight": "DINO-Foresight-style"}
+METHOD_NAMES = {"oracle": "Oracle (upper bound)", "copy_last": "Copy-last", "df3": "DF³",
+                "foresight": "DINO-Foresight-style"}
 
 
 def _fmt(v) -> str:

@@ -106,8 +106,8 @@ class WarpBranch(nn.Module):
 
 @register_fusion("warp")
 class WarpFusion(ContextFusion):
-    """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x) (``shortcut=False``:
-    mlp(x), and MLP_warp without its identity path)."""
+    """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x)
+    (``shortcut=False``: mlp(x), and MLP_warp without its identity path)."""
 
     has_warp = True
 

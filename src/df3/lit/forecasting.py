@@ -177,7 +177,8 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
             return
         label = batch["label"]
         for method, t in tokens.items():
-            logits = stitch_windows(self.segmenter.semantic_logits(t, self.window), layout)  # scored at the label's size
+            # scored at the label's size
+            logits = stitch_windows(self.segmenter.semantic_logits(t, self.window), layout)
             self.paper_rows.update_segmentation(horizon, method, logits, label)
 
     def on_validation_epoch_end(self):

@@ -146,7 +146,8 @@ class ForesightModule(FrozenBackboneCheckpoint, StageModule):
 
     def segment(self, feats: torch.Tensor, layout) -> torch.Tensor:
         # feats: [B*nw, hw, 4C] -> logits [B, K, H, W]
-        return stitch_windows(read_out(self.head, self.forecaster.pca, feats, self.forecaster.grid, self.window), layout)
+        return stitch_windows(read_out(self.head, self.forecaster.pca, feats, self.forecaster.grid, self.window),
+                              layout)
 
     def on_train_start(self) -> None:
         if bool(self.forecaster.pca.fitted):  # step 1's PCA, or resumed: the checkpoint carries the fitted PCA

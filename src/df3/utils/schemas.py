@@ -29,7 +29,7 @@ class DataSchema:
     score_at: str = "model"                   # native | model
     num_context: int = MISSING                # T
     train_strides: list[int] = MISSING
-    target_strides: list[int] | None = None   # forecasting training: the forecast steps' own strides (null: the context's)
+    target_strides: list[int] | None = None   # forecasting training: the forecast steps' strides (null: the context's)
     eval_stride: int = MISSING
     batch_size: int = MISSING
     val_batch_size: int | None = None
@@ -160,7 +160,7 @@ class BenchSchema:
     method table stay untyped: their readers check them."""
 
     preset: str = MISSING
-    backbone: Any = MISSING                   # FrozenViT keyword arguments (source, name, checkpoint, context_layer, ...)
+    backbone: Any = MISSING                   # FrozenViT keyword args (source, name, checkpoint, context_layer, ...)
     image_size: list[int] = MISSING           # [H, W]
     window: Any = None                        # [h, w] or null (the whole image)
     num_context: int = MISSING
@@ -189,7 +189,8 @@ class BenchSchema:
     targets: dict[str, Any] = field(default_factory=dict)
 
 
-SCHEMAS = {("bench", "bench_schema"): BenchSchema, ("data", "data_schema"): DataSchema, ("loss", "feature_schema"): FeatureLossSchema,
+SCHEMAS = {("bench", "bench_schema"): BenchSchema, ("data", "data_schema"): DataSchema,
+           ("loss", "feature_schema"): FeatureLossSchema,
            ("stage", "pretrain_schema"): PretrainStageSchema, ("stage", "segmentation_schema"): SegmentationStageSchema,
            ("stage", "forecasting_schema"): ForecastingStageSchema,
            ("stage", "foresight_head_schema"): ForesightHeadStageSchema,

@@ -18,3 +18,5 @@ job_logging:
     lightning: {handlers: [], propagate: true}
     lightning.pytorch: {handlers: [], propagate: true}
     lightning.fabric: {handlers: [], propagate: true}
+    timm: {level: WARNING}          # "Loading pretrained weights from file ..." for every stage
+    matplotlib: {level: WARNING}

@@ -254,7 +254,8 @@ def format_statistics(stats: dict) -> str:
         if not s.get("count"):
             return f"  {name}: no cells"
         return (f"  {name:<14} median {s['median']:.2f}  p90 {s['p90']:.2f}  p99 {s['p99']:.2f}  max {s['max']:.1f}"
-                f"  | > 2: {100 * s['share_gt_2']:.1f}%  > 4: {100 * s['share_gt_4']:.1f}%  > 8: {100 * s['share_gt_8']:.2f}%"
+                f"  | > 2: {100 * s['share_gt_2']:.1f}%  > 4: {100 * s['share_gt_4']:.1f}%"
+                f"  > 8: {100 * s['share_gt_8']:.2f}%"
                 f"  ({s['count']} cells)")  # fmt: skip
 
     h, w = stats["grid"]
@@ -267,7 +268,8 @@ def format_statistics(stats: dict) -> str:
         f"  object steps with an object entering or leaving the view: {100 * stats['enter_or_leave_share']:.1f}% "
         f"of {stats['object_steps']}",
         f"  share of the next context frame's scene pixels that were in view: {100 * stats['in_view_share']:.1f}%; "
-        f"visible (in view and not hidden behind something nearer): {100 * stats.get('visible_share', float('nan')):.1f}%",
+        f"visible (in view and not hidden behind something nearer): "
+        f"{100 * stats.get('visible_share', float('nan')):.1f}%",
         f"  median visible object size (width x height, cells): {sizes}",
     ])  # fmt: skip
 

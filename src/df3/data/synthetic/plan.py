@@ -193,7 +193,8 @@ def _objects(cfg: SyntheticCityConfig, rng: np.random.Generator, camera_z: np.nd
                 objects.append(Billboard(kind, float(w), float(h), x_seen + vx * (t - t_seen),
                                          np.full(SNIPPET_LENGTH, z_lane), facing="side"))  # fmt: skip
                 continue
-            x0 = {"ego": EGO_LANE_X, "oncoming": -EGO_LANE_X, "parked_right": ROAD - 0.9, "parked_left": -ROAD + 0.9}[lane]
+            x0 = {"ego": EGO_LANE_X, "oncoming": -EGO_LANE_X, "parked_right": ROAD - 0.9,
+                  "parked_left": -ROAD + 0.9}[lane]
             x0 += rng.uniform(-0.25, 0.25)
             vz = {"ego": max(0.0, mean_ego + rng.uniform(-0.25, 0.15)), "oncoming": -rng.uniform(*cfg.vehicle_speed),
                   "parked_right": 0.0, "parked_left": 0.0}[lane]  # fmt: skip

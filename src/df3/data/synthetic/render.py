@@ -295,7 +295,8 @@ def _sprite_cyclist(obj: Billboard, rng: np.random.Generator) -> np.ndarray:
     bike = round(0.45 * h)
     frame = _colour(rng, "dark", "red", "blue", "grey")
     cx = w // 2
-    _draw(rgb, lab, "line", LABEL["bicycle"], (30, 30, 30), (cx, h - bike), (cx, h - 1), thickness=max(3, round(0.3 * w)))
+    _draw(rgb, lab, "line", LABEL["bicycle"], (30, 30, 30), (cx, h - bike), (cx, h - 1),
+          thickness=max(3, round(0.3 * w)))
     _draw(rgb, lab, "line", LABEL["bicycle"], frame, (round(0.1 * w), h - bike), (round(0.9 * w), h - bike),
           thickness=max(2, round(0.1 * h)))  # fmt: skip
     upper = Billboard("rider", obj.width, obj.height * 0.6, obj.x, obj.z)
@@ -327,7 +328,8 @@ def _sprite_pole(obj: Billboard, rng: np.random.Generator) -> np.ndarray:
         _box(rgb, lab, LABEL["traffic light"], (30, 30, 30), w // 2 - bw // 2, 0, w // 2 + bw // 2, bh)
         on = int(rng.integers(3))
         for k, colour in enumerate(((230, 40, 30), (240, 190, 30), (40, 210, 70))):
-            cv2.circle(rgb, (w // 2, round((k + 0.5) * bh / 3)), max(1, bw // 3), colour if k == on else (60, 60, 50), -1)
+            cv2.circle(rgb, (w // 2, round((k + 0.5) * bh / 3)), max(1, bw // 3),
+                       colour if k == on else (60, 60, 50), -1)
     return np.dstack([rgb + rng.normal(0, 2, (h, w, 1)), lab.astype(np.float32)])
 
 
@@ -453,7 +455,8 @@ class SnippetRenderer:
         return SnippetRenderer._paste(rgb, lab, crop, nl, nt, nl + crop.shape[1] / sx, nt + crop.shape[0] / sy)
 
 
-def renderer_of(cfg: SyntheticCityConfig, split: str, index: int, ego_speed: np.ndarray | None = None) -> SnippetRenderer:
+def renderer_of(cfg: SyntheticCityConfig, split: str, index: int,
+                ego_speed: np.ndarray | None = None) -> SnippetRenderer:
     """The renderer of one snippet; ``ego_speed`` drives the same street among the same objects another way."""
     return SnippetRenderer(cfg, plan_of(cfg, split, index, ego_speed), streams(cfg, split, index)["textures"])
 
