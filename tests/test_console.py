@@ -15,7 +15,8 @@ from df3.config import CONF_DIR
 
 def test_lightning_lines_print_once_and_its_tip_not_at_all(capsys):
     with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
-        cfg = compose("train", return_hydra_config=True, overrides=["hydra.job.name=test", "hydra.runtime.output_dir=."])
+        overrides = ["hydra.job.name=test", "hydra.runtime.output_dir=."]
+        cfg = compose("train", return_hydra_config=True, overrides=overrides)
     job_logging = OmegaConf.to_container(cfg.hydra.job_logging, resolve=False)
     job_logging["handlers"].pop("file", None)  # the console alone
     job_logging["root"]["handlers"] = ["console"]
