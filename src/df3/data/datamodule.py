@@ -1,4 +1,5 @@
-"""One LightningDataModule for every stage: real Cityscapes or the synthetic world, in any reader mode.
+"""One LightningDataModule for every stage: real Cityscapes, the synthetic world in any reader mode, or unlabeled
+video (forecasting only, df3.data.video).
 
 Validation sets are always a list of loaders in the order of `val_sets`, so dataloader indices are stable.
 Dataloader throughput: `python -m df3.cli.timing data` (df3.bench.timing).
@@ -18,8 +19,9 @@ from torch.utils.data import DataLoader, Dataset, Subset, default_collate, get_w
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
 from df3.data.synthetic import MARKER, SyntheticCityConfig, ensure_synthetic
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
+from df3.data.video import CITYSCAPES_STEP_S, VideoClips, VideoSet, index_videos, longest_clip_s, shortest_step_s
 
-DATA_SOURCES = ("cityscapes", "synthetic")
+DATA_SOURCES = ("cityscapes", "synthetic", "video")
 TRAIN_MODES = ("segmentation", "forecasting")
 SCORE_AT = ("native", "model")  # validation labels at their file's resolution, or resized to data.image_size
 VAL_SETS: dict[str, dict] = {  # val set name -> reader mode (and horizon)
@@ -69,6 +71,9 @@ class DF3DataModule(L.LightningDataModule):
     Training labels are always at `image_size`. `generate=False`: the synthetic world must already be at `root`
     (a root read from a checkpoint is never written to). `actions`: forecasting and eval items carry the ego's
     action of every step, read from Cityscapes' ``vehicle_sequence/`` (df3.data.vehicle; ``model=df3_actions``).
+    ``source='video'`` reads the video files and frame folders under ``root`` (or ``videos``) with no labels: the
+    ``forecasting`` train mode and the eval val sets only, a context step of ``context_step_s`` seconds, split by
+    source (``val_fraction``), indexed once in ``index_dir`` (df3.data.video); the other sources ignore these keys.
     """
 
     def __init__(
@@ -100,6 +105,11 @@ class DF3DataModule(L.LightningDataModule):
         score_at: str = "model",
         generate: bool = True,
         actions: bool = False,
+        context_step_s: float = CITYSCAPES_STEP_S,
+        val_fraction: float = 0.2,
+        index_dir: str | Path | None = None,
+        videos: Sequence[str] | None = None,
+        frames_fps: float = 17.0,
     ) -> None:
         super().__init__()
         if source not in DATA_SOURCES:
@@ -117,6 +127,10 @@ class DF3DataModule(L.LightningDataModule):
         unknown = [v for v in val_sets if v not in VAL_SETS]
         if unknown:
             raise ValueError(f"unknown val_sets {unknown}; expected names from {list(VAL_SETS)}")
+        if source == "video" and (train_mode != "forecasting" or "segmentation" in val_sets or actions):
+            raise ValueError(f"data=video has no labels and no odometry: train_mode forecasting, val_sets from "
+                             f"eval_short / eval_mid and actions=false only (got train_mode={train_mode!r}, "
+                             f"val_sets={val_sets}, actions={actions})")
         self.root = Path(root).expanduser()
         self.source = source
         self.synthetic = SyntheticCityConfig.from_dict(synthetic) if source == "synthetic" else None
@@ -146,6 +160,10 @@ class DF3DataModule(L.LightningDataModule):
         self.num_classes, self.ignore_index = NUM_CLASSES, IGNORE_INDEX
         self.train_set: Dataset | None = None
         self.val_datasets: list[Dataset] | None = None
+        self.video_kwargs = {"context_step_s": float(context_step_s), "val_fraction": float(val_fraction),
+                             "index_dir": index_dir, "videos": None if videos is None else [str(v) for v in videos],
+                             "frames_fps": float(frames_fps)}
+        self.video_set: VideoSet | None = None
 
     @property
     def val_set_names(self) -> list[str]:
@@ -155,6 +173,8 @@ class DF3DataModule(L.LightningDataModule):
         """Write the synthetic world on first use (idempotent); real Cityscapes is the user's to bring."""
         if self.source == "synthetic":
             self._ensure_world(verbose=True)
+        if self.source == "video":  # index every source once (cached beside the data), write the split
+            self._index_videos()
 
     def _ensure_world(self, verbose: bool = False) -> None:
         if not self.generate and not (self.root / MARKER).is_file():
@@ -165,9 +185,44 @@ class DF3DataModule(L.LightningDataModule):
         # with the marker: checks (and, when df3 may write here, adds vehicle_sequence/ to a world that lacks it)
         ensure_synthetic(self.root, self.synthetic, verbose=verbose, write=self.generate)
 
+    def _index_videos(self) -> VideoSet:
+        if self.video_set is None:
+            kw, rk = self.video_kwargs, self.reader_kwargs
+            step, strides, stride = kw["context_step_s"], rk["train_strides"], rk["eval_stride"]
+            self.video_set = index_videos(
+                self.root, videos=kw["videos"], index_dir=kw["index_dir"], frames_fps=kw["frames_fps"],
+                val_fraction=kw["val_fraction"], missing=rk["missing"],
+                min_duration_s=longest_clip_s(step, rk["num_context"], self.num_targets, strides, stride,
+                                              self.target_strides),
+                min_step_s=shortest_step_s(step, strides, stride, self.target_strides))
+        return self.video_set
+
+    def _video_clips(self, split: str, mode: str, **kwargs) -> VideoClips:
+        sources = self._index_videos().splits.get(split)
+        if sources is None:
+            raise ValueError(f"data=video splits its sources into 'train' and 'val'; got split {split!r}")
+        if not sources:
+            raise ValueError(f"data=video: no {split!r} sources under {self.root} at data.val_fraction="
+                             f"{self.video_kwargs['val_fraction']} (the split: {self.video_set.index_dir}/split.json); "
+                             "with one video, set data.val_fraction=0 and stage.val_sets=[]")
+        rk = self.reader_kwargs
+        return VideoClips(sources, mode, context_step_s=self.video_kwargs["context_step_s"],
+                          image_size=rk["image_size"], mean=rk["mean"], std=rk["std"], num_context=rk["num_context"],
+                          train_strides=rk["train_strides"], eval_stride=rk["eval_stride"], **kwargs)
+
     def setup(self, stage: str | None = None) -> None:
         if self.source == "synthetic":  # cheap when the marker matches; raises on a different world
             self._ensure_world()
+        if self.source == "video":
+            if self.train_set is None and stage in (None, "fit"):
+                train = self._video_clips(self.train_split, self.train_mode, augment=self.augment,
+                                          num_targets=self.num_targets, target_strides=self.target_strides)
+                self.train_set = evenly_spaced_subset(train, self.max_train_samples)
+            if self.val_datasets is None:
+                self.val_datasets = [evenly_spaced_subset(self._video_clips(self.val_split, augment=self.augment,
+                                                                            **VAL_SETS[name]), self.max_val_samples)
+                                     for name in self._val_sets]
+            return
         if self.train_set is None and stage in (None, "fit"):
             train = CityscapesSequences(
                 self.root, self.train_split, self.train_mode, augment=self.augment,

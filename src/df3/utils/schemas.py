@@ -20,7 +20,7 @@ class DataSchema:
     """``conf/data/*.yaml`` -> ``df3.data.datamodule.DF3DataModule`` (its arguments; docs/data.md)."""
 
     _target_: str = MISSING
-    source: str = MISSING                     # cityscapes | synthetic
+    source: str = MISSING                     # cityscapes | synthetic | video
     root: str = MISSING
     synthetic: Any = None                     # the generator's config (df3.data.synthetic.SyntheticCityConfig keys)
     train_mode: str = MISSING                 # the stage's: segmentation | forecasting
@@ -44,6 +44,12 @@ class DataSchema:
     label_frames: str = MISSING               # annotated | any
     num_targets: int = MISSING
     actions: bool = False
+    # data=video (df3.data.video); the other sources ignore them
+    context_step_s: float = 3 / 17            # seconds per context step (Cityscapes' stride 3 at 17 fps)
+    val_fraction: float = 0.2                 # share of the sources (by a hash of each path) in the val split
+    index_dir: str | None = None              # the index cache and split.json (null: <root>/.df3_index)
+    videos: list[str] | None = None           # the sources to read, relative to root (null: all under root)
+    frames_fps: float = 17.0                  # frame rate of a folder of frames (it has no timestamps)
 
 
 @dataclass
