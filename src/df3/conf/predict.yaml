@@ -25,3 +25,7 @@ progress: true             # a progress bar (rich)
 actions: null              # action-conditioned checkpoints (model=df3_actions): a folder of *_vehicle.json files
                            # or a CSV with columns speed (m/s), yawRate (rad/s), one row per input frame (docs/actions.md)
 action_dt: null            # seconds between two input frames (one forecast step); null = 1 / fps (fps=, or the video's)
+runtime: torch             # torch (StreamingForecaster, eager PyTorch) | onnx (the exported step on onnxruntime)
+onnx: null                 # runtime=onnx: the .onnx file (df3-export); null = <checkpoint_dir>/forecaster.onnx if newer
+                           # than the checkpoint, else exported now into the output folder
+labels: false              # also write every class map as a trainId PNG: labels/<index>_t.png, <index>_t+1.png, ...

@@ -351,12 +351,13 @@ class StreamingForecaster:
 
 
 def latency_summary(results: Sequence[Mapping]) -> dict:
-    """Median / p90 of per-frame timings (ms), over the frames that forecast (all frames if none did)."""
+    """Median / p90 of per-frame timings (ms), over the frames that forecast (all frames if none did); the keys
+    are the first record's (``TIMING_KEYS``; the ONNX runner's are df3.deploy.onnx_runner.TIMING_KEYS)."""
     ready = [r for r in results if r["ready"]]
     pool = ready or list(results)
     summary: dict[str, Any] = {"frames": len(results), "warmup_frames": len(results) - len(ready),
                                "ready_frames": len(ready), "over": "ready frames" if ready else "all frames"}
-    for key in TIMING_KEYS:
+    for key in (pool[0]["timings"] if pool else TIMING_KEYS):
         values = sorted(r["timings"][key] for r in pool)
         if values:
             summary[f"{key}_ms_median"] = round(statistics.median(values), 3)
