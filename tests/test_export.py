@@ -222,3 +222,33 @@ def test_the_dynamo_exporter_writes_the_same_step(tmp, checkpoint_dir):
     """exporter=dynamo (torch.export, then onnxscript's translation): the same numbers, a minute to export here."""
     meta = export_checkpoint(checkpoint_dir, tmp / "dynamo.onnx", exporter="dynamo")
     assert meta["verify"]["logits_rel_max"] < LOGITS_RTOL and meta["verify"]["labels_equal_min"] >= LABELS_EQUAL
+
+
+def test_runtimes_time_one_step_and_its_floor(tmp, checkpoint_dir):
+    """python -m df3.cli.timing runtimes' measure: torch eager, torch.compile and onnxruntime run the same step
+    (their class scores agree), the floor is the step's own read-out of the current frame, and the FLOPs and the
+    overhead ratio are the ones the table states."""
+    from df3.bench.runtimes import RUNTIMES, FloorStep, count_flops, markdown, measure_runtimes
+
+    stream = StreamingForecaster.from_checkpoint(checkpoint_dir)
+    step = StreamStep(stream).eval()
+    frame = torch.from_numpy(moving_shapes(1, size=(64, 128))[0])
+    with torch.no_grad():
+        labels, logits, *_ = step(frame, *step.empty_state().values())
+        floor_labels, floor_logits = FloorStep(step)(frame)
+    assert torch.equal(floor_labels[0], labels[0]) and torch.allclose(floor_logits[0], logits[0], atol=1e-6)
+
+    result = measure_runtimes(stream, frames=2, warmup=4, threads=1, workdir=tmp / "runtimes")
+    rows = result["runtimes"]
+    assert list(rows) == list(RUNTIMES) and result["frames_timed"] == 2
+    floor = count_flops(FloorStep(step).eval(), (frame,))
+    assert rows["onnx"]["floor_gflops"] == pytest.approx(floor / 1e9)
+    # t+1 and t+3 (3 forecast steps) and 3 read-outs cost more than one encode and one read-out
+    assert result["flops_ratio"] == pytest.approx(rows["eager"]["step_gflops"] / rows["eager"]["floor_gflops"])
+    assert result["flops_ratio"] > 2
+    for name, r in rows.items():
+        assert r["logits_rel_to_first"] < LOGITS_RTOL, name  # every runtime computes eager's numbers
+        assert r["overhead"] == pytest.approx(r["step_ms_median"] / (r["floor_ms_median"] * result["flops_ratio"]),
+                                              rel=1e-3)
+        assert f"| {name} |" in markdown(result)
+    assert result["fastest"] in RUNTIMES and result["goal_met"] == (rows[result["fastest"]]["overhead"] <= 1.2)

@@ -14,7 +14,6 @@ prefix tokens and prefix queries carry ``sin = 0, cos = 1``, the exact identity 
 
 from __future__ import annotations
 
-import functools
 import sys
 from dataclasses import dataclass
 
@@ -211,11 +210,17 @@ def _adapters() -> list[tuple[type, type[BlockOps]]]:
     return pairs
 
 
-@functools.cache
+_ADAPTER_OF: dict[type, type[BlockOps] | None] = {}
+
+
 def _adapter_of(cls: type) -> type[BlockOps] | None:
-    """The ops adapter of a block class (``isinstance`` against each supported class), looked up once per class:
-    block_forward runs in every block of every forward."""
-    return next((ops for base, ops in _adapters() if issubclass(cls, base)), None)
+    """The ops adapter of a block class (``issubclass`` against each supported class), looked up once per class:
+    block_forward runs in every block of every forward. A plain dict, not ``functools.cache``: torch.compile traces
+    through a cache wrapper, into ``_adapters``' ``sys.modules`` lookup, and recompiles whenever a module is
+    imported; a dict hit is one stable guard."""
+    if cls not in _ADAPTER_OF:
+        _ADAPTER_OF[cls] = next((ops for base, ops in _adapters() if issubclass(cls, base)), None)
+    return _ADAPTER_OF[cls]
 
 
 def block_ops(block: nn.Module) -> BlockOps:

@@ -3,6 +3,7 @@
     python -m df3.cli.timing stream --frames 40 --threads 1 experiment=demo model.context_attention=frame
     python -m df3.cli.timing data --batches 60 --num-workers 2
     python -m df3.cli.timing cache --steps 20 [--out cache_timing.json] [train overrides ...]
+    python -m df3.cli.timing runtimes --checkpoint outputs/demo/checkpoints --threads 1 --out runtimes.json
 """
 
 from __future__ import annotations
@@ -11,8 +12,11 @@ import argparse
 import json
 
 import torch
+from hydra import compose, initialize_config_dir
 
+from df3.bench.runtimes import RUNTIMES, markdown, measure_runtimes
 from df3.bench.timing import cache_step_times, dataloader_throughput, stream_latency
+from df3.config import CONF_DIR
 from df3.data.synthetic import world_dir_name
 
 
@@ -37,11 +41,21 @@ def main(argv: list[str] | None = None) -> None:
     c.add_argument("overrides", nargs="*", help="train config overrides on top of experiment=demo stage=forecasting")
     c.add_argument("--steps", type=int, default=20)
     c.add_argument("--out", default=None, help="also write the JSON here")
-    for p in (s, d, c):
+    r = sub.add_parser("runtimes", help="the streaming step and the floor (encode + read-out) in torch eager, "
+                                        "torch.compile and onnxruntime, side by side (df3.bench.runtimes)")
+    r.add_argument("overrides", nargs="*", help="without --checkpoint: train config overrides on top of "
+                                                "experiment=demo (random init)")
+    r.add_argument("--checkpoint", default=None, help="a forecasting .ckpt or a directory holding forecaster.ckpt")
+    r.add_argument("--frames", type=int, default=40, help="timed frames per runtime (after the warm-up)")
+    r.add_argument("--runtimes", nargs="+", default=list(RUNTIMES), choices=list(RUNTIMES))
+    r.add_argument("--out", default="outputs/bench/runtimes.json", help="the JSON (and .md beside it)")
+    for p in (s, d, c, r):
         p.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
+    if args.what == "runtimes":
+        return runtimes(args)
     if args.what == "stream":
         print(json.dumps(stream_latency(args.overrides, args.frames, args.device, args.dtype), indent=2))
     elif args.what == "data":
@@ -52,6 +66,31 @@ def main(argv: list[str] | None = None) -> None:
         if args.out:
             with open(args.out, "w") as f:
                 json.dump(result, f, indent=2)
+
+
+def runtimes(args) -> None:
+    """Print the runtimes table and write it as JSON (``--out``) and markdown (beside it)."""
+    from pathlib import Path
+
+    from df3.deploy.stream import StreamingForecaster
+
+    if args.checkpoint:
+        stream = StreamingForecaster.from_checkpoint(args.checkpoint)
+    else:
+        with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+            cfg = compose("train", overrides=["experiment=demo", "backbone.checkpoint=null", "paths.output_dir=.",
+                                              *args.overrides])
+        torch.manual_seed(0)
+        stream = StreamingForecaster.from_config(cfg)
+    result = measure_runtimes(stream, frames=args.frames, names=args.runtimes, threads=args.threads or 1)
+    result["checkpoint"] = args.checkpoint
+    table = markdown(result)
+    print(table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    out.with_suffix(".md").write_text(table + "\n")
+    print(f"wrote {out} and {out.with_suffix('.md')}")
 
 
 if __name__ == "__main__":

@@ -125,21 +125,29 @@ class StreamStep(nn.Module):
         kv = rest.pop(0) if self.frame_mode else None
         count = rest.pop(0)
         action = rest.pop(0) if self.conditioned else None
-        x = frame.permute(2, 0, 1).float() * self.scale - self.shift  # [3, H, W], as df3.data.transforms.normalize
-        windows = split_windows(x[None], self.window, self.stride)[0]  # [nw, 3, h, w]
-        new = self.backbone.encode(windows)  # [nw, N, C]
+        new = self.encode_frame(frame)  # [nw, N, C]
         state = self.forecaster.stream_push(self._unstack(tokens, kv), new)
         steps, nw = self.horizons[-1], new.shape[0]
         extra = {} if action is None else {"actions": action.expand(nw, -1, -1)}  # [steps, A] -> [nw, steps, A]
         rolled = self.forecaster.rollout_stream(state, steps, **extra)  # [nw, steps, N, C]
         sets = [new, *(rolled[:, h - 1] for h in self.horizons)]
-        scores = self.segmenter.semantic_logits(torch.cat(sets), self.window)  # [S * nw, K, h, w]
-        layout = WindowLayout(len(sets), self.layout.size, self.layout.window, self.layout.origins)
-        logits = stitch_windows(scores.float(), layout)  # [S, K, H, W]
-        labels = logits.argmax(1).to(torch.uint8)
+        labels, logits = self.read_out(sets)
         new_tokens, new_kv = self._stack(state)
         new_count = torch.clamp(count + 1, max=self.num_context)
         return labels, logits, torch.stack(sets), new_tokens, *([] if new_kv is None else [new_kv]), new_count
+
+    def encode_frame(self, frame: torch.Tensor) -> torch.Tensor:
+        # frame: [H, W, 3] uint8 -> the frame's L1 tokens [nw, N, C]
+        x = frame.permute(2, 0, 1).float() * self.scale - self.shift  # [3, H, W], as df3.data.transforms.normalize
+        windows = split_windows(x[None], self.window, self.stride)[0]  # [nw, 3, h, w]
+        return self.backbone.encode(windows)
+
+    def read_out(self, sets: Sequence[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        # sets: S token sets [nw, N, C] -> labels [S, H, W] uint8, logits [S, K, H, W] (windows stitched)
+        scores = self.segmenter.semantic_logits(torch.cat(list(sets)), self.window)  # [S * nw, K, h, w]
+        layout = WindowLayout(len(sets), self.layout.size, self.layout.window, self.layout.origins)
+        logits = stitch_windows(scores.float(), layout)  # [S, K, H, W]
+        return logits.argmax(1).to(torch.uint8), logits
 
     def example_inputs(self, frame: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
         """(frame, *state, [action]) to trace with: a zero frame and the empty state."""
