@@ -11,6 +11,7 @@ optimiser and scheduler as ``_partial_``, flags such as ``feature_cache``). The 
 from __future__ import annotations
 
 import inspect
+import logging
 from collections.abc import Callable, Mapping
 from contextlib import nullcontext
 from copy import deepcopy
@@ -22,14 +23,15 @@ from hydra.errors import InstantiationException
 
 from df3.baselines.foresight import FeaturePCA, ForesightForecaster, resolve_layers
 from df3.data.synthetic import SyntheticCityConfig, world_dir_name
-from df3.lit.checkpoint import head_from_checkpoint, load_run, segmenter_from_checkpoint
-from df3.lit.common import build_backbone, window_of
+from df3.lit.checkpoint import forecaster_from_checkpoint, head_from_checkpoint, load_run, segmenter_from_checkpoint
+from df3.lit.common import build_backbone, is_backbone_key, window_of
 from df3.lit.foresight import build_head
 from df3.utils.cfg import plain
 
 DF3_MODELS = ("df3.forecaster.DF3Forecaster",  # conf/model/df3.yaml
               "df3.actions.forecaster.ActionConditionedForecaster")  # conf/model/df3_actions.yaml
 FORESIGHT_MODEL = f"{ForesightForecaster.__module__}.{ForesightForecaster.__qualname__}"  # conf/model/foresight.yaml
+log = logging.getLogger("df3")
 
 
 def require_foresight_model(cfg: Mapping, stage: str) -> None:
@@ -75,9 +77,47 @@ def _foresight_model(parts: Parts) -> dict:
 
 
 def _forecaster(parts: Parts):
-    """DF³ (the model group) on the shared backbone, at the window size, with the fusion group."""
-    return hydra.utils.instantiate(_df3_model(parts), backbone=parts["backbone"],
-                                   image_size=parts["window"], fusion=parts.cfg["fusion"], _convert_="all")
+    """DF³ (the model group) on the shared backbone, at the window size, with the fusion group; a run that trains with
+    ``stage.init_from`` starts from that forecasting checkpoint's trained parts (``init_forecaster``)."""
+    forecaster = hydra.utils.instantiate(_df3_model(parts), backbone=parts["backbone"],
+                                         image_size=parts["window"], fusion=parts.cfg["fusion"], _convert_="all")
+    init_from = parts.cfg["stage"].get("init_from")
+    if init_from and not parts.from_checkpoint:  # rebuilt from a checkpoint: its own weights come next
+        init_forecaster(forecaster, init_from, parts.cfg)
+    return forecaster
+
+
+def init_forecaster(forecaster, path, cfg: Mapping) -> None:
+    """Fine-tuning: load the prediction queries and fusion (every non-backbone tensor of the forecaster) of the
+    stage-2 checkpoint at ``path`` into ``forecaster``, exactly, or refuse naming the keys that do not fit. The
+    backbone stays the run's own; the optimiser, step and schedule are the new run's (nothing else is read)."""
+    stored, state, ckpt = forecaster_from_checkpoint(path, cfg["backbone"])
+    state = {k: v for k, v in state.items() if not is_backbone_key(k)}
+    here = {k: v for k, v in forecaster.state_dict().items() if not is_backbone_key(k)}
+    shapes = [f"forecaster.{k} is {list(state[k].shape)} in the file, {list(v.shape)} here"
+              for k, v in here.items() if k in state and state[k].shape != v.shape]
+    missing = [f"forecaster.{k}" for k in here if k not in state]
+    unexpected = [f"forecaster.{k}" for k in state if k not in here]
+    if shapes or missing or unexpected:
+        named = [*shapes[:3], *(f"{what} ({len(keys)}): {keys[:5]}" for what, keys in
+                                (("missing", missing), ("unexpected", unexpected)) if keys)]
+        raise ValueError(f"stage.init_from={str(path)!r} does not fit this forecaster: {'; '.join(named)}. The file "
+                         f"was trained with {_shape_keys(stored)}, this run has {_shape_keys(cfg)}: set the same "
+                         "(prediction_queries has one row per token of a window, so the window size must match too)")
+    forecaster.load_state_dict(state, strict=False)
+    values = sum(v.numel() for v in state.values())
+    log.info("stage.init_from: forecaster weights (prediction queries, fusion: %d tensors, %s values) from %s "
+             "(stage=forecasting, data.source=%s, step %s); the backbone, read-out, optimiser, step and LR schedule "
+             "are this run's", len(state), f"{values:,}", path, (stored.get("data") or {}).get("source"),
+             ckpt.get("global_step"))
+
+
+def _shape_keys(cfg: Mapping) -> dict:
+    """The keys of a run config that shape the forecaster's trained parts (as ``init_forecaster`` reports them)."""
+    model = cfg.get("model") or {}
+    return {"model._target_": model.get("_target_"), "model.num_context": model.get("num_context"),
+            "fusion": (cfg.get("fusion") or {}).get("name"),
+            "window": list(window_of(cfg)[0]) if (cfg.get("data") or {}).get("image_size") else None}
 
 
 def _head_checkpoint(parts: Parts):

@@ -1,11 +1,11 @@
 """A checkpoint is data, never code: reading df3 checkpoints and the run configs stored in them.
 
-df3-eval, df3-predict, stage 2's ``stage.segmenter_ckpt`` and resuming (``ckpt_path``) read files that are not
-the user's command line. ``torch.load(weights_only=True)`` keeps pickle out; this module keeps the stored config
-from choosing what runs: before anything of it is built, the whole tree is walked and every ``_target_`` and
-``stage.module`` must be one of the classes df3's own ``conf/`` names. Stored configs are saved resolved, so an
-``${...}`` left in one was not written by df3 and is refused rather than resolved against this environment.
-Where a stored config may write (a synthetic world at ``data.root``) is decided by the user alone: see
+df3-eval, df3-predict, stage 2's ``stage.segmenter_ckpt`` and ``stage.init_from`` and resuming (``ckpt_path``) read
+files that are not the user's command line. ``torch.load(weights_only=True)`` keeps pickle out; this module keeps the
+stored config from choosing what runs: before anything of it is built, the whole tree is walked and every
+``_target_`` and ``stage.module`` must be one of the classes df3's own ``conf/`` names. Stored configs are saved
+resolved, so an ``${...}`` left in one was not written by df3 and is refused rather than resolved against this
+environment. Where a stored config may write (a synthetic world at ``data.root``) is decided by the user alone: see
 ``load_forecasting`` below (df3-eval, df3-predict, the stream, the figures and the warp ceilings rebuild runs
 with it).
 """
@@ -85,7 +85,15 @@ def read_checkpoint(path: str | Path, what: str) -> dict:
     path = Path(path).expanduser()
     if not path.is_file():
         raise FileNotFoundError(f"{what}={str(path)!r} does not exist")
-    return torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # not a torch file, or one holding pickled objects that weights_only refuses
+        raise ValueError(f"{what}={str(path)!r} is not a df3 checkpoint: torch.load(weights_only=True) cannot read it "
+                         f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''})") from e
+    if not isinstance(ckpt, Mapping):
+        raise ValueError(f"{what}={str(path)!r} holds a {type(ckpt).__name__}, not a df3 checkpoint (expected the "
+                         "dict a Lightning Trainer saves)")
+    return ckpt
 
 
 def check_stored_config(cfg: Mapping, source: str, version: int = CONFIG_VERSION) -> None:
@@ -291,6 +299,30 @@ def segmenter_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[
                          f"uses {dict(backbone_cfg)}: its task queries cannot read these features")
     state = {k[len("segmenter."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("segmenter.")}
     return cfg["segmenter"], state
+
+
+FORECASTING_STAGE = "forecasting"  # conf/stage/forecasting.yaml
+
+
+def forecaster_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[dict, dict, dict]:
+    """(stored run config, forecaster state dict, checkpoint dict) of a stage-2 checkpoint trained on the same
+    backbone (``stage.init_from``): the forecaster's trained parts only, keys relative to the forecaster; its whole
+    stored config passes the allowlist above before anything of it is read."""
+    source = f"stage.init_from={str(path)!r}"
+    cfg, ckpt = load_run(path, "stage.init_from")
+    stage = (cfg.get("stage") or {}).get("name")
+    if stage != FORECASTING_STAGE:
+        raise ValueError(f"{source} is a stage={stage} checkpoint; expected a df3 stage={FORECASTING_STAGE} checkpoint "
+                         "(a df3-train stage=forecasting run's checkpoints/last.ckpt): its prediction queries and "
+                         "fusion are what is loaded")
+    if not same_backbone(cfg.get("backbone", {}), backbone_cfg):
+        raise ValueError(f"{source} was trained on backbone {cfg.get('backbone')}, but this run uses "
+                         f"{dict(backbone_cfg)}: its prediction queries and fusion cannot read these features")
+    stored = ckpt.get("state_dict") if isinstance(ckpt.get("state_dict"), Mapping) else {}
+    state = {k[len("forecaster."):]: v for k, v in stored.items() if k.startswith("forecaster.")}
+    if not state:
+        raise ValueError(f"{source} holds no forecaster weights (no state_dict key starts with 'forecaster.')")
+    return cfg, state, ckpt
 
 
 def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, dict]:

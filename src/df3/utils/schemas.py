@@ -141,6 +141,7 @@ class SegmentationStageSchema(StageSchema):
 @dataclass
 class ForecastingStageSchema(StageSchema):
     segmenter_ckpt: str | None = None
+    init_from: str | None = None              # a stage-2 checkpoint whose forecaster weights the run starts from
     feature_cache: bool = False
     context_cache: bool = False
     module: ForecastingModuleSchema = field(default_factory=ForecastingModuleSchema)

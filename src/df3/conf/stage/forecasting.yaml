@@ -12,6 +12,11 @@ stage:
   val_sets: [eval_short, eval_mid]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/short/df3/feature_cos
   segmenter_ckpt: null      # a stage-1 checkpoint; without it only feature cosine is reported
+  init_from: null           # a stage-2 checkpoint to fine-tune (e.g. a Cityscapes forecaster on your own videos): its
+                            # forecaster's weights only (prediction queries, fusion), on the same backbone, of this
+                            # run's shape (model, fusion, window). Fine-tuning, not resuming: the optimiser, step
+                            # counter and LR schedule start fresh; the backbone is this run's and stage.segmenter_ckpt
+                            # picks the read-out (resuming a run is ckpt_path=)
   feature_cache: false
   context_cache: false     # true (needs feature_cache and model.context_attention=frame): each context frame's
                             # keys/values at every terminal block computed once too (df3.lit.common.ContextCache)
