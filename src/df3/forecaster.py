@@ -27,6 +27,7 @@ from torch import nn
 from df3.attention import ContextKV, context_block, context_kv, query_block
 from df3.backbone import FrozenViT, param_count
 from df3.fusion import build_fusion
+from df3.fusion.pixel_flow import PIXEL_FLOWS
 from df3.fusion.warp import WarpAnchor
 
 CONTEXT_ATTENTION = ("joint", "frame", "causal")
@@ -105,11 +106,15 @@ class DF3Forecaster(nn.Module):
             observed frame, by the flows of steps 1..k composed, ``WarpAnchor``; one bilinear resample of an
             observed frame per forecast instead of one per step). The same model at t+1; a fusion without a warp
             branch (concat, attn, xcorr) has nothing to anchor and rolls out as in ``chain``.
+        pixel_flow: None (the paper) or ``dis`` (df3's extension, ``df3.fusion.pixel_flow``): the training and
+            evaluation loops hand the warp branch the optical flow of the last two context frames' pixels as its
+            ``known_flow``, held constant over a rollout. The forecaster only records it (it sees tokens, not
+            pixels); it needs a fusion with a warp branch.
     """
 
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,
                  fusion: Mapping | None = None, context_attention: str = "joint", query_init_std: float = 0.02,
-                 compile: bool | Mapping = False, rollout_warp: str = "chain"):
+                 compile: bool | Mapping = False, rollout_warp: str = "chain", pixel_flow: str | None = None):
         super().__init__()
         if rollout_warp not in ROLLOUT_WARPS:
             raise ValueError(f"model.rollout_warp={rollout_warp!r}; expected one of {ROLLOUT_WARPS} (chain: each "
@@ -131,6 +136,13 @@ class DF3Forecaster(nn.Module):
         nn.init.trunc_normal_(self.prediction_queries, std=query_init_std, a=-2 * query_init_std,
                               b=2 * query_init_std)
         self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context)
+        if pixel_flow not in PIXEL_FLOWS:
+            raise ValueError(f"model.pixel_flow={pixel_flow!r}; expected one of {list(PIXEL_FLOWS)} (null: the paper; "
+                             "dis: the optical flow of the last two frames as the warp branch's prior)")
+        if pixel_flow and not self.fusion.has_warp:
+            raise ValueError(f"model.pixel_flow={pixel_flow!r} is a prior of the warp branch; fusion="
+                             f"{self.fusion.name} has none (use warp, warp_xcorr or warp_xcorr_prior)")
+        self.pixel_flow = pixel_flow
         self.compile_options = compile_options(compile, "model.compile")
         wrap = (lambda fn: fn) if self.compile_options is None else (
             lambda fn: torch.compile(fn, **self.compile_options))

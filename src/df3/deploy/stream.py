@@ -142,6 +142,10 @@ class StreamingForecaster:
             raise ValueError(f"horizons={list(horizons)}: expected one or more positive frame counts, e.g. [1, 3]")
         if on_size_change not in SIZE_CHANGE_POLICIES:
             raise ValueError(f"on_size_change={on_size_change!r}; expected one of {SIZE_CHANGE_POLICIES}")
+        if getattr(forecaster, "pixel_flow", None):
+            raise ValueError(f"model.pixel_flow={forecaster.pixel_flow!r}: the streaming forecaster (and df3-predict, "
+                             "df3-export) does not compute the pixel-flow prior; stream a forecaster trained without "
+                             "it (model.pixel_flow=null)")
         self.device = resolve_device(device)
         self.autocast_dtype = resolve_dtype(dtype)
         self.backbone = backbone.to(self.device).eval()

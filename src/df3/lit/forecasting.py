@@ -15,6 +15,7 @@ import torch.nn.functional as F
 
 from df3.actions.forecaster import is_conditioned
 from df3.data.windows import clip_windows, stitch_windows
+from df3.fusion.pixel_flow import clip_pixel_flow
 from df3.lit.common import (
     ContextCache,
     FeatureCache,
@@ -72,6 +73,10 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         if self.loss.lambda_task and self.segmenter is None:
             raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
                              "segmenter: set stage.segmenter_ckpt")
+        if getattr(forecaster, "pixel_flow", None) and (self.loss.supervise == "all" or is_conditioned(forecaster)):
+            raise ValueError(f"model.pixel_flow={forecaster.pixel_flow!r} is the prior of the last context step: it "
+                             f"trains with loss.supervise=last or rollout (got {self.loss.supervise!r}) and the "
+                             "paper's forecaster (model=df3; the action-conditioned one has its own known flow)")
         if (self.loss.supervise == "rollout") != (num_targets > 1):
             raise ValueError(f"loss.supervise={self.loss.supervise!r} with data.num_targets={num_targets}: a rollout "
                              "trains on K > 1 target frames, the other modes on exactly one")
@@ -117,13 +122,24 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
                              "'actions': set data.actions=true (the reader then reads vehicle_sequence/)")
         return batch["actions"].repeat_interleave(num_windows, 0)
 
+    def pixel_flows(self, batch: Mapping, steps: int | None = None) -> dict:
+        """``model.pixel_flow`` (df3's extension, df3.fusion.pixel_flow): the warp branch's prior from the last two
+        context frames of every window, as the forecaster's keyword: {} without it, else ``{"known_flow": [B', hw,
+        2]}`` (``steps`` None) or ``{"known_flows": [B', steps, hw, 2]}``, the same flow at every rollout step."""
+        if not getattr(self.forecaster, "pixel_flow", None):
+            return {}
+        windows, _ = clip_windows(batch["frames"][:, -2:], self.window, self.stride)  # [B', 2, 3, h, w]
+        flow = clip_pixel_flow(windows, self.backbone.patch_size, self.backbone.mean, self.backbone.std)
+        return {"known_flow": flow} if steps is None else {"known_flows": flow[:, None].expand(-1, steps, -1, -1)}
+
     def rollout_batch(self, batch: Mapping, context: torch.Tensor, num_windows: int) -> torch.Tensor:
         """The forecasts of every target step of ``batch`` from its encoded context [B', T, N, C], autoregressively,
         with the batch's actions when the forecaster is conditioned -> [B', K, N, C]."""
         steps = batch["target_frames"].shape[1]
         actions = self.batch_actions(batch, num_windows)
         return self.forecaster.rollout(context, steps, context_kv=self.context_kv(batch, context, num_windows),
-                                       **step_actions("actions", actions, slice(-steps, None)))
+                                       **step_actions("actions", actions, slice(-steps, None)),
+                                       **self.pixel_flows(batch, steps))
 
     # --- training ----------------------------------------------------------------------------------------
     def training_step(self, batch, batch_idx):
@@ -137,10 +153,12 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
                                                      **step_actions("actions", actions, slice(None, T)))
         elif self.loss.supervise == "rollout":
             pred = self.forecaster.rollout(context, K, context_kv=kv,
-                                           **step_actions("actions", actions, slice(T - 1, None)))
+                                           **step_actions("actions", actions, slice(T - 1, None)),
+                                           **self.pixel_flows(batch, K))
             true = target
         else:
-            pred = self.forecaster(context, context_kv=kv, **step_actions("action", actions, T - 1))
+            pred = self.forecaster(context, context_kv=kv, **step_actions("action", actions, T - 1),
+                                   **self.pixel_flows(batch))
             true = target[:, 0]
         losses = self.loss(pred, true)
         if self.loss.lambda_task:

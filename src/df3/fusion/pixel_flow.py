@@ -1,0 +1,61 @@
+"""df3 extension (``model.pixel_flow=dis``): the warp branch's motion prior from the pixels of the last two frames.
+
+MACF's flow branch estimates Delta p from the queries (and, with ``flow_from_xcorr``, the latent match offsets) at
+patch resolution. On the embedded default its flow is barely closer to the true motion on moving objects than no
+flow at all, while the same forecaster warping by the exact motion closes the copy-last -> oracle gap as the exact
+warp does (docs/results.md, "Which link limits"). Pixels resolve motion below a patch; tokens do not. So this prior
+reads the motion where it is resolved: a dense optical flow of frames T-1 -> T (OpenCV's DIS, Kroeger et al. 2016:
+a classical, training-free estimator, a few ms on a CPU at the embedded default's size), pooled to the patch grid,
+held constant for the next step, and handed to the warp branch as ``known_flow``, to which it adds its own learned
+Delta p (zero at init: an untrained forecaster warps by the prior).
+
+Convention: ``df3.fusion.warp.warp`` moves a map by a flow defined at the *output* position (output(p) =
+input(p - flow(p))). DIS(frame T, frame T-1) gives the backward flow b at frame T's pixels (T(p) ~ T-1(p + b(p))),
+so the motion that brought content to p is -b(p); constant velocity uses it for T -> T+1 at the same position.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+PIXEL_FLOWS = (None, "dis")  # model.pixel_flow
+
+
+def _gray(images: torch.Tensor, mean, std) -> np.ndarray:
+    import cv2  # lazy: the forecaster imports PIXEL_FLOWS without needing OpenCV
+
+    # images: [B, 3, h, w] normalised with the backbone's mean/std -> [B, h, w] uint8 luminance (the frames' 8 bits)
+    m = torch.as_tensor(mean, dtype=images.dtype, device=images.device).view(1, 3, 1, 1)
+    s = torch.as_tensor(std, dtype=images.dtype, device=images.device).view(1, 3, 1, 1)
+    rgb = ((images * s + m).clamp(0, 1) * 255).round().to(torch.uint8).permute(0, 2, 3, 1).cpu().numpy()
+    return np.stack([cv2.cvtColor(np.ascontiguousarray(x), cv2.COLOR_RGB2GRAY) for x in rgb])
+
+
+def dis_cell_flow(previous: torch.Tensor, current: torch.Tensor, patch: int, mean, std) -> torch.Tensor:
+    """The constant-velocity motion of every patch cell from two frames, in patches.
+
+    previous, current: [B, 3, h, w] (frames T-1 and T, normalised) -> [B, hw, 2] = (dx, dy) per cell, row-major,
+    the layout of ``known_flow``.
+    """
+    if previous.shape != current.shape:
+        raise ValueError(f"dis_cell_flow: frames of shapes {tuple(previous.shape)} and {tuple(current.shape)}")
+    h, w = current.shape[-2:]
+    if h % patch or w % patch:
+        raise ValueError(f"dis_cell_flow: frames of {h}x{w} are not a whole number of {patch}-pixel patches")
+    import cv2
+
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    prev, cur = _gray(previous, mean, std), _gray(current, mean, std)
+    backward = np.stack([dis.calc(c, p, None) for p, c in zip(prev, cur)])  # [B, h, w, 2]: T(p) ~ T-1(p + b)
+    motion = -torch.from_numpy(backward).permute(0, 3, 1, 2).to(current)  # [B, 2, h, w] pixels
+    cells = F.avg_pool2d(motion, patch) / patch  # [B, 2, h/p, w/p] patches
+    return cells.flatten(2).transpose(1, 2).contiguous()  # [B, hw, 2]
+
+
+def clip_pixel_flow(windows: torch.Tensor, patch: int, mean, std) -> torch.Tensor:
+    """``dis_cell_flow`` of a clip's last two frames. windows: [B, T, 3, h, w] -> [B, hw, 2]."""
+    if windows.shape[1] < 2:
+        raise ValueError(f"model.pixel_flow needs two context frames; the clip has {windows.shape[1]}")
+    return dis_cell_flow(windows[:, -2], windows[:, -1], patch, mean, std)

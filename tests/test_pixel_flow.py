@@ -1,0 +1,77 @@
+"""model.pixel_flow=dis (df3.fusion.pixel_flow): the warp branch's prior from the pixels of the last two frames."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from hydra.errors import InstantiationException
+
+from df3.fusion.pixel_flow import clip_pixel_flow, dis_cell_flow
+from df3.lit.build import build_module
+from df3.utils.cfg import plain
+from test_pipeline import TINY, compose_train
+
+MEAN, STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+
+
+def texture(h: int, w: int, seed: int = 0) -> np.ndarray:
+    """A smooth random RGB texture [h, w, 3] uint8 (blurred noise: something an optical flow can follow)."""
+    noise = np.random.default_rng(seed).random((h, w, 3)).astype(np.float32)
+    return (255 * cv2.normalize(cv2.GaussianBlur(noise, (0, 0), 2.0), None, 0, 1, cv2.NORM_MINMAX)).astype(np.uint8)
+
+
+def normalised(image: np.ndarray) -> torch.Tensor:
+    x = torch.from_numpy(image).permute(2, 0, 1).float() / 255
+    return (x - torch.tensor(MEAN).view(3, 1, 1)) / torch.tensor(STD).view(3, 1, 1)
+
+
+@pytest.mark.parametrize("dx, dy", [(4, 0), (-6, 3)])
+def test_the_prior_recovers_a_known_shift(dx, dy):
+    """Frame T is frame T-1 moved by (dx, dy) pixels: every interior cell's flow is (dx, dy) / patch, in the
+    convention df3.fusion.warp.warp moves a map by."""
+    patch, big = 8, texture(96, 160)
+    prev = big[16:80, 16:144]
+    cur = big[16 - dy:80 - dy, 16 - dx:144 - dx]  # content at p in T was at p - (dx, dy) in T-1
+    flow = dis_cell_flow(normalised(prev)[None], normalised(cur)[None], patch, MEAN, STD)  # [1, hw, 2]
+    assert flow.shape == (1, 8 * 16, 2)
+    cells = flow[0].unflatten(0, (8, 16))[1:-1, 1:-1]  # interior cells
+    assert torch.allclose(cells.median(0).values.median(0).values, torch.tensor([dx / patch, dy / patch]), atol=0.05)
+    assert (cells - torch.tensor([dx / patch, dy / patch])).norm(dim=-1).mean() < 0.15
+
+
+def test_clip_prior_reads_the_last_two_frames():
+    a, b, c = (normalised(texture(64, 128, s)) for s in (1, 2, 3))
+    clip = torch.stack([a, b, c])[None]  # [1, T=3, 3, h, w]
+    assert torch.equal(clip_pixel_flow(clip, 8, MEAN, STD), dis_cell_flow(b[None], c[None], 8, MEAN, STD))
+    with pytest.raises(ValueError, match="two context frames"):
+        clip_pixel_flow(clip[:, :1], 8, MEAN, STD)
+
+
+def test_an_untrained_forecaster_warps_by_the_prior(tmp_path):
+    """The warp branch adds its own flow (zero at init) to the prior: the forecast with the prior is the forecast
+    whose warp moves f_T by it, and the module hands it over in training and evaluation alike."""
+    cfg = plain(compose_train(["stage=forecasting", "experiment=demo", *TINY, "fusion=warp_xcorr",
+                               "model.pixel_flow=dis", f"paths.data_dir={tmp_path}", f"paths.output_dir={tmp_path}"]))
+    module = build_module(cfg)
+    f = module.forecaster.eval()
+    assert f.pixel_flow == "dis"
+    frames = torch.stack([normalised(texture(64, 128, s)) for s in range(4)])[None]  # [1, T, 3, 64, 128]
+    batch = {"frames": frames, "target_frames": frames[:, -1:]}
+    prior = module.pixel_flows(batch)["known_flow"]
+    assert torch.equal(prior, clip_pixel_flow(frames, f.backbone.patch_size, f.backbone.mean, f.backbone.std))
+    assert module.pixel_flows(batch, 3)["known_flows"].shape == (1, 3, *prior.shape[1:])
+    with torch.no_grad():
+        context = f.backbone.encode_context(frames)
+        with_prior, without = f(context, known_flow=prior), f(context)
+        assert torch.allclose(module.rollout_batch(batch, context, 1)[:, 0], with_prior, atol=1e-6)
+    assert not torch.allclose(with_prior, without, atol=1e-4)
+
+
+@pytest.mark.parametrize("overrides, match", [(["fusion=xcorr"], "has none"), (["model.pixel_flow=raft"], "raft")])
+def test_bad_settings_are_named(tmp_path, overrides, match):
+    cfg = plain(compose_train(["stage=forecasting", "experiment=demo", *TINY, "model.pixel_flow=dis", *overrides,
+                               f"paths.data_dir={tmp_path}", f"paths.output_dir={tmp_path}"]))
+    with pytest.raises(InstantiationException, match=match):  # Hydra's, around the forecaster's ValueError
+        build_module(cfg)
