@@ -16,7 +16,7 @@ import lightning as L
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from df3.eval.results import rows_table, write_results
+from df3.eval.results import feature_section, is_scored, rows_table, write_results
 from df3.lit.build import build_module, load_forecasting
 from df3.lit.checkpoint import check_resume
 from df3.lit.common import build_datamodule
@@ -110,13 +110,15 @@ def run_recording_failures(job, cfg: DictConfig):
 
 
 def evaluate(cfg: DictConfig | Mapping) -> dict:
-    """Score oracle / copy-last / DF³ for the requested horizons; write metrics.json and results.{json,md}."""
+    """Score oracle / copy-last / DF³ for the requested horizons; write metrics.json and results.{json,md}.
+
+    mIoU needs the checkpoint's stage-1 segmenter and labelled samples; the feature-level rows (cosine and loss
+    terms, DF³ − copy-last with its paired bootstrap interval) are scored with neither (e.g. data.source=video)."""
     cfg = plain(cfg)
     module, run_cfg = load_forecasting(cfg["checkpoint"], cfg.get("data"), cfg.get("horizon", "both"),
                                        cfg.get("model"), data_dir=cfg["paths"]["data_dir"])
     if module.segmenter is None:
-        raise ValueError(f"{cfg['checkpoint']} was trained without a stage-1 segmenter (stage.segmenter_ckpt): "
-                         "it has no task queries to score mIoU with")
+        log.info("%s has no stage-1 segmenter (stage.segmenter_ckpt): feature-level rows only", cfg["checkpoint"])
     dm = build_datamodule(run_cfg, module.backbone)
     trainer = build_trainer({**cfg, "logger": None}, with_callbacks=False)
     trainer.validate(module, datamodule=dm)
@@ -125,6 +127,8 @@ def evaluate(cfg: DictConfig | Mapping) -> dict:
     if trainer.is_global_zero:
         (out / "metrics.json").write_text(json.dumps({"checkpoint": str(cfg["checkpoint"]), "rows": module.rows},
                                                      indent=2))
-        write_results(out, module.rows, run_cfg, extra={"checkpoint": str(cfg["checkpoint"])}, title="df3-eval")
-        print(rows_table(module.rows))
-    return {"rows": module.rows, "output_dir": str(out)}
+        write_results(out, module.rows, run_cfg, extra={"checkpoint": str(cfg["checkpoint"])}, title="df3-eval",
+                      features=module.features)
+        printed = [rows_table(module.rows)] if is_scored(module.rows) else []
+        print("\n\n".join([*printed, *([feature_section(module.features).rstrip()] if module.features else [])]))
+    return {"rows": module.rows, "features": module.features, "output_dir": str(out)}

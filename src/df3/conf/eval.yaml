@@ -1,6 +1,8 @@
 # df3-eval checkpoint=<forecasting .ckpt> horizon=short|mid|both
 # Scores oracle, copy-last and DF³ rows with the checkpoint's own config (data, backbone, window) unless
-# overridden here (e.g. data.root=..., data.max_val_samples=...).
+# overridden here (e.g. data.root=..., data.max_val_samples=...), and the feature-level rows (cosine and loss terms
+# of copy-last and DF³, DF³ − copy-last with its paired bootstrap interval), which need no labels:
+#   df3-eval checkpoint=<.ckpt> data.source=video data.root=/path/to/videos data.val_fraction=1
 defaults:
   - paths: default
   - trainer: cpu
@@ -14,7 +16,13 @@ trainer:
   max_epochs: 1
   check_val_every_n_epoch: 1
 data:            # overrides merged into the checkpoint's data config (null = keep the checkpoint's)
+  source: null   # another source than the checkpoint's (e.g. video, df3.data.video) needs data.root with it
   root: null     # a synthetic world is generated only at a root given here; the checkpoint's must already exist
+  val_fraction: null     # data.source=video: the share of sources scored (1: every one; the split is by source)
+  context_step_s: null   # data.source=video: seconds per context step (the datamodule's default: 3/17)
+  frames_fps: null       # data.source=video: the frame rate of a folder of frames
+  index_dir: null        # data.source=video: where the index and split.json are written (default <root>/.df3_index)
+  missing: null          # skip|strict: bad sources left out with a warning, or refused
   val_batch_size: null
   max_val_samples: null
   num_workers: null

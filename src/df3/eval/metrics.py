@@ -189,3 +189,19 @@ def bootstrap_difference(confusions: Mapping[str, torch.Tensor], method: str, ba
         return _metric(confusions, method, weights, metric) - _metric(confusions, baseline, weights, metric)
 
     return _paired_bootstrap(diff, confusions[method].shape[0], draws, seed, level)
+
+
+def bootstrap_mean_difference(values: torch.Tensor, baseline: torch.Tensor, draws: int = 1000, seed: int = 0,
+                              level: float = 0.95) -> dict:  # fmt: skip
+    """``mean(values) - mean(baseline)`` of a per-sample scalar (a feature cosine, a loss term) on the same S
+    samples, with its paired bootstrap interval: each draw resamples the samples with replacement, the same draw for
+    both. values, baseline: [S] -> {"value", "low", "high", "draws", "level"} in the scalar's own unit."""
+    if values.dim() != 1 or values.shape != baseline.shape or not values.numel():
+        raise ValueError(f"bootstrap_mean_difference: values {tuple(values.shape)} and baseline "
+                         f"{tuple(baseline.shape)} must both be [S] over the same S > 0 samples")
+    diff = values.double() - baseline.double()  # [S]
+
+    def mean_diff(weights: torch.Tensor) -> torch.Tensor:
+        return weights @ diff / weights.sum(1)
+
+    return _paired_bootstrap(mean_diff, diff.shape[0], draws, seed, level)

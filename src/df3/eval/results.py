@@ -2,6 +2,8 @@
 
 ``results.json`` = ``{"rows": [{"method", "horizon", "miou", "mo_miou", "label_size", ...}], "config": {...},
 "efficiency": {...}, "scoring": {"score_at", "label_size"}}``; ``results.md`` says at which resolution it scored.
+df3-eval adds ``"features"`` (``PaperRows.compute_features``: the feature-level rows, DF³ − copy-last with its paired
+bootstrap interval) and its section (``feature_section``); a set without labels has only that section in the markdown.
 """
 
 from __future__ import annotations
@@ -58,20 +60,65 @@ def scoring_note(info: Mapping | None) -> str:
     return f"\nScored at {sizes}: {where} (data.score_at={info['score_at']}).\n"
 
 
+def _signed(b: Mapping, digits: int) -> str:
+    """A bootstrap dict as ``+0.031 [0.020, 0.040]``."""
+    return f"{b['value']:+.{digits}f} [{b['low']:.{digits}f}, {b['high']:.{digits}f}]"
+
+
+def _term(key: str) -> str:
+    """A loss term's column: ``loss`` (the total), ``loss.cos``, ``loss.huber``, ...."""
+    return key if key == "loss" else f"loss.{key}"
+
+
+def feature_section(features: Mapping) -> str:
+    """The feature-level rows (``PaperRows.compute_features``) as markdown: a table of feature cosine and the loss
+    terms per method and horizon, then one line per horizon: DF³ − copy-last with its paired bootstrap interval."""
+    rows = features["rows"]
+    terms = list(rows[0]["loss"]) if rows else []
+    body = [(METHOD_NAMES.get(r["method"], r["method"]), f"{r['horizon']} (t+{r['steps']})", r["samples"],
+             f"{r['feature_cos']:.3f}", *(f"{r['loss'][k]:.4f}" for k in terms)) for r in rows]
+    lines = ["## Feature level", "", markdown_table(["method", "horizon", "samples", "feature cos",
+                                                     *map(_term, terms)], body), "",
+             "Feature cos: the mean patch-token cosine to the backbone's features of the true future frame. Loss: the "
+             "loss group's terms of each method's forecast against those features (copy-last forecasts the last "
+             "context frame); for df3.losses.FeatureLoss, loss.cos is 1 − cosine and loss.huber the unweighted Huber "
+             "term (patch and prefix tokens averaged), loss.nce the patch InfoNCE, loss = loss.cos + λ_huber · "
+             "loss.huber + λ_nce · loss.nce. Means over the samples.", ""]
+    for d in features["differences"]:
+        b = d["feature_cos"]
+        diffs = "; ".join([f"feature cos {_signed(b, 3)}",
+                           *(f"{_term(k)} {_signed(v, 4)}" for k, v in d["loss"].items())])
+        lines.append(f"- {METHOD_NAMES.get(d['method'], d['method'])} − "
+                     f"{METHOD_NAMES.get(d['baseline'], d['baseline'])} at {d['horizon']} (t+{d['steps']}): {diffs} "
+                     f"({b['level']:.0%} paired bootstrap over {d['samples']} samples, {b['draws']} draws)")
+    return "\n".join(lines).rstrip() + "\n"
+
+
 def write_results(out_dir: str | Path, rows: Sequence[Mapping], config: Mapping, efficiency: Mapping | None = None,
-                  extra: Mapping | None = None, title: str = "df3 results") -> Path:
-    """Write results.json and results.md into ``out_dir`` (written to a temp name, then renamed)."""
+                  extra: Mapping | None = None, title: str = "df3 results", features: Mapping | None = None) -> Path:
+    """Write results.json and results.md into ``out_dir`` (written to a temp name, then renamed). ``features``:
+    the feature-level rows (``PaperRows.compute_features``), a section after the table; the table is left out where
+    no row has an mIoU (a set without labels)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     info = scoring(rows, config)
     payload = {"rows": list(rows), "config": dict(config), "efficiency": dict(efficiency or {}),
-               **({"scoring": info} if info else {}), **(extra or {})}
-    for name, text in (("results.json", json.dumps(payload, indent=2, default=str)),
-                       ("results.md", f"# {title}\n\n{rows_table(rows)}\n{scoring_note(info)}")):
+               **({"scoring": info} if info else {}), **(extra or {}), **({"features": features} if features else {})}
+    markdown = f"# {title}\n\n{rows_table(rows)}\n{scoring_note(info)}"
+    if features:
+        markdown = (f"{markdown}\n{feature_section(features)}" if is_scored(rows) else
+                    f"# {title}\n\nNo mIoU (no labelled sample, or no stage-1 segmenter): feature level only.\n\n"
+                    f"{feature_section(features)}")
+    for name, text in (("results.json", json.dumps(payload, indent=2, default=str)), ("results.md", markdown)):
         tmp = out / f".{name}.tmp"
         tmp.write_text(text)
         tmp.replace(out / name)
     return out / "results.json"
+
+
+def is_scored(rows: Sequence[Mapping]) -> bool:
+    """Whether any row has an mIoU (a read-out scored on labels)."""
+    return any(r.get("miou") is not None for r in rows)
 
 
 def gap_closed(rows: Sequence[Mapping], horizon: str, metric: str, method: str = "df3") -> float | None:

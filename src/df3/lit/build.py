@@ -264,7 +264,9 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
 
     The file does not decide where anything is written: a synthetic world is generated only at a ``data.root``
     the user gave (or under the user's ``data_dir``); at the stored one it must already exist
-    (``data.generate=false``)."""
+    (``data.generate=false``). ``data_overrides["source"]`` other than the stored one (e.g. ``video``: the same
+    forecaster on your own camera's videos, df3.data.video) needs a ``root`` with it: the stored one holds the
+    checkpoint's own training data."""
     if horizon not in HORIZON_SETS:
         raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
     run_cfg, ckpt = load_run(checkpoint, "checkpoint")
@@ -272,6 +274,11 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
         raise ValueError(f"checkpoint={str(checkpoint)!r} is not a df3 forecasting checkpoint")
     user = {k: v for k, v in dict(data_overrides or {}).items() if v is not None}
     world = {k: v for k, v in dict(user.pop("synthetic", None) or {}).items() if v is not None}
+    source = run_cfg["data"].get("source")
+    if user.get("source", source) != source and "root" not in user:
+        raise ValueError(f"data.source={user['source']!r}: checkpoint={str(checkpoint)!r} was trained on "
+                         f"data.source={source!r} at {run_cfg['data'].get('root')!r}; give data.root=<the folder of "
+                         f"the {user['source']} data> with it")
     if world:
         if run_cfg["data"].get("source") != "synthetic":
             raise ValueError(f"data.synthetic={world}: checkpoint={str(checkpoint)!r} was not trained on the "

@@ -10,11 +10,12 @@ import hydra
 import lightning as L
 import torch
 from torch import nn
-from torchmetrics import MeanMetric
+from torchmetrics import CatMetric, MeanMetric, SumMetric
 
 from df3.attention import ContextKV
 from df3.backbone import FrozenViT
-from df3.eval.metrics import SegmentationMetrics
+from df3.data.cityscapes import HORIZONS
+from df3.eval.metrics import SegmentationMetrics, bootstrap_mean_difference
 from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
 
 
@@ -189,14 +190,23 @@ def frame_keys(batch: Mapping, field: str, num_windows: int) -> list[str]:
 class PaperRows(nn.Module):
     """The rows of the paper's tables for every horizon, scored on the same samples in one pass: feature cosine
     to the true target (every method but the oracle) and mIoU / MO-mIoU (when a read-out exists). torchmetrics
-    keeps the states, so DDP processes are synced. ``methods[0]`` is the oracle."""
+    keeps the states, so DDP processes are synced. ``methods[0]`` is the oracle, ``methods[1]`` copy-last.
 
-    def __init__(self, horizons, methods, scored: bool = True):
+    ``per_sample``: also keep per-sample feature values (``update_samples``: the cosine and the feature loss's terms)
+    for the feature-level rows and their paired bootstrap (``compute_features``), and count the labelled samples:
+    a horizon that saw none (a labelless set such as ``data=video``) has no mIoU in its rows."""
+
+    def __init__(self, horizons, methods, scored: bool = True, per_sample: bool = False):
         super().__init__()
         self.horizons, self.methods, self.scored = list(horizons), list(methods), scored
         self.seg = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in self.methods})
         self.label_size: list[int] | None = None  # the resolution scored at (data.score_at), for the results file
         self.cos = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in self.methods[1:]})
+        self.per_sample = per_sample
+        if per_sample:  # [S, D] per horizon, columns ``sample_columns``; CatMetric gathers the rows of every process
+            self.samples = nn.ModuleDict({h: CatMetric(nan_strategy="disable") for h in self.horizons})
+            self.labelled = nn.ModuleDict({h: SumMetric() for h in self.horizons})
+        self.sample_columns: list[tuple[str, str]] | None = None  # (method, key) of each column of ``samples``
 
     def update_cosine(self, horizon: str, method: str, cosine: torch.Tensor, weight: int) -> None:
         self.cos[f"{horizon}_{method}"].update(cosine, weight)
@@ -206,16 +216,33 @@ class PaperRows(nn.Module):
         self.seg[f"{horizon}_{method}"].update(logits, label)
         self.label_size = list(label.shape[-2:])
 
+    def update_samples(self, horizon: str, values: Mapping[str, Mapping[str, torch.Tensor]],
+                       has_label: torch.Tensor) -> None:
+        """values: {method: {key: [B]}} for every method but the oracle, one value per sample (``feature_cos`` and
+        the feature loss's terms); has_label: [B] bool, whether each sample carries a label."""
+        columns = [(m, k) for m in self.methods[1:] for k in values[m]]
+        if self.sample_columns is None:
+            self.sample_columns = columns
+        elif columns != self.sample_columns:
+            raise ValueError(f"PaperRows.update_samples: columns {columns} differ from the first batch's "
+                             f"{self.sample_columns}")
+        self.samples[horizon].update(torch.stack([values[m][k].detach().float() for m, k in columns], 1))
+        self.labelled[horizon].update(has_label.sum())
+
     def compute(self, module: L.LightningModule, prog_bar_method: str) -> list[dict]:
         """Rows ``{method, horizon, feature_cos, miou, mo_miou}``; logs ``val/<horizon>/<method>/<key>``, resets."""
         rows = []
         for h in self.horizons:
+            scored = self.scored
+            if self.per_sample:  # no labelled sample at this horizon (over every process): nothing to score mIoU on
+                scored = scored and float(self.labelled[h].compute()) > 0
+                self.labelled[h].reset()
             for method in self.methods:
                 row = {"method": method, "horizon": h}
                 if method != self.methods[0]:
                     row["feature_cos"] = float(self.cos[f"{h}_{method}"].compute())
                     self.cos[f"{h}_{method}"].reset()
-                if self.scored:
+                if scored:
                     m = self.seg[f"{h}_{method}"].compute()
                     row.update(miou=float(m["miou"]), mo_miou=float(m["mo_miou"]), label_size=self.label_size)
                     self.seg[f"{h}_{method}"].reset()
@@ -225,3 +252,33 @@ class PaperRows(nn.Module):
                         module.log(f"val/{h}/{method}/{k}", row[k],
                                    prog_bar=(method == prog_bar_method and k != "mo_miou"))
         return rows
+
+    def compute_features(self, draws: int = 1000, seed: int = 0, level: float = 0.95) -> dict | None:
+        """The feature-level rows from ``update_samples`` (None without ``per_sample``), and every method after
+        copy-last against it with the paired bootstrap interval of the difference over the samples; resets.
+
+        -> {"rows": [{method, horizon, steps, samples, feature_cos, loss: {term: value}}], "differences": [{method,
+        baseline, horizon, steps, samples, feature_cos: bootstrap, loss: {term: bootstrap}}]}: values are means over
+        the samples (a sample's windows averaged first); a bootstrap is ``bootstrap_mean_difference``'s dict."""
+        if not self.per_sample:
+            return None
+        rows, differences = [], []
+        baseline = self.methods[1]
+        for h in self.horizons:
+            values = self.samples[h].compute()
+            self.samples[h].reset()
+            if not isinstance(values, torch.Tensor) or not values.numel():
+                continue
+            values = values.reshape(-1, len(self.sample_columns)).cpu()  # [S, D]
+            column = {mk: values[:, i] for i, mk in enumerate(self.sample_columns)}
+            terms = [k for m, k in self.sample_columns if m == baseline and k != "feature_cos"]
+            info = {"horizon": h, "steps": HORIZONS[h], "samples": int(values.shape[0])}
+            for method in self.methods[1:]:
+                mean = {k: float(column[(method, k)].double().mean()) for k in ("feature_cos", *terms)}
+                rows.append({"method": method, **info, "feature_cos": mean.pop("feature_cos"), "loss": mean})
+            for method in self.methods[2:]:
+                diff = {k: bootstrap_mean_difference(column[(method, k)], column[(baseline, k)], draws, seed, level)
+                        for k in ("feature_cos", *terms)}
+                differences.append({"method": method, "baseline": baseline, **info,
+                                    "feature_cos": diff.pop("feature_cos"), "loss": diff})
+        return {"rows": rows, "differences": differences}

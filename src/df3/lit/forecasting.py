@@ -2,7 +2,9 @@
 
 Validation scores the paper's rows on the same samples in one pass: oracle (task queries on the true
 target features), copy-last (on the last context frame) and DF³ (on the forecast; t+3 autoregressively),
-all read out by one frozen stage-1 segmenter. An action-conditioned forecaster (``model=df3_actions``) takes
+all read out by one frozen stage-1 segmenter where the samples carry labels; and, labels or not, the feature-level
+rows (cosine and the feature loss's terms of copy-last and DF³ against the true future features, per sample, for a
+paired bootstrap of DF³ − copy-last). An action-conditioned forecaster (``model=df3_actions``) takes
 the batch's ``actions`` (``data.actions=true``), one per forecast step, in training and validation alike.
 """
 
@@ -48,7 +50,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         forecaster: DF³ on the frozen backbone (model + fusion groups).
         loss: the feature loss (loss group); ``loss.supervise`` picks what is supervised.
         frozen_segmenter: the stage-1 segmenter (``stage.segmenter_ckpt``), frozen, reading out oracle, copy-last
-            and DF³ alike; None: only feature cosine is scored.
+            and DF³ alike; None (or a set without labels, such as ``data=video``): only the feature level is scored.
         window, stride: the windows the models run at over the data image.
         val_sets, num_targets, actions: the data group's validation loaders, target frames per training clip and
             whether clips carry the ego's actions.
@@ -69,7 +71,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
                              "files: set data.actions=true")
         self.segmenter = frozen_segmenter
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in val_sets if v in HORIZON_OF_VAL_SET]
-        self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None)
+        self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None, per_sample=True)
         if self.loss.lambda_task and self.segmenter is None:
             raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
                              "segmenter: set stage.segmenter_ckpt")
@@ -87,6 +89,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
                              f"{forecaster.context_attention!r}), where a frame's keys/values depend on it alone")
         self.context_cache = ContextCache() if context_cache else None
         self.rows: list[dict] = []
+        self.features: dict | None = None  # PaperRows.compute_features of the last validation epoch
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -191,16 +194,28 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         bsz = batch["frames"].shape[0]
         for method in METHODS[1:]:
             self.paper_rows.update_cosine(horizon, method, patch_cosine(tokens[method], target, npt).mean(), bsz)
-        if self.segmenter is None:
-            return
+        self.paper_rows.update_samples(horizon, {m: self.sample_features(tokens[m], target, layout.num_windows)
+                                                 for m in METHODS[1:]}, batch["has_label"])
+        if self.segmenter is None or not bool(batch["has_label"].any()):
+            return  # no read-out, or no label in this batch to score it against
         label = batch["label"]
         for method, t in tokens.items():
             # scored at the label's size
             logits = stitch_windows(self.segmenter.semantic_logits(t, self.window), layout)
             self.paper_rows.update_segmentation(horizon, method, logits, label)
 
+    def sample_features(self, pred: torch.Tensor, target: torch.Tensor, num_windows: int) -> dict[str, torch.Tensor]:
+        """Per sample: the patch cosine of ``pred`` to ``target`` (``feature_cos``) and the feature loss's terms
+        (the loss group's own forward, one window at a time), each sample's windows averaged."""
+        # pred, target: [B * nw, N, C] (batch-major windows) -> {key: [B]}
+        terms = [self.loss(p[None], t[None]) for p, t in zip(pred, target)]
+        values = {"feature_cos": patch_cosine(pred, target, self.backbone.num_prefix_tokens),
+                  **{k: torch.stack([t[k] for t in terms]) for k in terms[0]}}
+        return {k: v.detach().float().unflatten(0, (-1, num_windows)).mean(1) for k, v in values.items()}
+
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="df3")
+        self.features = self.paper_rows.compute_features()
 
     def parameters_to_train(self):
         return self.forecaster.parameters()
