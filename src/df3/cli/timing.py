@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import torch
 from hydra import compose, initialize_config_dir
@@ -18,6 +19,7 @@ from df3.bench.runtimes import RUNTIMES, markdown, measure_runtimes
 from df3.bench.timing import cache_step_times, dataloader_throughput, stream_latency
 from df3.config import CONF_DIR
 from df3.data.synthetic import world_dir_name
+from df3.deploy.stream import StreamingForecaster
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -70,10 +72,6 @@ def main(argv: list[str] | None = None) -> None:
 
 def runtimes(args) -> None:
     """Print the runtimes table and write it as JSON (``--out``) and markdown (beside it)."""
-    from pathlib import Path
-
-    from df3.deploy.stream import StreamingForecaster
-
     if args.checkpoint:
         stream = StreamingForecaster.from_checkpoint(args.checkpoint)
     else:
