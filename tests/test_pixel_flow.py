@@ -75,3 +75,37 @@ def test_bad_settings_are_named(tmp_path, overrides, match):
                                f"paths.data_dir={tmp_path}", f"paths.output_dir={tmp_path}"]))
     with pytest.raises(InstantiationException, match=match):  # Hydra's, around the forecaster's ValueError
         build_module(cfg)
+
+
+def test_the_stream_forecasts_with_the_prior_as_evaluation_does(tmp_path):
+    """StreamingForecaster computes the prior from its last two frames, as the training and evaluation loops do from
+    a clip's; the exported step does not take it and says so."""
+    from df3.deploy.export import ExportError, check_exportable
+    from df3.deploy.stream import StreamingForecaster
+
+    cfg = plain(compose_train(["stage=forecasting", "experiment=demo", *TINY, "fusion=warp_xcorr",
+                               "model.pixel_flow=dis", f"paths.data_dir={tmp_path}", f"paths.output_dir={tmp_path}"]))
+    module = build_module(cfg).eval()
+    with torch.no_grad():  # the zero-init flow MLP moved off zero, so the prior is added to a learned flow
+        module.forecaster.fusion.warp.mlp_flow.fc2.weight.normal_(0, 0.05)
+    stream = StreamingForecaster(module.backbone, module.forecaster, _segmenter(cfg, module.backbone), (64, 128),
+                                 horizons=(1, 3))
+    images = [texture(96, 160, s)[16:80, 16:144] for s in range(3)] + [texture(96, 160, 3)[12:76, 20:148]]
+    results = [stream.push(im) for im in images]
+    assert results[-1].ready
+    frames = torch.stack([stream.preprocess(im)[0] for im in images])[None]  # [1, T, 3, 64, 128]
+    batch = {"frames": frames, "target_frames": torch.zeros(1, 3, *frames.shape[2:])}
+    with torch.no_grad():
+        expected = module.rollout_batch(batch, module.backbone.encode_context(frames), 1)  # [1, 3, N, C]
+        without = module.forecaster.rollout(module.backbone.encode_context(frames), 3)
+    assert torch.allclose(results[-1].forecasts[1], expected[:, 0], atol=1e-5)
+    assert torch.allclose(results[-1].forecasts[3], expected[:, 2], atol=1e-5)
+    assert not torch.allclose(results[-1].forecasts[3], without[:, 2], atol=1e-4)
+    with pytest.raises(ExportError, match="model.pixel_flow"):
+        check_exportable(stream)
+
+
+def _segmenter(cfg: dict, backbone):
+    from hydra.utils import instantiate
+
+    return instantiate(cfg["segmenter"], backbone=backbone, image_size=(64, 128), _convert_="all").eval()

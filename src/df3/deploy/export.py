@@ -287,6 +287,10 @@ def check_exportable(stream: StreamingForecaster) -> None:
         raise ExportError(f"dtype={stream.autocast_dtype}: the ONNX step is exported in float32 (give dtype=float32)")
     if stream.device.type != "cpu":
         raise ExportError(f"device={stream.device}: export on the CPU (the artifact runs on any onnxruntime provider)")
+    if getattr(stream.forecaster, "pixel_flow", None):
+        raise ExportError(f"model.pixel_flow={stream.forecaster.pixel_flow!r}: the prior is OpenCV's optical flow, "
+                          "computed outside the graph, which the exported step does not take yet; stream such a "
+                          "checkpoint in torch (df3-predict runtime=torch)")
     if stream.hooks:
         raise ExportError("planner hooks run in Python on each result: attach them to the runner's results instead")
 

@@ -33,6 +33,7 @@ from df3.actions.forecaster import is_conditioned
 from df3.data.transforms import apply_to_image, full_frame, normalize
 from df3.data.vehicle import ACTION_DIM, ACTION_NAMES
 from df3.data.windows import WindowLayout, split_windows, stitch_windows
+from df3.fusion.pixel_flow import dis_cell_flow
 from df3.lit.build import build_module, load_forecasting
 from df3.lit.checkpoint import checkpoint_file
 from df3.utils.cfg import plain
@@ -142,10 +143,6 @@ class StreamingForecaster:
             raise ValueError(f"horizons={list(horizons)}: expected one or more positive frame counts, e.g. [1, 3]")
         if on_size_change not in SIZE_CHANGE_POLICIES:
             raise ValueError(f"on_size_change={on_size_change!r}; expected one of {SIZE_CHANGE_POLICIES}")
-        if getattr(forecaster, "pixel_flow", None):
-            raise ValueError(f"model.pixel_flow={forecaster.pixel_flow!r}: the streaming forecaster (and df3-predict, "
-                             "df3-export) does not compute the pixel-flow prior; stream a forecaster trained without "
-                             "it (model.pixel_flow=null)")
         self.device = resolve_device(device)
         self.autocast_dtype = resolve_dtype(dtype)
         self.backbone = backbone.to(self.device).eval()
@@ -201,6 +198,7 @@ class StreamingForecaster:
     def reset(self) -> None:
         """Start a new stream: no context frames, frame index 0, no reference frame size."""
         self.state = self.forecaster.init_stream()
+        self.previous_windows: torch.Tensor | None = None  # model.pixel_flow: the last frame's windows, for its prior
         self.frame_index = 0
         self.frame_size: tuple[int, int] | None = None
 
@@ -254,19 +252,32 @@ class StreamingForecaster:
                              f"step up to t+{steps}: {', '.join(ACTION_NAMES)}) or one action held for every step")
         return a
 
-    def forecast(self, actions: torch.Tensor | None = None) -> dict[int, torch.Tensor]:
+    def forecast(self, actions: torch.Tensor | None = None, prior: torch.Tensor | None = None
+                 ) -> dict[int, torch.Tensor]:
         """Forecast L1 tokens [nw, N, C] per horizon from the stream's last T frames; {} while warming up.
 
         Later horizons roll out on a copy of the stream (``DF3Forecaster.rollout_stream``: forecasts appended, oldest
         frames dropped), so the stream keeps only true frames. ``actions`` [steps, A] (``step_actions``): the step's
-        action, the same for every window of the frame.
+        action, the same for every window of the frame. ``prior`` [nw, hw, 2] (``model.pixel_flow``): the warp
+        branch's prior of the last two frames (``pixel_prior``), held for every step as in training.
         """
         if not self.state.ready:
             return {}
         steps, nw = self.horizons[-1], self.state.frames[-1].shape[0]
         extra = {} if actions is None else {"actions": actions.expand(nw, -1, -1)}  # [steps, A] -> [nw, steps, A]
+        if prior is not None:
+            extra["known_flows"] = prior[:, None].expand(-1, steps, -1, -1)  # [nw, hw, 2] -> [nw, steps, hw, 2]
         tokens = self.forecaster.rollout_stream(self.state, steps, **extra)  # [nw, steps, N, C]
         return {h: tokens[:, h - 1] for h in self.horizons}
+
+    def pixel_prior(self, windows: torch.Tensor) -> torch.Tensor | None:
+        """``model.pixel_flow``: the prior of the previous frame's windows and these [nw, 3, h, w] -> [nw, hw, 2]
+        (``df3.fusion.pixel_flow.dis_cell_flow``, as the training loop computes it); None without the option or
+        before a second frame. Remembers ``windows`` for the next frame."""
+        previous, self.previous_windows = self.previous_windows, windows
+        if not getattr(self.forecaster, "pixel_flow", None) or previous is None:
+            return None
+        return dis_cell_flow(previous, windows, self.backbone.patch_size, self.mean, self.std)
 
     def imagine(self, candidates: torch.Tensor) -> dict[int, torch.Tensor]:
         """Forecasts under K candidate action sequences from the stream's context: horizon -> [K, nw, N, C]
@@ -313,7 +324,7 @@ class StreamingForecaster:
             tokens = self.backbone.encode(windows)  # [nw, N, C]: the frame's true L1 features, encoded once
             t2 = self._sync()
             self.forecaster.stream_push(self.state, tokens)
-            forecasts = self.forecast(actions)
+            forecasts = self.forecast(actions, self.pixel_prior(windows))
             imagined = {} if candidates is None else self.imagine(candidates)
             t3 = self._sync()
             sets = [tokens, *forecasts.values(), *(k for h in imagined.values() for k in h)]
