@@ -479,7 +479,8 @@ def test_df3_predict_takes_actions_from_a_csv_or_a_vehicle_folder(tmp_path):
             speed, yaw = odometry_of(i)
             f.write(f"{speed},{yaw}\n")
             (vehicles / f"x_000000_{i:06d}_vehicle.json").write_text(json.dumps({"speed": speed, "yawRate": yaw}))
-    base = {"input": str(frames), "checkpoint": str(ckpt), "video": False, "progress": False, "action_dt": 3 / 17}
+    base = {"input": str(frames), "checkpoint": str(ckpt), "video": False, "progress": False, "action_dt": 3 / 17,
+            "context_step_s": "every_frame"}
     for actions in (table, vehicles):
         report = predict({**base, "output": str(tmp_path / f"out_{actions.name}"), "actions": str(actions)})
         assert report["error"] is None and sum(f["ready"] for f in report["frames"]) == 3
@@ -490,8 +491,8 @@ def test_df3_predict_takes_actions_from_a_csv_or_a_vehicle_folder(tmp_path):
     short.write_text("speed,yawRate\n1,0\n")
     with pytest.raises(OdometryError, match="holds 1 row.*has 6 frame"):
         predict({**base, "output": str(tmp_path / "short"), "actions": str(short)})
-    with pytest.raises(ValueError, match="no frame rate; give action_dt="):
-        predict({**base, "output": str(tmp_path / "nodt"), "actions": str(table), "action_dt": None})
+    report = predict({**base, "output": str(tmp_path / "nodt"), "actions": str(table), "action_dt": None})
+    assert report["action_dt"] == pytest.approx(1 / 17)  # every frame of a folder at input_fps 17 (the default)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -154,7 +154,7 @@ def test_df3_predict_runtime_onnx_writes_the_torch_label_maps(tmp, checkpoint_di
 
     video = write_video(tmp / "shapes.mp4", moving_shapes(7))
     common = {"input": str(video), "checkpoint_dir": str(checkpoint_dir), "progress": False, "video": False,
-              "labels": True}
+              "labels": True, "context_step_s": "every_frame"}
     torch_run = predict({**common, "output": str(tmp / "pred_torch"), "runtime": "torch"})
     onnx_run = predict({**common, "output": str(tmp / "pred_onnx"), "runtime": "onnx"})
     assert onnx_run["stream"]["runtime"] == "onnx" and onnx_run["stream"]["onnx"] == str(exported)

@@ -251,7 +251,8 @@ def test_df3_predict_cli_writes_video_and_stream_json(tmp, video, checkpoint_dir
     out = tmp / "pred"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run([str(BIN / "df3-predict"), f"input={video}", f"checkpoint_dir={checkpoint_dir}",
-                           f"output={out}", "png=true", "progress=false", f"hydra.run.dir={tmp / 'pred_run'}"],
+                           f"output={out}", "png=true", "progress=false", "context_step_s=every_frame",
+                           f"hydra.run.dir={tmp / 'pred_run'}"],
                           capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr[-4000:]
     report = json.loads((out / "stream.json").read_text())
@@ -278,7 +279,8 @@ def test_predict_reject_stops_at_the_changed_frame_and_keeps_the_log(tmp, checkp
     frames[3] = cv2.resize(frames[3], (96, 48))
     for i, f in enumerate(frames):
         cv2.imwrite(str(folder / f"{i:03d}.png"), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-    common = {"input": str(folder), "checkpoint_dir": str(checkpoint_dir), "progress": False, "video": True}
+    common = {"input": str(folder), "checkpoint_dir": str(checkpoint_dir), "progress": False, "video": True,
+              "context_step_s": "every_frame"}
     with pytest.raises(FrameSizeError, match=r"frame 3 is 48x96 \(HxW\), but the stream's frames are 64x128"):
         predict({**common, "output": str(tmp / "rej"), "on_size_change": "reject"})
     log = json.loads((tmp / "rej" / "stream.json").read_text())

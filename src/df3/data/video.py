@@ -58,7 +58,8 @@ log = logging.getLogger(__name__)
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv")
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
-CITYSCAPES_STEP_S = 3 / 17  # Cityscapes' context step: stride 3 at 17 fps
+CITYSCAPES_FPS = 17.0  # Cityscapes' frame rate; the synthetic world runs at it too
+CITYSCAPES_STEP_S = 3 / CITYSCAPES_FPS  # Cityscapes' context step: stride 3 at 17 fps
 INDEX_VERSION = 1
 SPLIT_FILE = "split.json"
 SEQUENCE = "000000"  # one source is one continuous run: frame ids count through it (like a long Cityscapes city)
@@ -77,6 +78,14 @@ def nearest_frames(times: np.ndarray, wanted: Sequence[float] | np.ndarray) -> n
     right = np.clip(np.searchsorted(times, wanted, side="left"), 1, len(times) - 1)
     left = right - 1
     return np.where(wanted - times[left] <= times[right] - wanted, left, right).astype(np.int64)
+
+
+def run_context_step_s(data: dict) -> float:
+    """Seconds between the context frames a run trained on, from its ``data`` config: ``data.context_step_s`` for
+    data=video, else ``data.eval_stride`` frames at 17 fps (Cityscapes and the synthetic world)."""
+    if data.get("source") == "video":
+        return float(data.get("context_step_s") or CITYSCAPES_STEP_S)
+    return int(data.get("eval_stride") or 3) / CITYSCAPES_FPS
 
 
 def stride_seconds(stride: float, context_step_s: float, eval_stride: int) -> float:
