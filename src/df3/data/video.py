@@ -53,12 +53,13 @@ from df3.data.cityscapes import (
     read_image,
 )
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD, ClipTransform
+from df3.data.vehicle import FPS
 
 log = logging.getLogger(__name__)
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv")
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg")
-CITYSCAPES_FPS = 17.0  # Cityscapes' frame rate; the synthetic world runs at it too
+CITYSCAPES_FPS = FPS  # df3.data.vehicle's: Cityscapes' frame rate, the synthetic world's too
 CITYSCAPES_STEP_S = 3 / CITYSCAPES_FPS  # Cityscapes' context step: stride 3 at 17 fps
 INDEX_VERSION = 1
 SPLIT_FILE = "split.json"
