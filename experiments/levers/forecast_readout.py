@@ -1,4 +1,4 @@
-"""Lever "a read-out trained on forecast-like features" (issue 28, docs/results.md): a copy of the stage-1 task
+"""Lever "a read-out trained on forecast-like features" (docs/results.md): a copy of the stage-1 task
 queries fine-tuned on the forecaster's own t+1 forecasts of training clips against the forecast frame's label (the
 world labels every frame), the forecaster and backbone frozen. Prints the paper's rows (stage 1 read-out, trained on
 true features only) and the tuned read-out's, with the paired bootstrap interval of the difference.

@@ -1,4 +1,4 @@
-"""Lever "a forecast that commits to real tokens" (issue 28, docs/results.md): DF³'s t+1 forecast with each patch
+"""Lever "a forecast that commits to real tokens" (docs/results.md): DF³'s t+1 forecast with each patch
 cell replaced by the f_T token within (2R+1)^2 cells most cosine-similar to it (hard, R = 1, 2, 3), or their
 softmax blend at a temperature (soft). Rows t+1 on the checkpoint's val split, gap closed with its bootstrap interval.
 

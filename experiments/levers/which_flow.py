@@ -1,4 +1,4 @@
-"""Which link limits DF³ at t+1 (issue 28, docs/results.md): the same forecaster with its warp branch's flow
+"""Which link limits DF³ at t+1 (docs/results.md): the same forecaster with its warp branch's flow
 replaced by a given one (the world's exact motion, the camera's motion only, a DIS optical flow of the last two
 frames), f_T warped by the exact motion, by the exact motion of the previous step (constant velocity) and by DIS;
 and the mean end-point error (in patches) of each flow against the exact motion, on all cells and on the cells of
