@@ -11,8 +11,8 @@ import sys
 import time
 
 import torch
-
 from common import METRICS, confusions, load, report, val_short
+
 from df3.data.windows import label_windows
 from df3.eval.metrics import bootstrap_difference
 from df3.lit.common import build_datamodule

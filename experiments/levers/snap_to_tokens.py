@@ -9,7 +9,6 @@ import sys
 
 import torch
 import torch.nn.functional as F
-
 from common import confusions, load, report, val_short
 
 torch.set_num_threads(1)

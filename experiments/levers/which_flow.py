@@ -10,8 +10,8 @@ moving objects (where the exact motion differs from the camera's by more than a 
 import sys
 
 import torch
-
 from common import confusions, load, report, val_short
+
 from df3.data import synthetic
 from df3.eval.ceiling import cell_flows, snippet_index
 from df3.fusion.pixel_flow import dis_cell_flow  # model.pixel_flow's prior, untrained here
