@@ -79,8 +79,7 @@ def test_bad_settings_are_named(tmp_path, overrides, match):
 
 def test_the_stream_forecasts_with_the_prior_as_evaluation_does(tmp_path):
     """StreamingForecaster computes the prior from its last two frames, as the training and evaluation loops do from
-    a clip's; the exported step does not take it and says so."""
-    from df3.deploy.export import ExportError, check_exportable
+    a clip's; the exported step takes it as an input, which OnnxStream computes (NumPy and OpenCV) as torch does."""
     from df3.deploy.stream import StreamingForecaster
 
     cfg = plain(compose_train(["stage=forecasting", "experiment=demo", *TINY, "fusion=warp_xcorr",
@@ -101,8 +100,21 @@ def test_the_stream_forecasts_with_the_prior_as_evaluation_does(tmp_path):
     assert torch.allclose(results[-1].forecasts[1], expected[:, 0], atol=1e-5)
     assert torch.allclose(results[-1].forecasts[3], expected[:, 2], atol=1e-5)
     assert not torch.allclose(results[-1].forecasts[3], without[:, 2], atol=1e-4)
-    with pytest.raises(ExportError, match="model.pixel_flow"):
-        check_exportable(stream)
+
+    # the exported step takes the prior as an input; the runner computes it from its own last two frames
+    from df3.deploy.export import LOGITS_RTOL, export_step, torch_logits
+    from df3.deploy.onnx_runner import OnnxStream
+
+    meta = export_step(stream, tmp_path / "prior.onnx")
+    assert meta["pixel_flow"] == "dis" and "prior" in meta["inputs"]
+    runner = OnnxStream(tmp_path / "prior.onnx", threads=1)
+    stream.reset()
+    for image in [*images, texture(96, 160, 4)[18:82, 14:142]]:
+        a, b = stream.push(image), runner.push(image)
+        ref = torch_logits(stream, a).numpy()
+        got = np.stack([b.logits, *b.forecast_logits.values()])
+        assert np.linalg.norm(got - ref) / np.linalg.norm(ref) < LOGITS_RTOL
+    assert b.ready and set(b.forecasts) == {1, 3}
 
 
 def _segmenter(cfg: dict, backbone):

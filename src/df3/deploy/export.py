@@ -80,6 +80,7 @@ class StreamStep(nn.Module):
         self.num_context = stream.num_context
         self.frame_mode = self.forecaster.context_attention == "frame"
         self.conditioned = is_conditioned(self.forecaster)
+        self.pixel_flow = getattr(self.forecaster, "pixel_flow", None)  # the prior is an input (OpenCV, not a graph op)
         # normalize()'s float32 arithmetic exactly: x * (1 / (255 std)) - mean / std, per channel
         mean, std = stream.mean, stream.std
         self.register_buffer("scale", torch.tensor([np.float32(1.0 / (255.0 * s)) for s in std]).view(3, 1, 1),
@@ -120,15 +121,19 @@ class StreamStep(nn.Module):
     def forward(self, frame: torch.Tensor, tokens: torch.Tensor, *rest: torch.Tensor):
         # frame: [H, W, 3] uint8 at image_size; tokens: [T, nw, N, C]; rest: kv [T, L2, 2, nw, H, N, D] (frame mode),
         # count [] int64, action [steps, A] (conditioned) -> labels [S, H, W] uint8, logits [S, K, H, W],
-        # features [S, nw, N, C] (S = 1 + len(horizons): t, then each horizon), tokens, kv, count
+        # features [S, nw, N, C] (S = 1 + len(horizons): t, then each horizon), tokens, kv, count;
+        # prior [nw, hw, 2] (model.pixel_flow): the warp branch's prior of the previous frame and this one
         rest = list(rest)
         kv = rest.pop(0) if self.frame_mode else None
         count = rest.pop(0)
+        prior = rest.pop(0) if self.pixel_flow else None
         action = rest.pop(0) if self.conditioned else None
         new = self.encode_frame(frame)  # [nw, N, C]
         state = self.forecaster.stream_push(self._unstack(tokens, kv), new)
         steps, nw = self.horizons[-1], new.shape[0]
         extra = {} if action is None else {"actions": action.expand(nw, -1, -1)}  # [steps, A] -> [nw, steps, A]
+        if prior is not None:
+            extra["known_flows"] = prior[:, None].expand(-1, steps, -1, -1)  # held for every step, as in training
         rolled = self.forecaster.rollout_stream(state, steps, **extra)  # [nw, steps, N, C]
         sets = [new, *(rolled[:, h - 1] for h in self.horizons)]
         labels, logits = self.read_out(sets)
@@ -153,10 +158,16 @@ class StreamStep(nn.Module):
         """(frame, *state, [action]) to trace with: a zero frame and the empty state."""
         frame = torch.zeros(*self.image_size, 3, dtype=torch.uint8) if frame is None else frame
         extra = (torch.zeros(self.horizons[-1], ACTION_DIM),) if self.conditioned else ()
-        return (frame, *self.empty_state().values(), *extra)
+        prior = (torch.zeros(self.prior_shape()),) if self.pixel_flow else ()
+        return (frame, *self.empty_state().values(), *prior, *extra)
+
+    def prior_shape(self) -> tuple[int, int, int]:
+        """``model.pixel_flow``'s input: [nw, hw, 2]."""
+        return (self.layout.num_windows, self.forecaster.grid[0] * self.forecaster.grid[1], 2)
 
     def input_names(self) -> list[str]:
-        return ["frame", *self.state_shapes(), *(["action"] if self.conditioned else [])]
+        return ["frame", *self.state_shapes(), *(["prior"] if self.pixel_flow else []),
+                *(["action"] if self.conditioned else [])]
 
     def output_names(self) -> list[str]:
         return [*OUTPUT_NAMES, *(f"new_{n}" for n in self.state_shapes())]
@@ -172,6 +183,8 @@ class StreamStep(nn.Module):
             "rollout_warp": self.forecaster.rollout_warp, "fusion": self.forecaster.fusion.name,
             "flow_prior": bool(getattr(self.forecaster.fusion, "flow_from_xcorr", False)),
             "num_classes": seg.num_classes, "action_conditioned": self.conditioned,
+            "pixel_flow": self.pixel_flow, "patch_size": self.backbone.patch_size,
+            "window_origins": [list(o) for o in self.layout.origins],
             "action_shape": [self.horizons[-1], ACTION_DIM] if self.conditioned else None,
             "action_names": list(ACTION_NAMES) if self.conditioned else None,
             "inputs": self.input_names(), "outputs": self.output_names(),
@@ -287,10 +300,6 @@ def check_exportable(stream: StreamingForecaster) -> None:
         raise ExportError(f"dtype={stream.autocast_dtype}: the ONNX step is exported in float32 (give dtype=float32)")
     if stream.device.type != "cpu":
         raise ExportError(f"device={stream.device}: export on the CPU (the artifact runs on any onnxruntime provider)")
-    if getattr(stream.forecaster, "pixel_flow", None):
-        raise ExportError(f"model.pixel_flow={stream.forecaster.pixel_flow!r}: the prior is OpenCV's optical flow, "
-                          "computed outside the graph, which the exported step does not take yet; stream such a "
-                          "checkpoint in torch (df3-predict runtime=torch)")
     if stream.hooks:
         raise ExportError("planner hooks run in Python on each result: attach them to the runner's results instead")
 

@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from df3.utils.motion import motion_cells  # NumPy only at import (OpenCV when called): the runner stays torch-free
+
 ARTIFACT_VERSION = 1  # df3.deploy.export.ARTIFACT_VERSION: the metadata and state layout this runner reads
 SIZE_CHANGE_POLICIES = ("resize", "reject")
 TIMING_KEYS = ("preprocess", "step", "postprocess", "total")
@@ -130,6 +132,9 @@ class OnnxStream:
         self.action_conditioned = bool(meta["action_conditioned"])
         self.action_shape = tuple(meta["action_shape"]) if self.action_conditioned else None
         self.state_shapes = {name: tuple(shape) for name, shape in meta["state"].items()}
+        self.pixel_flow = meta.get("pixel_flow")  # model.pixel_flow: the graph takes the prior as an input
+        self.window = tuple(meta["window"])
+        self.window_origins = [tuple(o) for o in meta.get("window_origins") or [[0, 0]]]
         self.on_size_change = on_size_change
         self.reset()
 
@@ -139,6 +144,21 @@ class OnnxStream:
                       for name, shape in self.state_shapes.items()}
         self.frame_index = 0
         self.frame_size: tuple[int, int] | None = None
+        self.previous_windows: np.ndarray | None = None  # model.pixel_flow: the last frame's luminance windows
+
+    def prior(self, frame: np.ndarray) -> np.ndarray:
+        """``model.pixel_flow``'s input [nw, hw, 2] from the previous frame's windows and this frame's (uint8 RGB at
+        ``image_size``), as ``StreamingForecaster.pixel_prior`` computes it (``df3.utils.motion.motion_cells``);
+        zeros for the first frame (the stream is warming up: its forecasts are dropped)."""
+        import cv2  # only for an export of a forecaster with the pixel-flow prior
+
+        gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+        (h, w), patch = self.window, int(self.meta["patch_size"])
+        current = np.stack([gray[y:y + h, x:x + w] for y, x in self.window_origins])  # [nw, h, w]
+        previous, self.previous_windows = self.previous_windows, current
+        if previous is None:
+            return np.zeros((len(self.window_origins), (h // patch) * (w // patch), 2), np.float32)
+        return motion_cells(previous, current, patch)
 
     @property
     def ready(self) -> bool:
@@ -184,6 +204,8 @@ class OnnxStream:
         image = self._check_size(as_rgb_uint8(frame))
         size = (int(image.shape[0]), int(image.shape[1]))
         feeds = {"frame": resize_frame(image, self.image_size), **self.state}
+        if self.pixel_flow:
+            feeds["prior"] = self.prior(feeds["frame"])
         if actions is not None:
             feeds["action"] = actions
         t1 = time.perf_counter()

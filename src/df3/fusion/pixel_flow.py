@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-import torch.nn.functional as F
+
+from df3.utils.motion import motion_cells
 
 PIXEL_FLOWS = (None, "dis")  # model.pixel_flow
 
@@ -34,24 +35,15 @@ def _gray(images: torch.Tensor, mean, std) -> np.ndarray:
 
 
 def dis_cell_flow(previous: torch.Tensor, current: torch.Tensor, patch: int, mean, std) -> torch.Tensor:
-    """The constant-velocity motion of every patch cell from two frames, in patches.
+    """``motion_cells`` of two batches of normalised frames.
 
     previous, current: [B, 3, h, w] (frames T-1 and T, normalised) -> [B, hw, 2] = (dx, dy) per cell, row-major,
     the layout of ``known_flow``.
     """
     if previous.shape != current.shape:
         raise ValueError(f"dis_cell_flow: frames of shapes {tuple(previous.shape)} and {tuple(current.shape)}")
-    h, w = current.shape[-2:]
-    if h % patch or w % patch:
-        raise ValueError(f"dis_cell_flow: frames of {h}x{w} are not a whole number of {patch}-pixel patches")
-    import cv2
-
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    prev, cur = _gray(previous, mean, std), _gray(current, mean, std)
-    backward = np.stack([dis.calc(c, p, None) for p, c in zip(prev, cur)])  # [B, h, w, 2]: T(p) ~ T-1(p + b)
-    motion = -torch.from_numpy(backward).permute(0, 3, 1, 2).to(current)  # [B, 2, h, w] pixels
-    cells = F.avg_pool2d(motion, patch) / patch  # [B, 2, h/p, w/p] patches
-    return cells.flatten(2).transpose(1, 2).contiguous()  # [B, hw, 2]
+    cells = motion_cells(_gray(previous, mean, std), _gray(current, mean, std), patch)
+    return torch.from_numpy(cells).to(current)
 
 
 def clip_pixel_flow(windows: torch.Tensor, patch: int, mean, std) -> torch.Tensor:
