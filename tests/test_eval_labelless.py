@@ -23,7 +23,7 @@ from df3.lit.build import load_forecasting
 from df3.lit.common import build_datamodule
 from df3.utils.cfg import plain
 from test_data_video import write_video
-from test_init_from import built, cfg_of, save
+from test_init_from import perturbed_stage2
 
 STEPS = {"short": 1, "mid": 3}
 TERMS = ("loss", "cos", "huber", "nce")  # what df3.losses.FeatureLoss returns
@@ -37,14 +37,7 @@ def tmp(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def checkpoint(tmp) -> Path:
     """A stage-2 checkpoint of the synthetic world at a 64x64 window, with a stage-1 segmenter."""
-    cfg = cfg_of(tmp)
-    module = built({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for p in module.forecaster.parameters():
-            if p.requires_grad:
-                p.add_(0.1 * torch.randn(p.shape, generator=g))
-    return save(module, tmp / "stage2" / "last.ckpt")
+    return perturbed_stage2(tmp)
 
 
 @pytest.fixture(scope="module")

@@ -46,6 +46,19 @@ def save(module, path: Path) -> Path:
     return path
 
 
+def perturbed_stage2(tmp: Path) -> Path:
+    """``tmp/stage2/last.ckpt``: a stage-2 checkpoint at ``cfg_of``'s settings, with a stage-1 segmenter and the
+    forecaster's trained parts moved off their init (zero-init gates and shortcuts would hide a wrong load)."""
+    cfg = cfg_of(tmp)
+    module = built({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for p in module.forecaster.parameters():
+            if p.requires_grad:
+                p.add_(0.1 * torch.randn(p.shape, generator=g))
+    return save(module, tmp / "stage2" / "last.ckpt")
+
+
 def trained_parts(module) -> dict[str, torch.Tensor]:
     return {k: v for k, v in module.forecaster.state_dict().items() if not is_backbone_key(k)}
 
@@ -58,14 +71,7 @@ def tmp(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def source(tmp) -> Path:
     """A stage-2 checkpoint of the synthetic world: forecaster perturbed, a stage-1 segmenter, global_step 7."""
-    cfg = cfg_of(tmp)
-    module = built({**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}})
-    g = torch.Generator().manual_seed(1)
-    with torch.no_grad():
-        for p in module.forecaster.parameters():
-            if p.requires_grad:
-                p.add_(0.1 * torch.randn(p.shape, generator=g))
-    path = save(module, tmp / "stage2" / "last.ckpt")
+    path = perturbed_stage2(tmp)
     ckpt = torch.load(path, weights_only=True)
     assert any(k.startswith("segmenter.") for k in ckpt["state_dict"])
     torch.save({**ckpt, "global_step": 7, "epoch": 3}, path)  # as if it had trained: the new run must not resume
