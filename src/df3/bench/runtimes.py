@@ -5,6 +5,8 @@ Every runtime runs the same function, ``df3.deploy.export.StreamStep`` (what one
 computes: normalise, windows, encode, context state, forecasts at every horizon, read-out of the frame and of each
 forecast), on the same frames, at the same thread count. Beside it, each runtime runs the *floor*, ``FloorStep``:
 one encode plus one read-out of the same frame, the least a perception loop does per frame without forecasting.
+A forecaster with ``model.pixel_flow`` gets a zero prior: the step's own work, without OpenCV's optical flow,
+which runs outside the graph in every runtime.
 
 The step costs more FLOPs than the floor (a forecast pass per horizon step, and one read-out per forecast), so
 latency is judged against FLOPs: ``overhead = step latency / (floor latency x step FLOPs / floor FLOPs)``, 1.0
@@ -30,7 +32,7 @@ import torch
 from torch import nn
 
 from df3.deploy.export import OPSET, StreamStep, _onnx_export, check_exportable, eager_passes, export_step
-from df3.deploy.stream import StreamingForecaster
+from df3.deploy.stream import StreamingForecaster, nearest_rank
 
 RUNTIMES = ("eager", "compile", "onnx")
 OVERHEAD_GOAL = 1.2  # issue 30: the fastest runtime's step within 1.2x the floor's latency per FLOP
@@ -47,11 +49,6 @@ class FloorStep(nn.Module):
     def forward(self, frame: torch.Tensor):
         # frame: [H, W, 3] uint8 -> labels [1, H, W], logits [1, K, H, W]
         return self.step.read_out([self.step.encode_frame(frame)])
-
-
-def _percentile(values: Sequence[float], q: float) -> float:
-    values = sorted(values)
-    return values[min(len(values) - 1, int(np.ceil(q * len(values))) - 1)]
 
 
 def count_flops(module: nn.Module, args: tuple) -> int:
@@ -71,8 +68,9 @@ class Runtime:
     def __init__(self, name: str, step: Callable, floor: Callable, state_names: Sequence[str], setup_s: float = 0.0):
         self.name, self._step, self._floor, self.state_names, self.setup_s = name, step, floor, state_names, setup_s
 
-    def step(self, frame: np.ndarray, state: dict[str, np.ndarray]):
-        out = self._step(frame, *state.values())
+    def step(self, frame: np.ndarray, state: dict[str, np.ndarray], extra: Sequence[np.ndarray] = ()):
+        # extra: the step's inputs after the state (model.pixel_flow's prior, an action), StreamStep's order
+        out = self._step(frame, *state.values(), *extra)
         n = len(out) - len(self.state_names)
         return out[:n], dict(zip(self.state_names, out[n:]))
 
@@ -152,6 +150,7 @@ def measure_runtimes(stream: StreamingForecaster, frames: int = 40, warmup: int 
     shape = (*stream.image_size, 3)
     frame_list = [rng.integers(0, 256, shape, dtype=np.uint8) for _ in range(warmup + frames)]
     empty = {k: v.numpy() for k, v in step.empty_state().items()}
+    extra = [t.numpy() for t in step.example_inputs()[1 + len(empty):]]  # a zero prior / action: the same work
     states = {n: dict(empty) for n in runtimes}
     step_ms = {n: [] for n in runtimes}
     floor_ms = {n: [] for n in runtimes}
@@ -161,7 +160,7 @@ def measure_runtimes(stream: StreamingForecaster, frames: int = 40, warmup: int 
         for name, rt in runtimes.items():
             ready = int(states[name]["count"]) + 1 >= T  # after this push the state holds T frames
             t0 = time.perf_counter()
-            outputs, states[name] = rt.step(frame, states[name])
+            outputs, states[name] = rt.step(frame, states[name], extra)
             t1 = time.perf_counter()
             floor_out = rt.floor(frame)
             t2 = time.perf_counter()
@@ -179,8 +178,8 @@ def measure_runtimes(stream: StreamingForecaster, frames: int = 40, warmup: int 
         med_s, med_f = statistics.median(s), statistics.median(f)
         logits = last[name][0][1]
         rows[name] = {
-            "step_ms_median": round(med_s, 3), "step_ms_p90": round(_percentile(s, 0.9), 3),
-            "floor_ms_median": round(med_f, 3), "floor_ms_p90": round(_percentile(f, 0.9), 3),
+            "step_ms_median": round(med_s, 3), "step_ms_p90": round(nearest_rank(s, 0.9), 3),
+            "floor_ms_median": round(med_f, 3), "floor_ms_p90": round(nearest_rank(f, 0.9), 3),
             "step_gflops": flops_step / 1e9, "floor_gflops": flops_floor / 1e9,
             "latency_ratio": med_s / med_f, "overhead": med_s / (med_f * ratio),
             "setup_s": round(runtimes[name].setup_s, 2), "first_call_s": round(first_call[name], 2),

@@ -365,6 +365,12 @@ class StreamingForecaster:
                 "device": str(self.device), "dtype": str(self.autocast_dtype or "float32").removeprefix("torch.")}
 
 
+def nearest_rank(values: Sequence[float], q: float) -> float:
+    """The ``q`` quantile of ``values`` by the nearest-rank rule (a value that occurred, no interpolation)."""
+    values = sorted(values)
+    return values[min(len(values) - 1, int(np.ceil(q * len(values))) - 1)]
+
+
 def latency_summary(results: Sequence[Mapping]) -> dict:
     """Median / p90 of per-frame timings (ms), over the frames that forecast (all frames if none did); the keys
     are the first record's (``TIMING_KEYS``; the ONNX runner's are df3.deploy.onnx_runner.TIMING_KEYS)."""
@@ -376,5 +382,5 @@ def latency_summary(results: Sequence[Mapping]) -> dict:
         values = sorted(r["timings"][key] for r in pool)
         if values:
             summary[f"{key}_ms_median"] = round(statistics.median(values), 3)
-            summary[f"{key}_ms_p90"] = round(values[min(len(values) - 1, int(np.ceil(0.9 * len(values))) - 1)], 3)
+            summary[f"{key}_ms_p90"] = round(nearest_rank(values, 0.9), 3)
     return summary
