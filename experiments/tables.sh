@@ -1,9 +1,9 @@
 #!/usr/bin/env bash
 # make tables: the paper's Tables II and III on the embedded default, from Hydra multiruns and df3-report.
 # Stage 2 as df3-demo trains it (experiment=demo: the synthetic world, the shipped small ViT and shipped stage 1),
-# scored at t+1 on the demo's 48 val snippets. 14 jobs:
-#   table2/  the paper's five fusions (f_T shortcut, the default) and the demo's DF³ (warp_xcorr_prior: MACF with
-#            df3's constant-velocity flow prior)                                       6 jobs
+# scored at t+1 on the demo's 48 val snippets. 15 jobs:
+#   table2/  the paper's five fusions (f_T shortcut, the default; no pixel-flow prior), MACF with df3's
+#            constant-velocity prior (warp_xcorr_prior), and the demo's DF³ (MACF + model.pixel_flow=dis)   7 jobs
 #   nce/     the demo's DF³ with loss.lambda_nce=0.5 (the paper's weight of df3's InfoNCE reading; the demo: 0)  1 job
 #   seeds/   the demo's DF³ (r = {1, 2, 4, 8}) again under seeds 1 and 2                2 jobs (spread of a row)
 #   table3/  the demo's DF³ with the radius sets scaled to the 16-cell window           5 jobs
@@ -20,12 +20,14 @@ COMMON=(experiment=demo stage=forecasting stage.feature_cache=true stage.context
 start=$(date +%s)
 sweep() { "$BIN/df3-train" -m "${COMMON[@]}" "$@"; }
 lane1() {
-  sweep fusion=concat,attn,warp,xcorr,warp_xcorr,warp_xcorr_prior hydra.sweep.dir="$D/table2" "${EXTRA[@]}"
-  sweep fusion=warp_xcorr_prior loss.lambda_nce=0.5 hydra.sweep.dir="$D/nce" "${EXTRA[@]}"
+  sweep fusion=concat,attn,warp,xcorr,warp_xcorr,warp_xcorr_prior model.pixel_flow=null \
+      hydra.sweep.dir="$D/table2/paper" "${EXTRA[@]}"
+  sweep hydra.sweep.dir="$D/table2/demo" "${EXTRA[@]}"
+  sweep loss.lambda_nce=0.5 hydra.sweep.dir="$D/nce" "${EXTRA[@]}"
 }
 lane2() {
-  sweep fusion=warp_xcorr_prior seed=1,2 hydra.sweep.dir="$D/seeds" "${EXTRA[@]}"
-  sweep fusion=warp_xcorr_prior 'fusion.radii=[1],[1,2],[1,2,3],[1,2,3,5],[1,2,3,5,8]' hydra.sweep.dir="$D/table3" "${EXTRA[@]}"
+  sweep seed=1,2 hydra.sweep.dir="$D/seeds" "${EXTRA[@]}"
+  sweep 'fusion.radii=[1],[1,2],[1,2,3],[1,2,3,5],[1,2,3,5,8]' hydra.sweep.dir="$D/table3" "${EXTRA[@]}"
 }
 EXTRA=("$@")
 if [ "$LANES" -ge 2 ]; then

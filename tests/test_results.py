@@ -56,3 +56,10 @@ def test_a_row_run_under_several_seeds_is_averaged_and_shows_its_spread():
     assert [r[:3] for r in report_tables(demo)["table2_fusion"][1]] == [["warp_xcorr", "yes", "0.5"],
                                                                       [label, "yes", "0"]]
     assert [r[1] for r in report_tables(demo)["table1_main"][1]] == [label, label, "warp_xcorr"]
+
+
+def test_the_pixel_flow_prior_is_its_own_row():
+    runs = [_run("warp_xcorr", 60.0, nce=0.0), _run("warp_xcorr", 63.0, nce=0.0)]
+    runs[1]["config"]["model"] = {"pixel_flow": "dis"}
+    assert [r[:4] for r in report_tables(runs)["table2_fusion"][1]] == [
+        ["warp_xcorr", "yes", "0", 60.0], ["warp_xcorr + pixel-flow prior", "yes", "0", 63.0]]

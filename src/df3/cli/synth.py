@@ -5,6 +5,8 @@
     df3-synth bench=true            # also print dataloader samples/s for forecasting batches
     df3-synth counterfactual=true   # also the counterfactual set: every val snippet driven as logged, braking to a
                                     # stop and at twice the speed after its context (<root>/counterfactual/)
+    df3-synth format=video [fps=17] [crf=17]   # the same world as mp4 videos for data=video, seen at fps
+                                    # (root default data/<world folder>-video<fps>; df3.data.synthetic.video)
 
 Every run prints the world's statistics in patch units (patch_size: the backbone's patch, 8 for the shipped
 small ViT; 16 on the paper's DINOv3 at 768x768 windows): per-cell displacement per context step of the static
@@ -32,9 +34,12 @@ from df3.data.synthetic import (
     world_dir_name,
     write_counterfactuals,
 )
+from df3.data.synthetic.video import video_dir_name, write_videos
+from df3.data.vehicle import FPS
 
 DATA_DIR = "data"  # the default root is data/<world_dir_name(config)>, where df3-train's data=synthetic looks
-CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride", "counterfactual"}
+CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride", "counterfactual", "format", "fps", "crf"}
+FORMATS = ("png", "video")
 
 
 def _yaml_defaults() -> dict:
@@ -54,13 +59,21 @@ def parse(argv: Sequence[str]) -> tuple[SyntheticCityConfig, dict]:
         raise SystemExit(f"df3-synth: arguments must be key=value, got {bad}; see `df3-synth --help`")
     overrides = OmegaConf.from_dotlist(list(argv))
     options = {"root": None, "bench": False, "stats_only": False, "patch_size": 8, "context_stride": 3,
-               "counterfactual": False}
+               "counterfactual": False, "format": "png", "fps": float(FPS), "crf": 17}
     for key in CLI_KEYS & set(overrides):
         options[key] = overrides.pop(key)
+    if options["format"] not in FORMATS:
+        raise SystemExit(f"df3-synth: format={options['format']!r}; expected one of {list(FORMATS)}")
+    if options["format"] == "png" and float(options["fps"]) != FPS:
+        raise SystemExit(f"df3-synth: fps={options['fps']} needs format=video; the Cityscapes-layout tree is at "
+                         f"Cityscapes' {FPS} fps")
+    if options["format"] == "video" and (options["bench"] or options["counterfactual"]):
+        raise SystemExit("df3-synth: bench=true and counterfactual=true read the PNG tree (format=png)")
     merged = OmegaConf.merge(OmegaConf.create(_yaml_defaults()), overrides)
     cfg = SyntheticCityConfig.from_dict(OmegaConf.to_container(merged))
     if options["root"] is None:
-        options["root"] = f"{DATA_DIR}/{world_dir_name(cfg)}"
+        name = world_dir_name(cfg) if options["format"] == "png" else video_dir_name(cfg, float(options["fps"]))
+        options["root"] = f"{DATA_DIR}/{name}"
     return cfg, options
 
 
@@ -71,7 +84,9 @@ def main(argv: Sequence[str] | None = None) -> None:
         print("generator keys:", ", ".join(default_config().to_dict()))
         return
     cfg, options = parse(argv)
-    if not options["stats_only"]:
+    if options["format"] == "video" and not options["stats_only"]:
+        write_videos(cfg, options["root"], float(options["fps"]), int(options["crf"]), verbose=True)
+    elif not options["stats_only"]:
         root = generate(cfg, options["root"], verbose=True)
         if options["counterfactual"]:
             write_counterfactuals(cfg, root, stride=int(options["context_stride"]), verbose=True)

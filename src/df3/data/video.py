@@ -63,6 +63,7 @@ CITYSCAPES_FPS = FPS  # df3.data.vehicle's: Cityscapes' frame rate, the syntheti
 CITYSCAPES_STEP_S = 3 / CITYSCAPES_FPS  # Cityscapes' context step: stride 3 at 17 fps
 INDEX_VERSION = 1
 SPLIT_FILE = "split.json"
+SCENES_SUFFIX = ".scenes.json"  # beside video X.mp4: X.scenes.json = {"scenes": [[start_s, end_s], ...]}
 SEQUENCE = "000000"  # one source is one continuous run: frame ids count through it (like a long Cityscapes city)
 MODES = ("forecasting", "eval")
 
@@ -128,6 +129,7 @@ class VideoIndex:
     pts: np.ndarray | None = None  # [F] int64, the stream's time base (video)
     keyframes: np.ndarray | None = None  # [F] bool (video)
     files: tuple[str, ...] | None = None  # frame file names, sorted (frames)
+    scenes: tuple[tuple[float, float], ...] | None = None  # spans (s) a clip stays within (SCENES_SUFFIX); None: all
 
     @property
     def duration(self) -> float:
@@ -298,7 +300,28 @@ def index_source(path: Path, root: Path, index_dir: Path, frames_fps: float) -> 
     keyframes = np.zeros(len(pts), bool)
     keyframes[record["keyframes"]] = True
     times = (pts - pts[0]).astype(np.float64) * float(time_base)
-    return VideoIndex(name, path, "video", times, record["height"], record["width"], pts=pts, keyframes=keyframes)
+    return VideoIndex(name, path, "video", times, record["height"], record["width"], pts=pts, keyframes=keyframes,
+                      scenes=read_scenes(path))
+
+
+def read_scenes(path: Path) -> tuple[tuple[float, float], ...] | None:
+    """The scenes of video ``path`` from ``<stem>.scenes.json`` beside it (None without one): the spans, in
+    seconds from its first frame, that a clip stays within, so that no clip spans a cut (an edited video, or
+    recordings joined into one file). Raises DatasetError naming the file when it is not such a list."""
+    sidecar = path.with_name(path.stem + SCENES_SUFFIX)
+    if not path.is_file() or not sidecar.is_file():
+        return None
+    try:
+        spans = json.loads(sidecar.read_text())["scenes"]
+        scenes = tuple((float(a), float(b)) for a, b in spans)
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise DatasetError(f"{sidecar}: expected {{\"scenes\": [[start_s, end_s], ...]}} ({err.__class__.__name__}: "
+                           f"{err})") from err
+    bad = [s for s in scenes if not 0 <= s[0] < s[1]]
+    if not scenes or bad:
+        raise DatasetError(f"{sidecar}: expected one or more scenes [start_s, end_s] with 0 <= start_s < end_s; got "
+                           f"{bad[0] if bad else 'none'}")
+    return scenes
 
 
 def _write_json(path: Path, value: dict) -> None:
@@ -509,8 +532,9 @@ class VideoReader:
 class VideoClips(Dataset):
     """Unlabeled forecasting clips of indexed sources, in the Cityscapes reader's item layout.
 
-    Each source is cut into segments of about one Cityscapes snippet (29 protocol strides, 29/17 s by default;
-    at least the longest clip): one item per segment, like one Cityscapes snippet.
+    Each source (each of its scenes, ``read_scenes``) is cut into segments of about one Cityscapes snippet (29
+    protocol strides, 29/17 s by default; at least the longest clip): one item per segment, like one Cityscapes
+    snippet. A scene shorter than the longest clip gives none.
 
     - ``forecasting``: T context + K target frames, a stride drawn from ``train_strides`` (read in seconds,
       ``stride_seconds``) and a random start inside the segment.
@@ -570,9 +594,15 @@ class VideoClips(Dataset):
             if source.duration < longest:
                 raise DatasetError(f"{source.path}: {source.duration:.2f} s, shorter than one clip ({longest:.2f} s); "
                                    "index_videos leaves such sources out")
-            count = max(1, int(source.duration // segment))
-            edges = np.linspace(0.0, source.duration, count + 1)
-            self.segments += [(i, float(a), float(b)) for a, b in zip(edges[:-1], edges[1:])]
+            scenes = [(a, min(b, source.duration)) for a, b in (source.scenes or [(0.0, source.duration)])]
+            scenes = [(a, b) for a, b in scenes if b - a >= longest - 1e-9]  # a shorter scene gives no clip
+            if not scenes:
+                raise DatasetError(f"{source.path}: no scene of its {SCENES_SUFFIX} is as long as one clip "
+                                   f"({longest:.2f} s)")
+            for a, b in scenes:
+                count = max(1, int((b - a) // segment))
+                edges = np.linspace(a, b, count + 1)
+                self.segments += [(i, float(s), float(e)) for s, e in zip(edges[:-1], edges[1:])]
 
     def __len__(self) -> int:
         return len(self.segments)

@@ -195,12 +195,17 @@ def _over_seeds(rows: Sequence[Mapping]) -> list:
 
 
 PRIOR = "+ constant-velocity prior"  # fusion.flow_from_xcorr=true (fusion=warp_xcorr_prior), df3's extension
+PIXEL_PRIOR = "+ pixel-flow prior"  # model.pixel_flow=dis (df3.fusion.pixel_flow), df3's extension
 
 
 def _fusion_label(run: Mapping) -> str:
-    """A run's fusion as a table row names it: the fusion name, and the constant-velocity prior when it has it."""
+    """A run's fusion as a table row names it: the fusion name, and the flow priors (df3's extensions) it has."""
     name = _cfg(run, "fusion", "name", default="") or ""
-    return f"{name} {PRIOR}" if name and _cfg(run, "fusion", "flow_from_xcorr", default=False) else name
+    if name and _cfg(run, "fusion", "flow_from_xcorr", default=False):
+        name = f"{name} {PRIOR}"
+    if name and _cfg(run, "model", "pixel_flow"):
+        name = f"{name} {PIXEL_PRIOR}"
+    return name
 
 
 def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[list]]]:
@@ -227,7 +232,7 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
     # λ_nce of the radius sweep.
     # Runs of one row under other seeds are averaged, and the row says how many and how far apart they were (the
     # spread a ranking must beat).
-    order = ["concat", "attn", "warp", "xcorr", "warp_xcorr", f"warp_xcorr {PRIOR}"]
+    order = ["concat", "attn", "warp", "xcorr", "warp_xcorr", f"warp_xcorr {PRIOR}", f"warp_xcorr {PIXEL_PRIOR}"]
     t2: dict[tuple, list[Mapping]] = {}
     for run in ok:
         base, name, row = _cfg(run, "fusion", "name"), _fusion_label(run), _row(run, "df3", "short")

@@ -4,7 +4,10 @@
 defaults:
   - /experiment/demo
   - override /model: df3_actions
+  - override /fusion: warp_xcorr_prior  # the action's ego flow is the warp's prior; the pixel-flow prior is not used
 
+model:
+  pixel_flow: null  # the pixel-flow prior is the last context step's; the action extension predicts its own
 data:
   actions: true
   target_strides: [2, 3, 4]  # the forecast step's stride drawn apart from the context's: the action tells what the context cannot

@@ -4,13 +4,14 @@
 defaults:
   - override /backbone: tiny
   - override /data: synthetic
-  - override /fusion: warp_xcorr_prior   # MACF with df3's constant-velocity flow prior (docs/forecaster.md)
+  - override /fusion: warp_xcorr   # MACF, the paper's fusion; its warp branch starts from the pixel-flow prior below
 
 seed: 0
 schedule:
   segmentation: {epochs: 90, lr: 1.0e-3, val_every: 90}
   forecasting: {epochs: 60, lr: 1.0e-3, val_every: 60}   # 6 batches per epoch: 360 steps
 model:
+  pixel_flow: dis           # the warp branch's prior: optical flow of frames T-1 -> T per cell (df3's extension)
   context_attention: frame  # each context frame attends within itself: cheaper than joint (docs/forecaster.md)
   rollout_warp: anchor      # t+3: every step warps the last observed frame by the composed flow (df3's extension)
 loss:

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -238,3 +238,28 @@ def plan_of(cfg: SyntheticCityConfig, split: str, index: int, ego_speed: np.ndar
         raise ValueError(f"ego_speed must have {SNIPPET_LENGTH} values (m/frame), got shape {speed.shape}")
     camera_z = np.concatenate([[0.0], np.cumsum(speed[:-1])])
     return SnippetPlan(camera_z, speed, street, objects)
+
+
+def frame_times(fps: float, world_fps: float) -> np.ndarray:
+    """The world frames (units of 1 / ``world_fps`` s) a snippet rendered at ``fps`` shows: k * world_fps / fps
+    from 0 up to the snippet's last frame. At ``fps == world_fps``: 0, 1, ..., SNIPPET_LENGTH - 1."""
+    if not fps > 0:
+        raise ValueError(f"fps={fps}: expected a positive frame rate")
+    count = int(np.floor((SNIPPET_LENGTH - 1) * fps / world_fps + 1e-9)) + 1
+    return np.arange(count, dtype=np.float64) * (world_fps / fps)
+
+
+def resample(plan: SnippetPlan, times: np.ndarray) -> SnippetPlan:
+    """The plan seen at ``times`` (world frames, fractional; ``frame_times``): positions linearly interpolated
+    between the world's frames (each frame's motion is constant within it), ego_speed in metres per new frame."""
+    grid = np.arange(SNIPPET_LENGTH, dtype=np.float64)
+    step = float(times[1] - times[0]) if len(times) > 1 else 1.0
+
+    def at(values: np.ndarray) -> np.ndarray:
+        return np.interp(times, grid, values)
+
+    def moved(b: Billboard) -> Billboard:
+        return replace(b, x=at(b.x), z=at(b.z))
+
+    street = replace(plan.street, statics=[moved(b) for b in plan.street.statics])
+    return SnippetPlan(at(plan.camera_z), at(plan.ego_speed) * step, street, [moved(b) for b in plan.objects])
