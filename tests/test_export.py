@@ -1,9 +1,9 @@
 """df3-export: the streaming step as ONNX, run by onnxruntime without torch, against the torch stream.
 
-One tiny model in the demo's configuration (fusion=warp_xcorr_prior, context_attention=frame, rollout_warp=anchor;
-horizons 1 and 3) on three overlapping windows, with a backbone whose blocks mix tokens and trained parts perturbed
-away from their initial values (zero-init gates and shortcuts would hide a wrong graph), is exported once by the
-console script and shared.
+One tiny model in the demo's configuration (fusion=warp_xcorr with model.pixel_flow=dis, context_attention=frame,
+rollout_warp=anchor; horizons 1 and 3) on three overlapping windows, with a backbone whose blocks mix tokens and
+trained parts perturbed away from their initial values (zero-init gates and shortcuts would hide a wrong graph), is
+exported once by the console script and shared.
 """
 
 from __future__ import annotations
@@ -176,7 +176,8 @@ def test_df3_predict_runtime_onnx_writes_the_torch_label_maps(tmp, checkpoint_di
 def test_an_action_conditioned_forecaster_exports_with_the_action_as_an_input(tmp):
     torch.manual_seed(0)
     # radii 1, 2: a shorter trace; the ego flow enters the warp branch, which the radii do not change
-    cfg = demo_cfg(tmp, "model=df3_actions", "data.actions=true", "backbone.checkpoint=null", "fusion.radii=[1,2]")
+    cfg = demo_cfg(tmp, "model=df3_actions", "model.pixel_flow=null", "data.actions=true", "backbone.checkpoint=null",
+                   "fusion.radii=[1,2]")
     stream = StreamingForecaster.from_config(cfg)
     mixing(stream.backbone)
     perturb(stream.forecaster, stream.segmenter, scale=0.2)  # the ego-flow field starts at zero
@@ -233,8 +234,9 @@ def test_runtimes_time_one_step_and_its_floor(tmp, checkpoint_dir):
     stream = StreamingForecaster.from_checkpoint(checkpoint_dir)
     step = StreamStep(stream).eval()
     frame = torch.from_numpy(moving_shapes(1, size=(64, 128))[0])
-    with torch.no_grad():
-        labels, logits, *_ = step(frame, *step.empty_state().values())
+    state = step.empty_state()
+    with torch.no_grad():  # the inputs after the state: the pixel-flow prior of the demo's configuration
+        labels, logits, *_ = step(frame, *state.values(), *step.example_inputs()[1 + len(state):])
         floor_labels, floor_logits = FloorStep(step)(frame)
     assert torch.equal(floor_labels[0], labels[0]) and torch.allclose(floor_logits[0], logits[0], atol=1e-6)
 
@@ -252,3 +254,4 @@ def test_runtimes_time_one_step_and_its_floor(tmp, checkpoint_dir):
                                               rel=1e-3)
         assert f"| {name} |" in markdown(result)
     assert result["fastest"] in RUNTIMES and result["goal_met"] == (rows[result["fastest"]]["overhead"] <= 1.2)
+    assert result["pixel_prior"]["ms_median"] > 0 and "pixel-flow prior" in markdown(result)  # timed beside the step

@@ -5,8 +5,9 @@ Every runtime runs the same function, ``df3.deploy.export.StreamStep`` (what one
 computes: normalise, windows, encode, context state, forecasts at every horizon, read-out of the frame and of each
 forecast), on the same frames, at the same thread count. Beside it, each runtime runs the *floor*, ``FloorStep``:
 one encode plus one read-out of the same frame, the least a perception loop does per frame without forecasting.
-A forecaster with ``model.pixel_flow`` gets a zero prior: the step's own work, without OpenCV's optical flow,
-which runs outside the graph in every runtime.
+A forecaster with ``model.pixel_flow`` gets a zero prior in the step: its optical flow (OpenCV's DIS, outside the
+graph, the same NumPy code whatever the runtime: ``df3.utils.motion``) is timed on its own, frame by frame on the
+same frames, and a ready frame costs the step plus the prior.
 
 The step costs more FLOPs than the floor (a forecast pass per horizon step, and one read-out per forecast), so
 latency is judged against FLOPs: ``overhead = step latency / (floor latency x step FLOPs / floor FLOPs)``, 1.0
@@ -33,6 +34,7 @@ from torch import nn
 
 from df3.deploy.export import OPSET, StreamStep, _onnx_export, check_exportable, eager_passes, export_step
 from df3.deploy.stream import StreamingForecaster, nearest_rank
+from df3.utils.motion import gray_windows, motion_cells
 
 RUNTIMES = ("eager", "compile", "onnx")
 OVERHEAD_GOAL = 1.2  # issue 30: the fastest runtime's step within 1.2x the floor's latency per FLOP
@@ -156,7 +158,17 @@ def measure_runtimes(stream: StreamingForecaster, frames: int = 40, warmup: int 
     floor_ms = {n: [] for n in runtimes}
     first_call = {}
     last = {}
+    meta = step.metadata()
+    prior_ms, previous = [], None  # model.pixel_flow: the prior of this frame's windows and the last frame's
     for i, frame in enumerate(frame_list):
+        if step.pixel_flow:
+            t0 = time.perf_counter()
+            current = gray_windows(frame, meta["window"], meta["window_origins"])
+            if previous is not None:
+                motion_cells(previous, current, meta["patch_size"])
+            previous = current
+            if i >= warmup:
+                prior_ms.append(1e3 * (time.perf_counter() - t0))
         for name, rt in runtimes.items():
             ready = int(states[name]["count"]) + 1 >= T  # after this push the state holds T frames
             t0 = time.perf_counter()
@@ -187,11 +199,13 @@ def measure_runtimes(stream: StreamingForecaster, frames: int = 40, warmup: int 
                                                                                    1e-12)),
         }  # fmt: skip
     fastest = min(rows, key=lambda n: rows[n]["step_ms_median"])
+    prior = None if not prior_ms else {"ms_median": round(statistics.median(prior_ms), 3),
+                                       "ms_p90": round(nearest_rank(prior_ms, 0.9), 3)}
     return {
         "stream": stream.describe(), "threads": threads, "torch": torch.__version__, "opset": OPSET,
         "frames_timed": len(step_ms[fastest]), "warmup_frames": warmup, "flops_ratio": ratio, "runtimes": rows,
         "fastest": fastest, "overhead_goal": OVERHEAD_GOAL,
-        "goal_met": rows[fastest]["overhead"] <= OVERHEAD_GOAL,
+        "goal_met": rows[fastest]["overhead"] <= OVERHEAD_GOAL, "pixel_prior": prior,
     }
 
 
@@ -210,4 +224,9 @@ def markdown(result: dict) -> str:
                   f"GFLOPs (ratio {result['flops_ratio']:.2f}); {result['frames_timed']} ready frames timed per "
                   f"runtime, {result['threads']} thread(s). Fastest: {result['fastest']}, overhead "
                   f"{best['overhead']:.2f} (goal <= {result['overhead_goal']}: {verdict})."]
+    prior = result.get("pixel_prior")
+    if prior:
+        lines += ["", f"The pixel-flow prior (model.pixel_flow: OpenCV's DIS on the windows of the last two frames, "
+                      f"outside the graph, the same in every runtime): {prior['ms_median']:.1f} "
+                      f"({prior['ms_p90']:.1f}) ms per frame, on top of the step."]
     return "\n".join(lines)

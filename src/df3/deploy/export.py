@@ -155,7 +155,7 @@ class StreamStep(nn.Module):
         return logits.argmax(1).to(torch.uint8), logits
 
     def example_inputs(self, frame: torch.Tensor | None = None) -> tuple[torch.Tensor, ...]:
-        """(frame, *state, [action]) to trace with: a zero frame and the empty state."""
+        """(frame, *state, [prior], [action]) to trace with: a zero frame, the empty state, zero prior and action."""
         frame = torch.zeros(*self.image_size, 3, dtype=torch.uint8) if frame is None else frame
         extra = (torch.zeros(self.horizons[-1], ACTION_DIM),) if self.conditioned else ()
         prior = (torch.zeros(self.prior_shape()),) if self.pixel_flow else ()

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from df3.utils.motion import motion_cells  # NumPy only at import (OpenCV when called): the runner stays torch-free
+from df3.utils.motion import gray_windows, motion_cells  # NumPy only at import (OpenCV when called): the runner stays torch-free
 
 ARTIFACT_VERSION = 1  # df3.deploy.export.ARTIFACT_VERSION: the metadata and state layout this runner reads
 SIZE_CHANGE_POLICIES = ("resize", "reject")
@@ -150,11 +150,8 @@ class OnnxStream:
         """``model.pixel_flow``'s input [nw, hw, 2] from the previous frame's windows and this frame's (uint8 RGB at
         ``image_size``), as ``StreamingForecaster.pixel_prior`` computes it (``df3.utils.motion.motion_cells``);
         zeros for the first frame (the stream is warming up: its forecasts are dropped)."""
-        import cv2  # only for an export of a forecaster with the pixel-flow prior
-
-        gray = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
         (h, w), patch = self.window, int(self.meta["patch_size"])
-        current = np.stack([gray[y:y + h, x:x + w] for y, x in self.window_origins])  # [nw, h, w]
+        current = gray_windows(frame, self.window, self.window_origins)  # [nw, h, w]
         previous, self.previous_windows = self.previous_windows, current
         if previous is None:
             return np.zeros((len(self.window_origins), (h // patch) * (w // patch), 2), np.float32)

@@ -23,3 +23,14 @@ def motion_cells(previous: np.ndarray, current: np.ndarray, patch: int) -> np.nd
     backward = np.stack([dis.calc(c, p, None) for p, c in zip(previous, current)])  # [B, h, w, 2]: T(p) ~ T-1(p + b)
     cells = -backward.reshape(B, h // patch, patch, w // patch, patch, 2).mean((2, 4)) / patch  # [B, h/p, w/p, 2]
     return np.ascontiguousarray(cells.reshape(B, -1, 2), dtype=np.float32)
+
+
+def gray_windows(frame: np.ndarray, window, origins) -> np.ndarray:
+    """The 8-bit luminance of every window of an RGB uint8 frame [H, W, 3] -> [nw, h, w] (``window`` = (h, w),
+    ``origins`` the windows' (y, x)): what ``motion_cells`` reads, the way the ONNX runner and the speed table
+    cut a frame."""
+    import cv2
+
+    gray = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+    h, w = window
+    return np.stack([gray[y : y + h, x : x + w] for y, x in origins])
