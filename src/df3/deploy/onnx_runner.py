@@ -17,7 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from df3.utils.motion import gray_windows, motion_cells  # NumPy only at import (OpenCV when called): the runner stays torch-free
+# NumPy only at import (OpenCV when called): the runner stays torch-free
+from df3.utils.motion import gray_windows, motion_cells
 
 ARTIFACT_VERSION = 1  # df3.deploy.export.ARTIFACT_VERSION: the metadata and state layout this runner reads
 SIZE_CHANGE_POLICIES = ("resize", "reject")
