@@ -148,3 +148,25 @@ def test_df3_eval_prints_the_rows(tmp, checkpoint, videos, capsys):
 def test_another_source_needs_a_root(checkpoint):
     with pytest.raises(ValueError, match=r"data.source='video'.*give data.root"):
         load_forecasting(checkpoint, {"source": "video"})
+
+
+def test_a_forecaster_of_videos_is_scored_on_a_labelled_world(tmp, checkpoint, videos):
+    """A stage-2 run of data=video (its stored config names the videos), scored with labels on the synthetic world
+    at data.root: the world's config is read from that root's marker, and a root without one is refused."""
+    from df3.data.cityscapes import DatasetError
+    from df3.data.synthetic import SyntheticCityConfig, generate
+
+    ckpt = torch.load(checkpoint, weights_only=False)
+    cfg = ckpt["hyper_parameters"]["cfg"]
+    world = SyntheticCityConfig.from_dict({**cfg["data"]["synthetic"], "seed": 5})  # not the one stored
+    root = generate(world, tmp / "labelled_world")
+    cfg["data"] = {**cfg["data"], **data_of(videos), "synthetic": None}  # as a data=video run stores it
+    torch.save(ckpt, tmp / "video_run.ckpt")
+    module, run_cfg = load_forecasting(tmp / "video_run.ckpt", {"source": "synthetic", "root": str(root)})
+    assert run_cfg["data"]["synthetic"] == world.to_dict() and run_cfg["data"]["root"] == str(root)
+    dm = build_datamodule(run_cfg, module.backbone)
+    dm.prepare_data()  # the world is there: nothing is written
+    dm.setup("validate")
+    assert len(dm.val_dataloader()[0].dataset) == world.num_sequences["val"]
+    with pytest.raises(DatasetError, match="holds no synthetic world"):
+        load_forecasting(tmp / "video_run.ckpt", {"source": "synthetic", "root": str(videos)})

@@ -22,7 +22,7 @@ import torch
 from hydra.errors import InstantiationException
 
 from df3.baselines.foresight import FeaturePCA, ForesightForecaster, resolve_layers
-from df3.data.synthetic import SyntheticCityConfig, world_dir_name
+from df3.data.synthetic import SyntheticCityConfig, world_at, world_dir_name
 from df3.lit.checkpoint import forecaster_from_checkpoint, head_from_checkpoint, load_run, segmenter_from_checkpoint
 from df3.lit.common import build_backbone, is_backbone_key, window_of
 from df3.lit.foresight import build_head
@@ -279,6 +279,10 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
         raise ValueError(f"data.source={user['source']!r}: checkpoint={str(checkpoint)!r} was trained on "
                          f"data.source={source!r} at {run_cfg['data'].get('root')!r}; give data.root=<the folder of "
                          f"the {user['source']} data> with it")
+    if user.get("source") == "synthetic" and source != "synthetic":  # e.g. a forecaster of your videos, scored on
+        # a labelled world: the world at data.root, as its marker describes it (nothing is generated)
+        user["synthetic"] = SyntheticCityConfig.from_dict({**world_at(user["root"]).to_dict(), **world}).to_dict()
+        world = {}
     if world:
         if run_cfg["data"].get("source") != "synthetic":
             raise ValueError(f"data.synthetic={world}: checkpoint={str(checkpoint)!r} was not trained on the "

@@ -49,12 +49,12 @@ from df3.data.synthetic.plan import (
     plan_of,
 )
 from df3.data.synthetic.render import SnippetRenderer, render_snippet, renderer_of
-from df3.data.synthetic.write import MARKER, ensure_synthetic, generate, snippet_location
+from df3.data.synthetic.write import MARKER, ensure_synthetic, generate, snippet_location, world_at
 
 __all__ = [
     "ALTERNATIVES", "alternative_speed", "counterfactual_root", "divergence_frame", "write_counterfactuals",
     "ANNOTATED_INDEX", "FORMAT_VERSION", "MARKER", "OBJECT_CLASSES", "SNIPPET_LENGTH", "Billboard", "Camera",
     "SnippetPlan", "SnippetRenderer", "SyntheticCityConfig", "all_sequences", "box_geometry", "default_config",
     "ensure_synthetic", "format_statistics", "generate", "motion_statistics", "plan_of", "render_snippet",
-    "renderer_of", "seen_before", "snippet_location", "true_flow", "world_dir_name", "world_id",
+    "renderer_of", "seen_before", "snippet_location", "true_flow", "world_at", "world_dir_name", "world_id",
 ]  # fmt: skip

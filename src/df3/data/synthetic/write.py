@@ -118,6 +118,18 @@ def _read_marker(root: Path) -> dict | None:
         ) from err
 
 
+def world_at(root: str | Path) -> SyntheticCityConfig:
+    """The config of the finished world at ``root``, read from its completion marker (data describing the world
+    there, checked like any config); raises DatasetError naming the root when it holds none."""
+    root = Path(root).expanduser()
+    marker = _read_marker(root)
+    if marker is None or marker.get("format") != FORMAT_VERSION:
+        found = "no synthetic world" if marker is None else f"a world of format {marker.get('format')!r}"
+        raise DatasetError(f"{root} holds {found} (expected {MARKER} of format {FORMAT_VERSION}); write one with "
+                           f"`df3-synth root={root}`")
+    return SyntheticCityConfig.from_dict(marker.get("config"))
+
+
 def _differences(old: dict, new: dict) -> list[str]:
     return [f"{k}: {old.get(k)!r} (on disk) != {new.get(k)!r} (requested)"
             for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]  # fmt: skip
