@@ -92,3 +92,16 @@ def test_a_bad_scenes_file_is_named(tmp_path, text, match):
 def test_png_format_refuses_another_frame_rate():
     with pytest.raises(SystemExit, match="needs format=video"):
         synth_main(["fps=34", "stats_only=true"])
+
+
+def test_the_video_loader_is_timed_against_the_step_it_feeds(tmp_path, capsys):
+    from df3.bench.timing import video_throughput
+
+    root = write_videos(CFG, tmp_path / "v17", fps=17)
+    result = video_throughput(root / "train", batches=2, batch_size=2, step_batches=1,
+                              overrides=["data.image_size=[64,64]"])
+    assert result["loader"]["frames"] == 5 * result["loader"]["clips"]  # T = 4 context frames + 1 target per clip
+    assert result["step"]["frames_per_step"] in (5, 10)  # one batch of 1 or 2 clips (3 snippets, batch 2)
+    assert result["loader_over_step"] == pytest.approx(result["loader"]["frames_per_s"]
+                                                       / result["step"]["frames_per_s"])
+    assert "the loader yields" in capsys.readouterr().out

@@ -1,6 +1,7 @@
 """Timings of df3's parts on this machine, each side by side in one process where it compares two things:
 the streaming forecaster's per-frame latency, the dataloader's throughput, and stage 2's step with and without
-the L1 feature cache. ``python -m df3.cli.timing {stream,data,cache}`` prints them."""
+the L1 feature cache, and a video loader against the step it feeds. ``python -m df3.cli.timing {stream,data,cache}``
+prints them."""
 
 from __future__ import annotations
 
@@ -62,6 +63,47 @@ def dataloader_throughput(root: str | Path, batches: int = 30, batch_size: int =
           f"{tuple(batch['target_frames'].shape)}: {seen} samples in {elapsed:.2f} s = {seen / elapsed:.1f} "
           f"samples/s (batch_size={batch_size}, num_workers={num_workers}, root={dm.root})")  # fmt: skip
     return seen / elapsed
+
+
+def video_throughput(root: str | Path, batches: int = 30, batch_size: int = 8, num_workers: int = 0,
+                     step_batches: int = 4, overrides: Sequence[str] = ()) -> dict:
+    """Frames/s a ``data=video`` forecasting loader yields from the videos under ``root`` (every source a training
+    source), against the frames/s the demo's stage-2 step consumes, uncached, on batches of the same loader: both
+    measured in this process (``step_batches=0``: the loader alone)."""
+    from df3.data.video import loader_throughput  # lazy: PyAV is needed only for data=video
+
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        cfg = plain(compose("train", overrides=["experiment=demo", "stage=forecasting", "data=video",
+                                                f"data.root={root}", "data.val_fraction=0", "stage.val_sets=[]",
+                                                f"data.batch_size={batch_size}", f"data.num_workers={num_workers}",
+                                                "paths.output_dir=.", *overrides]))
+    torch.manual_seed(0)
+    module = build_module(cfg)
+    module.log_dict = module.log = lambda *a, **k: None  # no Trainer attached
+    dm = build_datamodule(cfg, module.backbone)
+    dm.prepare_data()
+    dm.setup("fit")
+    loader = dm.train_dataloader()
+    result = {"loader": loader_throughput(loader, batches), "threads": torch.get_num_threads()}
+    if step_batches:
+        opt = torch.optim.AdamW(module.forecaster.parameters(), lr=1e-4)
+        times, frames = [], 0
+        for _, batch in zip(range(step_batches + 1), loader):
+            t = time.perf_counter()
+            loss = module.training_step(batch, 0)
+            loss.backward()
+            opt.step()
+            opt.zero_grad()
+            times.append(time.perf_counter() - t)
+            frames = batch["frames"].shape[0] * (batch["frames"].shape[1] + batch["target_frames"].shape[1])
+        step_s = statistics.median(times[1:])  # the first step is warm-up
+        result["step"] = {"step_ms": 1e3 * step_s, "frames_per_step": frames, "frames_per_s": frames / step_s}
+        ratio = result["loader"]["frames_per_s"] / result["step"]["frames_per_s"]
+        print(f"stage-2 step (experiment=demo, no caches, batch {batch_size}, {result['threads']} thread(s)): "
+              f"{1e3 * step_s:.0f} ms for {frames} frames = {frames / step_s:.1f} frames/s; the loader yields "
+              f"{ratio:.1f}x that")
+        result["loader_over_step"] = ratio
+    return result
 
 
 CACHE_VARIANTS = {"no_cache": (False, False), "cache": (True, False), "context_cache": (True, True)}

@@ -2,6 +2,7 @@
 
     python -m df3.cli.timing stream --frames 40 --threads 1 experiment=demo model.context_attention=frame
     python -m df3.cli.timing data --batches 60 --num-workers 2
+    python -m df3.cli.timing data --video data/synthetic_city-<id>-video17/train   # data=video against the step
     python -m df3.cli.timing cache --steps 20 [--out cache_timing.json] [train overrides ...]
     python -m df3.cli.timing runtimes --checkpoint outputs/demo/checkpoints --threads 1 --out runtimes.json
 """
@@ -16,7 +17,7 @@ import torch
 from hydra import compose, initialize_config_dir
 
 from df3.bench.runtimes import RUNTIMES, markdown, measure_runtimes
-from df3.bench.timing import cache_step_times, dataloader_throughput, stream_latency
+from df3.bench.timing import cache_step_times, dataloader_throughput, stream_latency, video_throughput
 from df3.config import CONF_DIR
 from df3.data.synthetic import world_dir_name
 from df3.deploy.stream import StreamingForecaster
@@ -38,6 +39,8 @@ def main(argv: list[str] | None = None) -> None:
     d.add_argument("--batches", type=int, default=30)
     d.add_argument("--batch-size", type=int, default=8)
     d.add_argument("--num-workers", type=int, default=0)
+    d.add_argument("--video", default=None, help="a folder of videos (data=video): its loader's frames/s against the "
+                                                 "frames/s the demo's stage-2 step consumes")
     c = sub.add_parser("cache", help="stage-2 step time without caches, with the L1 feature cache and with the "
                                      "context cache too (demo config)")
     c.add_argument("overrides", nargs="*", help="train config overrides on top of experiment=demo stage=forecasting")
@@ -60,6 +63,8 @@ def main(argv: list[str] | None = None) -> None:
         return runtimes(args)
     if args.what == "stream":
         print(json.dumps(stream_latency(args.overrides, args.frames, args.device, args.dtype), indent=2))
+    elif args.what == "data" and args.video:
+        video_throughput(args.video, args.batches, args.batch_size, args.num_workers)
     elif args.what == "data":
         dataloader_throughput(args.root, args.batches, args.batch_size, args.num_workers)
     else:
