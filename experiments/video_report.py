@@ -3,8 +3,8 @@ tree's val split, by training source, with each source's mean over seeds and its
 
     python experiments/video_report.py outputs/video <PNG-trained run dirs ...>
 
-A source passes when its mean lies within the PNG-trained runs' range (min to max over their seeds), in each metric
-at each horizon. Writes <dir>/report.md and prints it.
+Each source's mean is set against the PNG-trained runs' range (min to max over their seeds), in each metric at each
+horizon: "within" the range, "above" it (better), or "below" it by how much. Writes <dir>/report.md and prints it.
 """
 
 from __future__ import annotations
@@ -38,14 +38,14 @@ def main(out: Path, png_runs: list[Path]) -> str:
         cols = list(zip(*[g for _, g in values]))
         mean = [sum(c) / len(c) for c in cols]
         png = png or [(min(c), max(c)) for c in cols]
-        inside = all(lo - 1e-9 <= m <= hi + 1e-9 for m, (lo, hi) in zip(mean, png))
-        summary.append(f"| {name} | {len(values)} | " + " | ".join(f"{m:+.1f} [{min(c):+.1f}, {max(c):+.1f}]"
-                                                                 for m, c in zip(mean, cols))
-                       + f" | {'yes' if inside else 'no'} |")
+        where = ["within" if lo - 1e-9 <= m <= hi + 1e-9 else "above" if m > hi else f"below by {lo - m:.2f}"
+                 for m, (lo, hi) in zip(mean, png)]
+        summary.append(f"| {name} | {len(values)} | " + " | ".join(f"{m:+.2f} [{min(c):+.2f}, {max(c):+.2f}], {w}"
+                                                                 for m, c, w in zip(mean, cols, where)) + " |")
     text = "\n".join(["DF³ − copy-last (points) on the PNG val split, per run:", "", *lines, "",
-                      "Mean over seeds [min, max], and whether the mean lies within the PNG-trained runs' range:", "",
-                      "| trained on | seeds | " + " | ".join(HEADER) + " | within the PNG runs' range |",
-                      "|---|---|" + "---|" * (len(HEADER) + 1), *summary, ""])
+                      "Mean over seeds [min, max], and where the mean lies against the PNG-trained runs' range:", "",
+                      "| trained on | seeds | " + " | ".join(HEADER) + " |", "|---|---|" + "---|" * len(HEADER),
+                      *summary, ""])
     (out / "report.md").write_text(text)
     return text
 
