@@ -26,7 +26,7 @@ def test_family_is_deterministic_whatever_the_worker_count_and_seeds_draw_differ
     two = ensure_family(tmp_path / "two", WORLD, FAMILY, workers=2)  # spawned processes, the same bytes
     hashes = tree_hashes(one)
     assert hashes == tree_hashes(two)
-    assert len(hashes) == 2 * (2 * 2 * 2 + 1 * 1 * 1)  # an image and a label per frame
+    assert len(hashes) == 4 * (2 * 2 * 2 + 1 * 1 * 1)  # an image, a label, its disparity and its normals per frame
     images = {k: v for k, v in hashes.items() if k.startswith("leftImg8bit_sequence/train/")}
     by_world = {city: sorted(v for k, v in images.items() if f"/{city}/" in k) for city in ("world0100", "world0101")}
     assert len(set(by_world["world0100"]) | set(by_world["world0101"])) == 8  # two worlds, no frame in common

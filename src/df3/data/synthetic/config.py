@@ -9,7 +9,8 @@ from dataclasses import asdict, dataclass, field, fields
 
 from df3.utils.cfg import plain
 
-FORMAT_VERSION = 3  # 3: street furniture a patch wide, narrower street; 2: forward-driving street; 1: side-scroller
+FORMAT_VERSION = 4  # 4: depth and normals beside every label (the other files' bytes as in 3); 3: street furniture
+#   a patch wide, narrower street; 2: forward-driving street; 1: side-scroller
 OBJECT_CLASSES = ("car", "truck", "bus", "person", "rider")  # "rider" = a cyclist: rider on a bicycle
 _RANGES = ("ego_speed", "vehicle_speed", "cyclist_speed", "pedestrian_speed", "num_objects", "ego_accel",
            "object_distance")

@@ -4,7 +4,7 @@ layout, so that the backbone meets thousands of streets rather than one world's 
 Pretraining reads single frames (no snippets, no time), so a family renders only the frames it uses: for each
 world (a generator seed; every other config value is the base world's) ``snippets`` snippets of its split, and
 ``frames`` frames of each, chosen by a seeded draw. Each frame is written as an annotated frame (its image under
-``leftImg8bit_sequence/``, its labelIds under ``gtFine/``), city ``world<seed>``, sequence = the snippet's index,
+``leftImg8bit_sequence/``, its labelIds under ``gtFine/``, its depth and normals beside them), city ``world<seed>``, sequence = the snippet's index,
 frame number = its index in the snippet, so the Cityscapes reader reads it in segmentation mode.
 
 The training worlds come from the ``train`` split of ``train_worlds``; the validation frames from the ``val`` split
@@ -33,7 +33,7 @@ from df3.data.cityscapes import DatasetError, frame_name, label_name
 from df3.data.synthetic.config import FORMAT_VERSION, SyntheticCityConfig
 from df3.data.synthetic.plan import SNIPPET_LENGTH
 from df3.data.synthetic.render import renderer_of
-from df3.data.synthetic.write import _clean_leftovers, _differences, _write_png, rename_into_place
+from df3.data.synthetic.write import _clean_leftovers, _differences, _write_png, rename_into_place, write_dense
 from df3.utils.cfg import plain
 
 FAMILY_MARKER = "df3_family.json"
@@ -147,6 +147,7 @@ def write_world_frames(world: dict, seed: int, split: str, snippets: int, frames
             _write_png(images / frame_name(city, sequence, t), cv2.cvtColor(f["rgb"], cv2.COLOR_RGB2BGR),
                        cfg.png_compression)
             _write_png(labels / label_name(city, sequence, t), f["label"], cfg.png_compression)
+            write_dense(cfg, Path(root), split, city, sequence, t, f)
             written += 1
     return written
 

@@ -92,6 +92,19 @@ def ray_cast(cam: Camera, plan: SnippetPlan, t: int) -> dict[str, np.ndarray]:
                 "z": plan.camera_z[t] + depth, "side": np.where(facade, side, 0), "kind": kind}
 
 
+def surface_normals(surface: np.ndarray, side: np.ndarray) -> np.ndarray:
+    """Unit normals [H, W, 3] in the camera frame (x right, y down, z forward: OpenCV's; the camera never turns,
+    so its axes are the world's with y flipped), pointing towards the camera: the road (0, -1, 0), the facades
+    (-side, 0, 0) (the left facade faces +x), a billboard (0, 0, -1) (it faces the camera); (0, 0, 0) on the sky
+    and the hood. surface, side: the renderer's maps [H, W]."""
+    n = np.zeros((*surface.shape, 3), np.float32)
+    n[surface == GROUND] = (0.0, -1.0, 0.0)
+    facade = surface == FACADE_SURFACE
+    n[facade, 0] = -side[facade]
+    n[surface == BILLBOARD] = (0.0, 0.0, -1.0)
+    return n
+
+
 def billboards(plan: SnippetPlan) -> list[Billboard]:
     """Static billboards then objects: index i < len(statics) is static, the rest are plan.objects in order."""
     return [*plan.street.statics, *plan.objects]
@@ -275,4 +288,4 @@ def format_statistics(stats: dict) -> str:
 
 
 __all__ = ["Camera", "ray_cast", "box_geometry", "true_flow", "seen_before", "motion_statistics", "format_statistics",
-           "draw_order", "billboards", "SNIPPET_LENGTH"]  # fmt: skip
+           "draw_order", "billboards", "surface_normals", "SNIPPET_LENGTH"]  # fmt: skip

@@ -375,8 +375,9 @@ class SnippetRenderer:
         self.noise = rng
 
     def frame(self, t: int) -> dict[str, np.ndarray]:
-        """-> rgb uint8 [H, W, 3], labelIds uint8 [H, W], and the geometry at the written size: surface, depth and
-        billboard index per pixel (what df3.data.synthetic.geometry.true_flow reads)."""
+        """-> rgb uint8 [H, W, 3], labelIds uint8 [H, W], and the geometry at the written size: surface, z-depth
+        (m; inf on the sky, the road's under the hood), billboard index and facade side per pixel (what
+        df3.data.synthetic.geometry.true_flow and surface_normals read)."""
         cam, plan = self.cam, self.plan
         g = ray_cast(cam, plan, t)
         H, W = cam.size
@@ -408,7 +409,7 @@ class SnippetRenderer:
         c = s // 2
         return {"rgb": np.clip(small, 0, 255).astype(np.uint8), "label": lab[c::s, c::s].copy(),
                 "surface": g["surface"][c::s, c::s].copy(), "depth": g["depth"][c::s, c::s].copy(),
-                "billboard": billboard[c::s, c::s].copy()}
+                "billboard": billboard[c::s, c::s].copy(), "side": g["side"][c::s, c::s].copy()}
 
     @staticmethod
     def _lookup(rgb, lab, where, texture, map_x, map_y) -> None:

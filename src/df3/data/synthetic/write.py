@@ -21,15 +21,29 @@ import cv2
 import numpy as np
 
 from df3.data.cityscapes import DatasetError, frame_name, label_name
+from df3.data.depth_normals import (
+    CAMERA_DIR,
+    DISPARITY_DIR,
+    NORMALS_DIR,
+    SEQUENCE,
+    camera_name,
+    camera_record,
+    disparity_name,
+    encode_disparity,
+    encode_normals,
+    normals_name,
+    write_png,
+)
 from df3.data.synthetic.config import FORMAT_VERSION, SyntheticCityConfig
-from df3.data.synthetic.geometry import motion_statistics
+from df3.data.synthetic.geometry import HOOD, SKY, Camera, motion_statistics, surface_normals
 from df3.data.synthetic.plan import ANNOTATED_INDEX, SNIPPET_LENGTH, all_sequences, plan_of
-from df3.data.synthetic.render import render_snippet
+from df3.data.synthetic.render import renderer_of
 from df3.data.vehicle import FPS, VEHICLE_DIR, vehicle_name, vehicle_record
 
 log = logging.getLogger(__name__)
 
 MARKER = "df3_synthetic.json"
+BASELINE_M = 0.209313  # the stereo baseline the world's camera files state: Cityscapes' own
 # the vehicle keys that do not describe the camera's motion: constant (a straight street, no GPS, a mild day)
 VEHICLE_CONSTANTS = {"gpsHeading": 0.0, "gpsLatitude": 0.0, "gpsLongitude": 0.0, "outsideTemperature": 15.0}
 
@@ -64,23 +78,48 @@ def write_vehicles(cfg: SyntheticCityConfig, split: str, index: int, root: Path,
                                                                                VEHICLE_CONSTANTS))
 
 
+def write_dense(cfg: SyntheticCityConfig, root: Path, split: str, city: str, seq: str, frame: int,
+                rendered: Mapping, sequence: bool = False) -> None:
+    """A frame's exact depth and normals beside its label (df3.data.depth_normals' formats): depth as the
+    official disparity and camera files of the world's own camera (``BASELINE_M``, fx = focal x width), invalid
+    on the sky and the hood and beyond ``DEPTH_CAP_M``; normals in the pseudo-label layout. ``sequence``: the
+    ``*_sequence`` trees (every frame) rather than the annotated frame's."""
+    cam = Camera.of(cfg)
+    tail = SEQUENCE if sequence else ""
+    dirs = [root / f"{name}{tail}" / split / city for name in (DISPARITY_DIR, CAMERA_DIR, NORMALS_DIR)]
+    for d in dirs:
+        d.mkdir(parents=True, exist_ok=True)
+    surface = rendered["surface"]
+    depth = np.where(np.isin(surface, (SKY, HOOD)), np.inf, rendered["depth"])
+    write_png(dirs[0] / disparity_name(city, seq, frame), encode_disparity(depth, BASELINE_M, cam.f),
+              cfg.png_compression)  # fmt: skip
+    record = camera_record(BASELINE_M, cam.f, cam.f, cam.cx, cam.cy, cfg.camera_height)
+    (dirs[1] / camera_name(city, seq, frame)).write_text(json.dumps(record, indent=1, sort_keys=True) + "\n")
+    write_png(dirs[2] / normals_name(city, seq, frame), encode_normals(surface_normals(surface, rendered["side"])),
+              cfg.png_compression)  # fmt: skip
+
+
 def write_snippet(cfg: SyntheticCityConfig, split: str, index: int, root: Path,
                   ego_speed: np.ndarray | None = None) -> None:
-    """One snippet's frames, labels and vehicle files under ``root`` in the Cityscapes layout; ``ego_speed``
-    ([30] m/frame) drives it another way among the same objects (df3.data.synthetic.counterfactual)."""
+    """One snippet's frames, labels (with their depth and normals, ``write_dense``) and vehicle files under
+    ``root`` in the Cityscapes layout; ``ego_speed`` ([30] m/frame) drives it another way among the same objects
+    (df3.data.synthetic.counterfactual)."""
     city, seq, start = snippet_location(cfg, split, index)
     frames_dir = root / "leftImg8bit_sequence" / split / city
     labels_dir, all_labels_dir = root / "gtFine" / split / city, root / "gtFine_sequence" / split / city
     for d in (frames_dir, labels_dir) + ((all_labels_dir,) if cfg.label_all_frames else ()):
         d.mkdir(parents=True, exist_ok=True)
-    for t, (rgb, lab) in enumerate(render_snippet(cfg, split, index, ego_speed)):
-        frame = start + t
-        _write_png(frames_dir / frame_name(city, seq, frame), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+    renderer = renderer_of(cfg, split, index, ego_speed)
+    for t in range(SNIPPET_LENGTH):
+        f, frame = renderer.frame(t), start + t
+        _write_png(frames_dir / frame_name(city, seq, frame), cv2.cvtColor(f["rgb"], cv2.COLOR_RGB2BGR),
                    cfg.png_compression)  # fmt: skip
         if t == ANNOTATED_INDEX:
-            _write_png(labels_dir / label_name(city, seq, frame), lab, cfg.png_compression)
+            _write_png(labels_dir / label_name(city, seq, frame), f["label"], cfg.png_compression)
+            write_dense(cfg, root, split, city, seq, frame, f)
         if cfg.label_all_frames:
-            _write_png(all_labels_dir / label_name(city, seq, frame), lab, cfg.png_compression)
+            _write_png(all_labels_dir / label_name(city, seq, frame), f["label"], cfg.png_compression)
+            write_dense(cfg, root, split, city, seq, frame, f, sequence=True)
     write_vehicles(cfg, split, index, root, ego_speed)
 
 
