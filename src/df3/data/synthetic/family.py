@@ -1,11 +1,12 @@
 """A family of worlds for pretraining: single labelled frames drawn from many generator seeds, in the Cityscapes
 layout, so that the backbone meets thousands of streets rather than one world's 150.
 
-Pretraining reads single frames (no snippets, no time), so a family renders only the frames it uses: for each
-world (a generator seed; every other config value is the base world's) ``snippets`` snippets of its split, and
-``frames`` frames of each, chosen by a seeded draw. Each frame is written as an annotated frame (its image under
-``leftImg8bit_sequence/``, its labelIds under ``gtFine/``, its depth and normals beside them), city ``world<seed>``, sequence = the snippet's index,
-frame number = its index in the snippet, so the Cityscapes reader reads it in segmentation mode.
+Pretraining reads single frames (no snippets, no time), so a family renders only the frames it uses: for each world
+(a generator seed; every other config value is the base world's) ``snippets`` snippets of its split, and ``frames``
+frames of each, chosen by a seeded draw. Each frame is written as an annotated frame (its image under
+``leftImg8bit_sequence/``, its labelIds under ``gtFine/``, its depth and normals beside them), city ``world<seed>``,
+sequence = the snippet's index, frame number = its index in the snippet, so the Cityscapes reader reads it in
+segmentation mode.
 
 The training worlds come from the ``train`` split of ``train_worlds``; the validation frames from the ``val`` split
 of ``val_worlds``. Seeds in ``HELD_OUT`` (the demo's world, the worlds the docs and the floors score on, the worlds
