@@ -17,7 +17,8 @@ import torch.nn.functional as F
 from conftest import tiny_backbone
 from df3.actions.forecaster import ActionConditionedForecaster
 from df3.data import synthetic as S
-from df3.data.cityscapes import CityscapesSequences, DatasetError
+from df3.data.cityscapes import CityscapesSequences
+from df3.data.errors import DatasetError
 from df3.data.vehicle import (
     FPS,
     VEHICLE_KEYS,

@@ -14,9 +14,9 @@ from df3.data.cityscapes import (
     NUM_CLASSES,
     PALETTE,
     CityscapesSequences,
-    DatasetError,
     protocol_frame_ids,
 )
+from df3.data.errors import DatasetError
 from df3.data.transforms import denormalize
 
 H, W = 32, 64

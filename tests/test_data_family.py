@@ -6,8 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from df3.data.cityscapes import CityscapesSequences, DatasetError, read_image
+from df3.data.cityscapes import CityscapesSequences, read_image
 from df3.data.datamodule import DF3DataModule
+from df3.data.errors import DatasetError
 from df3.data.synthetic import SyntheticCityConfig, renderer_of
 from df3.data.synthetic.family import HELD_OUT, FrameFamilyConfig, drawn_frames, ensure_family, family_id
 

@@ -20,8 +20,8 @@ from df3.data.cityscapes import (
     MOVING_CLASS_IDS,
     TRAIN_ID_TO_LABEL_ID,
     CityscapesSequences,
-    DatasetError,
 )
+from df3.data.errors import DatasetError
 
 TINY = {"num_sequences": {"train": 4, "val": 2}, "image_size": [64, 64]}
 

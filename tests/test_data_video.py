@@ -21,8 +21,8 @@ from torch.utils.data import DataLoader
 from df3.cli.runner import train
 from df3.config import CONF_DIR
 from df3.data import video
-from df3.data.cityscapes import DatasetError
 from df3.data.datamodule import DF3DataModule, collate
+from df3.data.errors import DatasetError
 from df3.data.transforms import denormalize
 from df3.data.video import (
     SPLIT_FILE,

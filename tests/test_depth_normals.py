@@ -9,8 +9,8 @@ import json
 import cv2
 import numpy as np
 import pytest
+import torch
 
-from df3.data.cityscapes import DatasetError
 from df3.data.depth_normals import (
     DEPTH_CAP_M,
     camera_name,
@@ -26,6 +26,7 @@ from df3.data.depth_normals import (
     read_normals,
     write_png,
 )
+from df3.data.errors import DatasetError
 from df3.data.synthetic import SyntheticCityConfig, generate, renderer_of
 from df3.data.synthetic.geometry import BILLBOARD, FACADE_SURFACE, GROUND, HOOD, SKY
 from df3.data.synthetic.plan import ANNOTATED_INDEX
@@ -125,3 +126,34 @@ def test_bad_depth_and_normals_files_are_named(tmp_path):
     cv2.imwrite(str(tmp_path / "gray.png"), np.zeros((4, 4), np.uint8))
     with pytest.raises(DatasetError, match="expected 8-bit RGB"):
         read_normals(tmp_path / "gray.png")
+
+
+def test_the_reader_gives_the_labelled_frames_depth_and_normals_as_it_gives_the_label(world, tmp_path):
+    from df3.data.cityscapes import CityscapesSequences
+
+    f = renderer_of(CFG, "train", 0).frame(ANNOTATED_INDEX)
+    plain = CityscapesSequences(world, "train", "segmentation", image_size=(64, 64), augment=False,
+                                targets=("depth", "normals"))[0]
+    assert plain["depth"].shape == (64, 64) and plain["normals"].shape == (3, 64, 64)
+    sky = (plain["label"] == 10).numpy()  # trainId 10: sky
+    assert (plain["depth"].numpy()[sky] == 0).all() and (plain["normals"].numpy()[:, sky] == 0).all()
+    road = (f["surface"] == GROUND) & (f["depth"] <= DEPTH_CAP_M)
+    assert road.any() and np.allclose(plain["depth"].numpy()[road], f["depth"][road], rtol=0.02)
+    flipped = CityscapesSequences(world, "train", "segmentation", image_size=(64, 64), augment=True, flip_prob=1.0,
+                                  crop_scale=(1.0, 1.0), targets=("depth", "normals"))[0]
+    assert torch.equal(flipped["depth"], plain["depth"].flip(-1))
+    assert torch.equal(flipped["normals"][0], -plain["normals"][0].flip(-1))  # the left facade now on the right
+    assert torch.equal(flipped["normals"][1:], plain["normals"][1:].flip(-1))
+    # an annotated frame without its disparity is refused at index time, naming the file
+    import shutil
+
+    broken = tmp_path / "broken"
+    shutil.copytree(world, broken)
+    victim = annotated(broken, "disparity", disparity_name)
+    victim.unlink()
+    with pytest.raises(DatasetError, match=f"lacks {victim}"):
+        CityscapesSequences(broken, "train", "segmentation", image_size=(64, 64), targets=("depth",))
+    assert len(CityscapesSequences(broken, "train", "segmentation", image_size=(64, 64))) == 1  # no target: fine
+    write_png(victim, np.zeros((64, 64), np.uint8))  # an 8-bit disparity: named when read
+    with pytest.raises(DatasetError, match="expected a 16-bit"):
+        CityscapesSequences(broken, "train", "segmentation", image_size=(64, 64), targets=("depth",))[0]

@@ -153,7 +153,7 @@ def test_another_source_needs_a_root(checkpoint):
 def test_a_forecaster_of_videos_is_scored_on_a_labelled_world(tmp, checkpoint, videos):
     """A stage-2 run of data=video (its stored config names the videos), scored with labels on the synthetic world
     at data.root: the world's config is read from that root's marker, and a root without one is refused."""
-    from df3.data.cityscapes import DatasetError
+    from df3.data.errors import DatasetError
     from df3.data.synthetic import SyntheticCityConfig, generate
 
     ckpt = torch.load(checkpoint, weights_only=False)

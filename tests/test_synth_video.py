@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from df3.cli.synth import main as synth_main
-from df3.data.cityscapes import DatasetError
+from df3.data.errors import DatasetError
 from df3.data.synthetic import SyntheticCityConfig, plan_of, render_snippet
 from df3.data.synthetic.plan import SNIPPET_LENGTH, frame_times, resample
 from df3.data.synthetic.video import VIDEO_MARKER, snippet_frames, write_videos

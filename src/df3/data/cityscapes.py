@@ -6,6 +6,7 @@ Layout (real Cityscapes, and the synthetic world written by `df3.data.synthetic`
     {root}/gtFine/{split}/{city}/{city}_{seq:06d}_{frame:06d}_gtFine_labelIds.png   (or _labelTrainIds)
     {root}/gtFine_sequence/{split}/...                                               (optional, every frame)
     {root}/vehicle_sequence/{split}/{city}/{city}_{seq:06d}_{frame:06d}_vehicle.json (read with actions=True)
+    {root}/disparity/, camera/, depth/, normals/ {split}/{city}/...          (read with targets; df3.data.depth_normals)
 
 Each annotated frame `a` in gtFine defines one snippet, frames a-19 .. a+10, with absolute frame numbers,
 so long continuous runs (several annotated frames under one sequence number) index like any other city.
@@ -30,7 +31,24 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD, ClipTransform
+from df3.data.depth_normals import (
+    CAMERA_DIR,
+    DENSE_TARGETS,
+    DEPTH_DIR,
+    DEPTH_SOURCES,
+    DISPARITY_DIR,
+    NORMALS_DIR,
+    SEQUENCE,
+    camera_name,
+    depth_name,
+    disparity_name,
+    normals_name,
+    read_disparity_depth,
+    read_normals,
+    read_pseudo_depth,
+)
+from df3.data.errors import DatasetError
+from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD, ClipTransform, apply_to_label
 from df3.data.vehicle import FPS, VEHICLE_DIR, read_vehicle, spanned_frames, step_actions, vehicle_name
 
 log = logging.getLogger(__name__)
@@ -98,10 +116,6 @@ SNIPPET_BEFORE = 19  # the annotated frame is the 20th of a 30-frame snippet
 SNIPPET_AFTER = 10
 HORIZONS: dict[str, int] = {"short": 1, "mid": 3}  # horizon -> number of forecast steps
 MODES = ("segmentation", "forecasting", "eval")
-
-
-class DatasetError(ValueError):
-    """A dataset on disk does not match what the reader expects; the message names the file and why."""
 
 
 def protocol_frame_ids(
@@ -241,7 +255,10 @@ class CityscapesSequences(Dataset):
     `city`, `sequence`; with `actions` (forecasting and eval modes) `actions` [T - 1 + K, 2] float32: step j goes
     from frame j to frame j + 1 of context + targets (T - 1 context steps, then the K forecast steps), as
     (displacement m, heading change rad) over the frames it spans (df3.data.vehicle.aggregate); a horizontal flip
-    negates the heading change.
+    negates the heading change. With ``targets`` (some of ``DENSE_TARGETS``) the labelled frame's depth and normals
+    too, transformed as the label is (a flip negates a normal's x): ``depth`` [H, W] float32 metres (0 invalid;
+    from ``depth_source``: the official disparity + camera files, or ``depth/`` pseudo-labels) and ``normals``
+    [3, H, W] float32 (0 invalid), all 0 where ``has_label`` is False.
     """
 
     def __init__(
@@ -265,6 +282,8 @@ class CityscapesSequences(Dataset):
         num_targets: int = 1,
         native_label: bool = False,
         actions: bool = False,
+        targets: Sequence[str] = (),
+        depth_source: str = "disparity",
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown mode {mode!r}; expected one of {list(MODES)}")
@@ -318,6 +337,11 @@ class CityscapesSequences(Dataset):
                              "their own resolution cannot follow a random crop; expected augment=False")
         self.transform = ClipTransform(self.image_size, mean, std, self.augment, crop_scale, flip_prob)
         self.actions = bool(actions) and mode != "segmentation"  # one frame: no step, no action
+        unknown = sorted(set(targets) - set(DENSE_TARGETS))
+        if unknown or depth_source not in DEPTH_SOURCES:
+            raise ValueError(f"data.targets={list(targets)} / data.depth_source={depth_source!r}: expected targets "
+                             f"from {list(DENSE_TARGETS)} and a depth source from {list(DEPTH_SOURCES)}")
+        self.targets, self.depth_source = tuple(t for t in DENSE_TARGETS if t in targets), depth_source
 
         snippets = index_snippets(self.root, split)
         frames_dir = self.root / "leftImg8bit_sequence" / split
@@ -337,9 +361,17 @@ class CityscapesSequences(Dataset):
                       not in self._available[snippet.city]]  # fmt: skip
             no_vehicle = [f for f in self._action_frames(snippet) if vehicle_name(snippet.city, snippet.sequence, f)
                           not in self._vehicles[snippet.city]] if self.actions else []  # fmt: skip
-            if not absent and not no_vehicle:
+            no_dense = [p for p in self._dense_paths(snippet, snippet.annotated).values() if not p.is_file()]
+            if not absent and not no_vehicle and not no_dense:
                 self.snippets.append(snippet)
                 continue
+            if missing == "strict" and no_dense and not absent:
+                raise DatasetError(
+                    f"data.targets={list(self.targets)}, but the annotated frame {snippet.annotated:06d} of "
+                    f"{snippet.city}_{snippet.sequence} lacks {no_dense[0]}: Cityscapes ships disparity/ and camera/ "
+                    f"as packages of their own, pseudo-labels are yours to write (docs/data.md, *Depth and "
+                    f"normals*); or drop the target, or missing='skip'"
+                )
             if missing == "strict" and absent:
                 first = frames_dir / snippet.city / frame_name(snippet.city, snippet.sequence, absent[0])
                 raise DatasetError(
@@ -396,6 +428,40 @@ class CityscapesSequences(Dataset):
     def _frame_path(self, snippet: Snippet, frame: int) -> Path:
         return (self.root / "leftImg8bit_sequence" / self.split / snippet.city
                 / frame_name(snippet.city, snippet.sequence, frame))  # fmt: skip
+
+    def _dense_paths(self, snippet: Snippet, frame: int) -> dict[str, Path]:
+        """The files of ``targets`` for one labelled frame: beside gtFine for the annotated frame, in the
+        ``*_sequence`` trees for the others (df3.data.depth_normals)."""
+        tail = "" if frame == snippet.annotated else SEQUENCE
+        city, seq = snippet.city, snippet.sequence
+
+        def path(kind: str, name) -> Path:
+            return self.root / f"{kind}{tail}" / self.split / city / name(city, seq, frame)
+
+        paths = {}
+        if "depth" in self.targets and self.depth_source == "disparity":
+            paths["disparity"] = path(DISPARITY_DIR, disparity_name)
+            paths["camera"] = path(CAMERA_DIR, camera_name)
+        elif "depth" in self.targets:
+            paths["depth"] = path(DEPTH_DIR, depth_name)
+        if "normals" in self.targets:
+            paths["normals"] = path(NORMALS_DIR, normals_name)
+        return paths
+
+    def read_dense(self, snippet: Snippet, frame: int, frame_hw: tuple[int, int]) -> dict[str, np.ndarray]:
+        """``targets`` of one labelled frame at the frame's size: depth [H, W], normals [H, W, 3]."""
+        paths, out = self._dense_paths(snippet, frame), {}
+        if "disparity" in paths:
+            out["depth"] = read_disparity_depth(paths["disparity"], paths["camera"])
+        elif "depth" in paths:
+            out["depth"] = read_pseudo_depth(paths["depth"])
+        if "depth" in out and out["depth"].shape != frame_hw:
+            source = paths.get("disparity", paths.get("depth"))
+            raise DatasetError(f"depth {source} is {out['depth'].shape[0]}x{out['depth'].shape[1]} (HxW), its frame "
+                               f"{frame_hw[0]}x{frame_hw[1]}; a depth map has its frame's size")
+        if "normals" in paths:
+            out["normals"] = read_normals(paths["normals"], frame_hw)
+        return out
 
     def _label_path(self, snippet: Snippet, frame: int) -> Path | None:
         key = (snippet.city, snippet.sequence, frame)
@@ -463,12 +529,36 @@ class CityscapesSequences(Dataset):
         }
         if self.mode != "segmentation":
             item["target_frames"] = frames[len(context_ids) :]
+        if self.targets:
+            item.update(self._dense_item(snippet, target_ids[-1], label is not None, images[ids.index(
+                target_ids[-1])].shape[:2], params, tuple(label_t.shape)))
         if self.actions:
             actions = self.read_actions(snippet, context_ids + target_ids)
             if params.flip:  # the mirrored clip turns the other way
                 actions[:, 1] = -actions[:, 1]
             item["actions"] = actions
         return item
+
+    def _dense_item(self, snippet: Snippet, frame: int, labelled: bool, frame_hw: tuple[int, int],
+                    params, out_hw: tuple[int, int]) -> dict[str, torch.Tensor]:
+        """``depth`` [H, W] and ``normals`` [3, H, W] of the item's labelled frame, cropped, flipped and resized as
+        its label is (nearest neighbour; native size with ``native_label``); zeros for a frame without a label."""
+        maps = self.read_dense(snippet, frame, frame_hw) if labelled else {}
+        out = {}
+        for name in self.targets:
+            if name not in maps:
+                shape = out_hw if name == "depth" else (*out_hw, 3)
+                value = np.zeros(shape, np.float32)
+            elif self.native_label:
+                value = maps[name]
+            else:
+                value = apply_to_label(maps[name], params, self.image_size)
+            if name == "normals":
+                if params.flip:  # the mirrored scene's surfaces face the other way along x
+                    value = value * np.array([-1.0, 1.0, 1.0], np.float32)
+                value = value.transpose(2, 0, 1)
+            out[name] = torch.from_numpy(np.ascontiguousarray(value, np.float32))
+        return out
 
     def __repr__(self) -> str:
         horizon = f", horizon={self.horizon!r}" if self.horizon else ""

@@ -75,6 +75,8 @@ class DF3DataModule(L.LightningDataModule):
     ``source='video'`` reads the video files and frame folders under ``root`` (or ``videos``) with no labels: the
     ``forecasting`` train mode and the eval val sets only, a context step of ``context_step_s`` seconds, split by
     source (``val_fraction``), indexed once in ``index_dir`` (df3.data.video); the other sources ignore these keys.
+    ``targets``: items also carry the labelled frame's depth and / or normals (``depth_source``: the official
+    disparity or ``depth/`` pseudo-labels; df3.data.depth_normals).
     ``source='synthetic_family'``: single labelled frames of many worlds (``family``, df3.data.synthetic.family;
     ``synthetic`` is the base world), the ``segmentation`` train mode and val set only: what pretraining reads.
     """
@@ -114,6 +116,8 @@ class DF3DataModule(L.LightningDataModule):
         videos: Sequence[str] | None = None,
         frames_fps: float = 17.0,
         family: Mapping | FrameFamilyConfig | None = None,
+        targets: Sequence[str] = (),
+        depth_source: str = "disparity",
     ) -> None:
         super().__init__()
         if source not in DATA_SOURCES:
@@ -131,10 +135,10 @@ class DF3DataModule(L.LightningDataModule):
         unknown = [v for v in val_sets if v not in VAL_SETS]
         if unknown:
             raise ValueError(f"unknown val_sets {unknown}; expected names from {list(VAL_SETS)}")
-        if source == "video" and (train_mode != "forecasting" or "segmentation" in val_sets or actions):
+        if source == "video" and (train_mode != "forecasting" or "segmentation" in val_sets or actions or targets):
             raise ValueError(f"data=video has no labels and no odometry: train_mode forecasting, val_sets from "
-                             f"eval_short / eval_mid and actions=false only (got train_mode={train_mode!r}, "
-                             f"val_sets={val_sets}, actions={actions})")
+                             f"eval_short / eval_mid, actions=false and no targets only (got train_mode="
+                             f"{train_mode!r}, val_sets={val_sets}, actions={actions}, targets={list(targets)})")
         if source == "synthetic_family" and (train_mode != "segmentation" or set(val_sets) - {"segmentation"}):
             raise ValueError(f"data=synthetic_family holds single frames: train_mode segmentation and val_sets "
                              f"[segmentation] only (got train_mode={train_mode!r}, val_sets={val_sets})")
@@ -159,6 +163,8 @@ class DF3DataModule(L.LightningDataModule):
             "eval_stride": int(eval_stride),
             "missing": missing,
             "actions": bool(actions),
+            "targets": tuple(str(t) for t in targets),
+            "depth_source": str(depth_source),
         }
         self.augment = augment
         self.label_frames = label_frames  # train split, segmentation mode: "any" labelled frame per draw

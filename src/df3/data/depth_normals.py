@@ -31,9 +31,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from df3.data.cityscapes import DatasetError
+from df3.data.errors import DatasetError
 
 DISPARITY_DIR, CAMERA_DIR, DEPTH_DIR, NORMALS_DIR = "disparity", "camera", "depth", "normals"
+DENSE_TARGETS = ("depth", "normals")  # data.targets
+DEPTH_SOURCES = ("disparity", "pseudo")  # data.depth_source
 SEQUENCE = "_sequence"  # disparity_sequence/, camera_sequence/, normals_sequence/: every frame
 DEPTH_CAP_M = 80.0  # depth beyond is invalid: the range depth is written up to and scored in
 PSEUDO_DEPTH_SCALE = 256.0  # depth/ pseudo-labels: depth (m) = p / 256

@@ -59,8 +59,9 @@ def apply_to_image(image: np.ndarray, params: ClipParams, out_hw: tuple[int, int
 
 
 def apply_to_label(label: np.ndarray, params: ClipParams, out_hw: tuple[int, int]) -> np.ndarray:
-    """Crop, flip and resize a label map with nearest neighbour, so no id is invented."""
-    # label: [H, W] uint8 -> [out_h, out_w] uint8
+    """Crop, flip and resize a label map with nearest neighbour, so no id is invented (any per-pixel target:
+    depth [H, W] float32, normals [H, W, 3] as well; a flip mirrors positions, not the normals' own x)."""
+    # label: [H, W] uint8 (or [H, W, C] of any dtype) -> [out_h, out_w(, C)]
     y0, x0, h, w = params.box
     label = label[y0 : y0 + h, x0 : x0 + w]
     if params.flip:

@@ -48,10 +48,10 @@ from df3.data.cityscapes import (
     IGNORE_INDEX,
     SNIPPET_AFTER,
     SNIPPET_BEFORE,
-    DatasetError,
     protocol_frame_ids,
     read_image,
 )
+from df3.data.errors import DatasetError
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD, ClipTransform
 from df3.data.vehicle import FPS
 

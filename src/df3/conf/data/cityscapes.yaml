@@ -32,3 +32,5 @@ label_frames: annotated           # real Cityscapes labels only the 20th frame o
 num_targets: 1                    # forecasting training: target frames after the context (> 1 with loss.supervise=rollout)
 actions: false                    # ego actions per step from vehicle_sequence/ (Cityscapes' vehicle_sequence package):
                                   # model=df3_actions needs them
+targets: []                       # depth, normals: also the labelled frame's (docs/data.md, *Depth and normals*)
+depth_source: disparity           # disparity: official disparity + camera files; pseudo: depth/ pseudo-labels

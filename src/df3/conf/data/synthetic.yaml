@@ -29,6 +29,8 @@ label_frames: any                 # stage 1 / pretraining draw any labelled fram
 num_targets: 1                    # forecasting training: target frames after the context (> 1 with loss.supervise=rollout)
 actions: false                    # ego actions per step from vehicle_sequence/ (the world writes them):
                                   # model=df3_actions needs them
+targets: []                       # depth, normals: also the labelled frame's (docs/data.md, *Depth and normals*)
+depth_source: disparity           # disparity: official disparity + camera files; pseudo: depth/ pseudo-labels
 synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
   seed: 0
   num_sequences: {train: 48, val: 48}

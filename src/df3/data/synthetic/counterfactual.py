@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from df3.data.cityscapes import HORIZONS, DatasetError, protocol_frame_ids
+from df3.data.cityscapes import HORIZONS, protocol_frame_ids
+from df3.data.errors import DatasetError
 from df3.data.synthetic.config import SyntheticCityConfig, world_id
 from df3.data.synthetic.plan import ANNOTATED_INDEX, plan_of
 from df3.data.synthetic.write import _check_existing, _clean_leftovers, write_snippet

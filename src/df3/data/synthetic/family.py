@@ -30,7 +30,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from df3.data.cityscapes import DatasetError, frame_name, label_name
+from df3.data.cityscapes import frame_name, label_name
+from df3.data.errors import DatasetError
 from df3.data.synthetic.config import FORMAT_VERSION, SyntheticCityConfig
 from df3.data.synthetic.plan import SNIPPET_LENGTH
 from df3.data.synthetic.render import renderer_of

@@ -27,7 +27,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from df3.data.cityscapes import DatasetError
+from df3.data.errors import DatasetError
 from df3.data.synthetic.config import FORMAT_VERSION, SyntheticCityConfig, world_dir_name, world_id
 from df3.data.synthetic.plan import all_sequences, frame_times, plan_of, resample, streams
 from df3.data.synthetic.render import SnippetRenderer

@@ -20,7 +20,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from df3.data.cityscapes import DatasetError, frame_name, label_name
+from df3.data.cityscapes import frame_name, label_name
 from df3.data.depth_normals import (
     CAMERA_DIR,
     DISPARITY_DIR,
@@ -34,6 +34,7 @@ from df3.data.depth_normals import (
     normals_name,
     write_png,
 )
+from df3.data.errors import DatasetError
 from df3.data.synthetic.config import FORMAT_VERSION, SyntheticCityConfig
 from df3.data.synthetic.geometry import HOOD, SKY, Camera, motion_statistics, surface_normals
 from df3.data.synthetic.plan import ANNOTATED_INDEX, SNIPPET_LENGTH, all_sequences, plan_of
