@@ -129,7 +129,7 @@ def sample_confusions(preds: torch.Tensor, target: torch.Tensor, num_classes: in
     return torch.bincount(idx, minlength=B * num_classes**2).reshape(B, num_classes, num_classes)
 
 
-def _paired_bootstrap(statistic, S: int, draws: int, seed: int, level: float) -> dict:
+def paired_bootstrap(statistic, S: int, draws: int, seed: int, level: float) -> dict:
     """``statistic(weights)`` -> [D] on all S samples (weights [1, S] of ones) and on ``draws`` resamples of them
     with replacement (weights [draws, S]: how often each sample was drawn; one draw shared by every row the
     statistic compares) -> {"value", "low", "high", "draws", "level"}. All draws in one batched pass, no Python
@@ -172,7 +172,7 @@ def bootstrap_gap_closed(confusions: Mapping[str, torch.Tensor], method: str, me
         o, c, d = (_metric(confusions, m, weights, metric) for m in ("oracle", "copy_last", method))
         return torch.where((o - c).abs() > 1e-9, 100.0 * (d - c) / (o - c), torch.full_like(o, float("nan")))
 
-    return _paired_bootstrap(closed, confusions[method].shape[0], draws, seed, level)
+    return paired_bootstrap(closed, confusions[method].shape[0], draws, seed, level)
 
 
 def bootstrap_difference(confusions: Mapping[str, torch.Tensor], method: str, baseline: str, metric: str,
@@ -188,7 +188,7 @@ def bootstrap_difference(confusions: Mapping[str, torch.Tensor], method: str, ba
     def diff(weights: torch.Tensor) -> torch.Tensor:
         return _metric(confusions, method, weights, metric) - _metric(confusions, baseline, weights, metric)
 
-    return _paired_bootstrap(diff, confusions[method].shape[0], draws, seed, level)
+    return paired_bootstrap(diff, confusions[method].shape[0], draws, seed, level)
 
 
 def bootstrap_mean_difference(values: torch.Tensor, baseline: torch.Tensor, draws: int = 1000, seed: int = 0,
@@ -204,4 +204,4 @@ def bootstrap_mean_difference(values: torch.Tensor, baseline: torch.Tensor, draw
     def mean_diff(weights: torch.Tensor) -> torch.Tensor:
         return weights @ diff / weights.sum(1)
 
-    return _paired_bootstrap(mean_diff, diff.shape[0], draws, seed, level)
+    return paired_bootstrap(mean_diff, diff.shape[0], draws, seed, level)
