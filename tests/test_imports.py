@@ -14,7 +14,7 @@ LAYERS = [
     ("df3.config",),
     ("df3.attention", "df3.backbone"),
     ("df3.fusion",),
-    ("df3.forecaster", "df3.segmenter", "df3.losses", "df3.baselines"),
+    ("df3.forecaster", "df3.segmenter", "df3.dense_readout", "df3.losses", "df3.baselines"),
     ("df3.actions.forecaster",),
     ("df3.eval", "df3.lit", "df3.bench", "df3.deploy", "df3.actions", "df3.viz"),
     ("df3.cli",),
