@@ -8,6 +8,7 @@ defaults:
   - backbone: tiny
   - data: synthetic
   - segmenter: eomt
+  - readout: linear
   - model: df3
   - fusion: warp_xcorr
   - loss: feature
@@ -24,6 +25,7 @@ seed: 0
 schedule:
   pretrain: {epochs: 30, lr: 1.0e-3, val_every: 1}
   segmentation: {epochs: 20, lr: 1.0e-4, val_every: 1}
+  readout: {epochs: 20, lr: 1.0e-3, val_every: 1}
   forecasting: {epochs: 20, lr: 5.0e-5, val_every: 1}
 # the models run on windows of the data image (the paper: 768x1536 as two 768x768 windows); null = whole image
 window:

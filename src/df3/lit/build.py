@@ -183,6 +183,12 @@ def _frozen_segmenter(parts: Parts):
     return segmenter.requires_grad_(False).eval()
 
 
+def _readout(parts: Parts):
+    """The depth and normal read-out (readout group) on the shared backbone, to be trained."""
+    return hydra.utils.instantiate(parts.cfg["readout"], backbone=parts["backbone"], image_size=parts["window"],
+                                   _convert_="all")
+
+
 def _vit(parts: Parts):
     """stage=pretrain's network: the backbone group's timm architecture from random init, with the stage's
     layer-scale init (the same architecture the frozen backbone loads it into)."""
@@ -217,6 +223,7 @@ PARTS: dict[str, Callable[[Parts], object]] = {
     "pca": _pca,
     "segmenter": _segmenter,
     "frozen_segmenter": _frozen_segmenter,
+    "readout": _readout,
     "vit": _vit,
     "loss": _loss,
     "val_sets": lambda p: list(p.cfg["data"]["val_sets"]),  # the data group's, in loader order

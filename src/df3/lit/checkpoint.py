@@ -31,6 +31,7 @@ ALLOWED_TARGETS = frozenset({
     "df3.backbone.FrozenViT",
     "df3.baselines.foresight.ForesightForecaster",
     "df3.data.datamodule.DF3DataModule",
+    "df3.dense_readout.DenseReadout",
     "df3.forecaster.DF3Forecaster",
     "df3.actions.forecaster.ActionConditionedForecaster",
     "df3.lit.callbacks.Float32MatmulPrecision",
@@ -52,6 +53,7 @@ ALLOWED_MODULES = frozenset({  # stage.module._target_: the LightningModule of e
     "df3.lit.foresight.ForesightModule",
     "df3.lit.forecasting.ForecastingModule",
     "df3.lit.pretrain.PretrainModule",
+    "df3.lit.readout.ReadoutModule",
     "df3.lit.segmentation.SegmentationModule",
 })
 # Version 4 moved classes: the only bridge from the paths older checkpoints store to today's (upgrade_stored_config).
@@ -71,8 +73,8 @@ FORBIDDEN_KEYS = {
 # The constructor arguments df3.lit.build hands a stage module built (its PARTS; tests/test_build.py keeps the two
 # in step): an old stored stage's keys of these names are not the module node's.
 PART_NAMES = frozenset({"config", "backbone", "window", "stride", "forecaster", "head_checkpoint", "predictor",
-                        "frozen_head", "feature_layers", "pca", "segmenter", "frozen_segmenter", "vit", "loss",
-                        "val_sets", "train_mode", "num_targets", "actions"})
+                        "frozen_head", "feature_layers", "pca", "segmenter", "frozen_segmenter", "readout", "vit",
+                        "loss", "val_sets", "train_mode", "num_targets", "actions"})
 LIGHTNING_SPECIAL_CKPT = ("last", "best", "hpc", "registry")  # ckpt_path values Lightning resolves itself
 
 

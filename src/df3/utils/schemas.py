@@ -92,6 +92,12 @@ class SegmentationModuleSchema(ModuleSchema):
 
 
 @dataclass
+class ReadoutModuleSchema(ModuleSchema):
+    feature_cache: bool = False
+    export: str | None = None
+
+
+@dataclass
 class PretrainModuleSchema(ModuleSchema):
     context_layer: int = MISSING
     mask_ratio: list[float] = MISSING
@@ -138,6 +144,13 @@ class SegmentationStageSchema(StageSchema):
     feature_cache: bool = False
     export: str | None = None
     module: SegmentationModuleSchema = field(default_factory=SegmentationModuleSchema)
+
+
+@dataclass
+class ReadoutStageSchema(StageSchema):
+    feature_cache: bool = False
+    export: str | None = None
+    module: ReadoutModuleSchema = field(default_factory=ReadoutModuleSchema)
 
 
 @dataclass
@@ -203,7 +216,7 @@ class BenchSchema:
 SCHEMAS = {("bench", "bench_schema"): BenchSchema, ("data", "data_schema"): DataSchema,
            ("loss", "feature_schema"): FeatureLossSchema,
            ("stage", "pretrain_schema"): PretrainStageSchema, ("stage", "segmentation_schema"): SegmentationStageSchema,
-           ("stage", "forecasting_schema"): ForecastingStageSchema,
+           ("stage", "forecasting_schema"): ForecastingStageSchema, ("stage", "readout_schema"): ReadoutStageSchema,
            ("stage", "foresight_head_schema"): ForesightHeadStageSchema,
            ("stage", "foresight_schema"): ForesightStageSchema}
 
