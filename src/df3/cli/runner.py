@@ -75,7 +75,8 @@ def train(cfg: DictConfig | Mapping) -> dict:
         (out / "metrics.json").write_text(json.dumps(summary, indent=2))
         rows = getattr(module, "rows", None)
         if rows:
-            write_results(out, rows, cfg, extra={"stage": cfg["stage"]["name"]})
+            write_results(out, rows, cfg, extra={"stage": cfg["stage"]["name"]},
+                          dense=getattr(module, "dense_differences", None))
             log.info("validation rows (last epoch):\n%s", rows_table(rows))
     summary["rows"] = getattr(module, "rows", None)
     summary["module"] = module
@@ -128,7 +129,7 @@ def evaluate(cfg: DictConfig | Mapping) -> dict:
         (out / "metrics.json").write_text(json.dumps({"checkpoint": str(cfg["checkpoint"]), "rows": module.rows},
                                                      indent=2))
         write_results(out, module.rows, run_cfg, extra={"checkpoint": str(cfg["checkpoint"])}, title="df3-eval",
-                      features=module.features)
+                      features=module.features, dense=getattr(module, "dense_differences", None))
         printed = [rows_table(module.rows)] if is_scored(module.rows) else []
         print("\n\n".join([*printed, *([feature_section(module.features).rstrip()] if module.features else [])]))
     return {"rows": module.rows, "features": module.features, "output_dir": str(out)}

@@ -34,11 +34,36 @@ def markdown_table(header: Sequence[str], rows: Iterable[Sequence]) -> str:
     return "\n".join(lines)
 
 
+# depth and normal columns in DINO-Foresight's order (segmentation, then depth δ1 / AbsRel, then normals m / 11.25°)
+DENSE_COLUMNS = (("depth_delta1", "δ1", "{:.1f}"), ("depth_abs_rel", "AbsRel", "{:.3f}"),
+                 ("normals_mean_angle", "normals m (°)", "{:.1f}"),
+                 ("normals_within_11_25", "normals 11.25°", "{:.1f}"))
+
+
 def rows_table(rows: Sequence[Mapping]) -> str:
-    """One evaluation's rows: method × horizon with mIoU, MO-mIoU and feature cosine."""
+    """One evaluation's rows: method × horizon with mIoU, MO-mIoU, the depth and normal columns of the tasks that
+    were read out (``DENSE_COLUMNS``), and feature cosine."""
+    dense = [c for c in DENSE_COLUMNS if any(r.get(c[0]) is not None for r in rows)]
     body = [(METHOD_NAMES.get(r["method"], r["method"]), r["horizon"], r.get("miou"), r.get("mo_miou"),
+             *("–" if r.get(k) is None else f.format(r[k]) for k, _, f in dense),
              "–" if r.get("feature_cos") is None else f"{r['feature_cos']:.3f}") for r in rows]
-    return markdown_table(["method", "horizon", "mIoU", "MO-mIoU", "feature cos"], body)
+    return markdown_table(["method", "horizon", "mIoU", "MO-mIoU", *(name for _, name, _ in dense), "feature cos"],
+                          body)
+
+
+def dense_section(differences: Sequence[Mapping]) -> str:
+    """DF³ − copy-last in each depth and normal metric, with its paired bootstrap interval (``PaperRows.
+    compute_dense``), one line per horizon and task."""
+    units = {"abs_rel": 3, "rmse": 2, "delta1": 1, "mean_angle": 1, "within_11_25": 1}
+    lines = ["## Depth and normals", ""]
+    for d in differences:
+        parts = [f"{k} {_signed(d[k], units[k])}" for k in units if k in d]
+        b = next(d[k] for k in units if k in d)
+        method, baseline = METHOD_NAMES.get(d["method"], d["method"]), METHOD_NAMES.get(d["baseline"], d["baseline"])
+        lines.append(f"- {method} − {baseline}, {d['task']} at {d['horizon']} (t+{d['steps']}): {'; '.join(parts)} "
+                     f"({b['level']:.0%} paired bootstrap over {d['samples']} samples, {b['draws']} draws; AbsRel, "
+                     "RMSE and the angle: lower is better)")
+    return "\n".join(lines) + "\n"
 
 
 def scoring(rows: Sequence[Mapping], config: Mapping) -> dict | None:
@@ -95,7 +120,8 @@ def feature_section(features: Mapping) -> str:
 
 
 def write_results(out_dir: str | Path, rows: Sequence[Mapping], config: Mapping, efficiency: Mapping | None = None,
-                  extra: Mapping | None = None, title: str = "df3 results", features: Mapping | None = None) -> Path:
+                  extra: Mapping | None = None, title: str = "df3 results", features: Mapping | None = None,
+                  dense: Sequence[Mapping] | None = None) -> Path:
     """Write results.json and results.md into ``out_dir`` (written to a temp name, then renamed). ``features``:
     the feature-level rows (``PaperRows.compute_features``), a section after the table; the table is left out where
     no row has an mIoU (a set without labels)."""
@@ -103,8 +129,11 @@ def write_results(out_dir: str | Path, rows: Sequence[Mapping], config: Mapping,
     out.mkdir(parents=True, exist_ok=True)
     info = scoring(rows, config)
     payload = {"rows": list(rows), "config": dict(config), "efficiency": dict(efficiency or {}),
-               **({"scoring": info} if info else {}), **(extra or {}), **({"features": features} if features else {})}
+               **({"scoring": info} if info else {}), **(extra or {}), **({"features": features} if features else {}),
+               **({"dense": list(dense)} if dense else {})}
     markdown = f"# {title}\n\n{rows_table(rows)}\n{scoring_note(info)}"
+    if dense:
+        markdown = f"{markdown}\n{dense_section(dense)}"
     if features:
         markdown = (f"{markdown}\n{feature_section(features)}" if is_scored(rows) else
                     f"# {title}\n\nNo mIoU (no labelled sample, or no stage-1 segmenter): feature level only.\n\n"

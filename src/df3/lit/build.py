@@ -23,7 +23,13 @@ from hydra.errors import InstantiationException
 
 from df3.baselines.foresight import FeaturePCA, ForesightForecaster, resolve_layers
 from df3.data.synthetic import SyntheticCityConfig, world_at, world_dir_name
-from df3.lit.checkpoint import forecaster_from_checkpoint, head_from_checkpoint, load_run, segmenter_from_checkpoint
+from df3.lit.checkpoint import (
+    forecaster_from_checkpoint,
+    head_from_checkpoint,
+    load_run,
+    readout_from_checkpoint,
+    segmenter_from_checkpoint,
+)
 from df3.lit.common import build_backbone, is_backbone_key, window_of
 from df3.lit.foresight import build_head
 from df3.utils.cfg import plain
@@ -189,6 +195,25 @@ def _readout(parts: Parts):
                                    _convert_="all")
 
 
+def _frozen_readout(parts: Parts):
+    """Stage 2's depth and normal read-out: the heads of ``stage.readout_ckpt`` (its config and weights), frozen, or
+    None. Its config is recorded as ``stage.readout_cfg``, as the segmenter's is (``_frozen_segmenter``)."""
+    stage = parts.cfg["stage"]
+    path, state = stage.get("readout_ckpt"), None
+    if path and not parts.from_checkpoint:
+        stage["readout_cfg"], state = readout_from_checkpoint(path, parts.cfg["backbone"])
+    if not stage.get("readout_cfg"):
+        return None
+    readout = hydra.utils.instantiate(stage["readout_cfg"], backbone=parts["backbone"], image_size=parts["window"],
+                                      _convert_="all")
+    if state is not None:
+        result = readout.load_state_dict(state, strict=False)
+        bad = [k for k in result.missing_keys if not k.startswith("backbone.")] + result.unexpected_keys
+        if bad:
+            raise RuntimeError(f"read-out checkpoint {path} does not fit its own config: {bad[:5]}")
+    return readout.requires_grad_(False).eval()
+
+
 def _vit(parts: Parts):
     """stage=pretrain's network: the backbone group's timm architecture from random init, with the stage's
     layer-scale init (the same architecture the frozen backbone loads it into)."""
@@ -224,6 +249,7 @@ PARTS: dict[str, Callable[[Parts], object]] = {
     "segmenter": _segmenter,
     "frozen_segmenter": _frozen_segmenter,
     "readout": _readout,
+    "frozen_readout": _frozen_readout,
     "vit": _vit,
     "loss": _loss,
     "val_sets": lambda p: list(p.cfg["data"]["val_sets"]),  # the data group's, in loader order

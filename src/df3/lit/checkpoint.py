@@ -73,8 +73,8 @@ FORBIDDEN_KEYS = {
 # The constructor arguments df3.lit.build hands a stage module built (its PARTS; tests/test_build.py keeps the two
 # in step): an old stored stage's keys of these names are not the module node's.
 PART_NAMES = frozenset({"config", "backbone", "window", "stride", "forecaster", "head_checkpoint", "predictor",
-                        "frozen_head", "feature_layers", "pca", "segmenter", "frozen_segmenter", "readout", "vit",
-                        "loss", "val_sets", "train_mode", "num_targets", "actions"})
+                        "frozen_head", "feature_layers", "pca", "segmenter", "frozen_segmenter", "readout",
+                        "frozen_readout", "vit", "loss", "val_sets", "train_mode", "num_targets", "actions"})
 LIGHTNING_SPECIAL_CKPT = ("last", "best", "hpc", "registry")  # ckpt_path values Lightning resolves itself
 
 
@@ -301,6 +301,27 @@ def segmenter_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[
                          f"uses {dict(backbone_cfg)}: its task queries cannot read these features")
     state = {k[len("segmenter."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("segmenter.")}
     return cfg["segmenter"], state
+
+
+READOUT_STAGE = "readout"  # conf/stage/readout.yaml
+
+
+def readout_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple[dict, dict]:
+    """(read-out config, read-out state dict) of a ``stage=readout`` checkpoint trained on the same backbone
+    (``stage.readout_ckpt``); its whole stored config passes the allowlist before anything of it is built."""
+    source = f"stage.readout_ckpt={str(path)!r}"
+    cfg, ckpt = load_run(path, "stage.readout_ckpt")
+    stage = (cfg.get("stage") or {}).get("name")
+    if stage != READOUT_STAGE or "readout" not in cfg:
+        raise ValueError(f"{source} is a stage={stage} checkpoint; expected a df3 stage={READOUT_STAGE} checkpoint "
+                         "(the depth and normal read-out, df3-train stage=readout)")
+    if not same_backbone(cfg.get("backbone", {}), backbone_cfg):
+        raise ValueError(f"{source} was trained on backbone {cfg.get('backbone')}, but this run uses "
+                         f"{dict(backbone_cfg)}: its heads cannot read these features")
+    state = {k[len("readout."):]: v for k, v in ckpt["state_dict"].items() if k.startswith("readout.")}
+    if not state:
+        raise ValueError(f"{source} holds no read-out weights (no state_dict key starts with 'readout.')")
+    return cfg["readout"], state
 
 
 FORECASTING_STAGE = "forecasting"  # conf/stage/forecasting.yaml

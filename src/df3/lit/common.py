@@ -15,6 +15,7 @@ from torchmetrics import CatMetric, MeanMetric, SumMetric
 from df3.attention import ContextKV
 from df3.backbone import FrozenViT
 from df3.data.cityscapes import HORIZONS
+from df3.eval.dense import DEPTH_STATS, NORMAL_STATS, SCORES, bootstrap_dense_difference, depth_stats, normal_stats
 from df3.eval.metrics import SegmentationMetrics, bootstrap_mean_difference
 from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
 
@@ -196,9 +197,15 @@ class PaperRows(nn.Module):
     for the feature-level rows and their paired bootstrap (``compute_features``), and count the labelled samples:
     a horizon that saw none (a labelless set such as ``data=video``) has no mIoU in its rows."""
 
-    def __init__(self, horizons, methods, scored: bool = True, per_sample: bool = False):
+    def __init__(self, horizons, methods, scored: bool = True, per_sample: bool = False, dense_tasks=()):
         super().__init__()
         self.horizons, self.methods, self.scored = list(horizons), list(methods), scored
+        # depth / normals (a read-out of df3.dense_readout): per-sample sums of each method's metric (df3.eval.dense),
+        # for the rows and the paired bootstrap of each method against copy-last
+        self.dense_tasks = tuple(dense_tasks)
+        self.dense = nn.ModuleDict({f"{h}_{m}_{t}": CatMetric(nan_strategy="disable") for h in self.horizons
+                                    for m in self.methods for t in self.dense_tasks})
+        self.dense_differences: list[dict] = []
         self.seg = nn.ModuleDict({f"{h}_{m}": SegmentationMetrics() for h in self.horizons for m in self.methods})
         self.label_size: list[int] | None = None  # the resolution scored at (data.score_at), for the results file
         self.cos = nn.ModuleDict({f"{h}_{m}": MeanMetric() for h in self.horizons for m in self.methods[1:]})
@@ -215,6 +222,43 @@ class PaperRows(nn.Module):
         # logits: [B, K, h, w] at the model's resolution (upsampled to the label's); label: [B, H, W]
         self.seg[f"{horizon}_{method}"].update(logits, label)
         self.label_size = list(label.shape[-2:])
+
+    def update_dense(self, horizon: str, method: str, task: str, pred: torch.Tensor, target: torch.Tensor) -> None:
+        """pred, target: depth [B, H, W] or normals [B, 3, H, W] at the label's size (0 = invalid target)."""
+        stats = depth_stats(pred, target) if task == "depth" else normal_stats(pred, target)
+        self.dense[f"{horizon}_{method}_{task}"].update(stats.float())
+
+    def compute_dense(self, rows: list[dict], draws: int = 1000, seed: int = 0, level: float = 0.95) -> None:
+        """Add each task's scores to ``rows`` (``depth_abs_rel``, ``depth_rmse``, ``depth_delta1``,
+        ``normals_mean_angle``, ``normals_within_11_25``) and set ``dense_differences``: every method after copy-last
+        against it, each metric with its paired bootstrap interval over the samples; resets."""
+        self.dense_differences = []
+        for h in self.horizons:
+            stats = {}
+            for m in self.methods:
+                for t in self.dense_tasks:
+                    value = self.dense[f"{h}_{m}_{t}"].compute()
+                    self.dense[f"{h}_{m}_{t}"].reset()
+                    if isinstance(value, torch.Tensor) and value.numel():
+                        stats[m, t] = value.reshape(-1, len(DEPTH_STATS if t == "depth" else NORMAL_STATS)).cpu()
+            for row in rows:
+                if row["horizon"] != h:
+                    continue
+                for t in self.dense_tasks:
+                    if (row["method"], t) in stats:
+                        scores = SCORES[t](stats[row["method"], t].double().sum(0))
+                        row.update({f"{t}_{k}": float(v) for k, v in scores.items()})
+            baseline = self.methods[1]
+            for m in self.methods[2:]:
+                for t in self.dense_tasks:
+                    if (m, t) not in stats or (baseline, t) not in stats:
+                        continue
+                    keys = SCORES[t](stats[m, t].double().sum(0)).keys()
+                    self.dense_differences.append({
+                        "method": m, "baseline": baseline, "horizon": h, "steps": HORIZONS[h], "task": t,
+                        "samples": int(stats[m, t].shape[0]),
+                        **{k: bootstrap_dense_difference(stats[m, t], stats[baseline, t], t, k, draws, seed, level)
+                           for k in keys}})
 
     def update_samples(self, horizon: str, values: Mapping[str, Mapping[str, torch.Tensor]],
                        has_label: torch.Tensor) -> None:

@@ -27,6 +27,7 @@ from df3.lit.common import (
     check_finite,
     frame_keys,
 )
+from df3.lit.readout import stitched
 
 HORIZON_OF_VAL_SET = {"eval_short": "short", "eval_mid": "mid"}
 METHODS = ("oracle", "copy_last", "df3")
@@ -61,17 +62,18 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
     """
 
     def __init__(self, forecaster, loss, frozen_segmenter, window, stride, val_sets, num_targets: int = 1,
-                 actions: bool = False, feature_cache: bool = False, context_cache: bool = False, *, optimizer,
-                 scheduler, config: Mapping):
+                 actions: bool = False, feature_cache: bool = False, context_cache: bool = False,
+                 frozen_readout=None, *, optimizer, scheduler, config: Mapping):
         super().__init__(optimizer, scheduler, config)
         self.window, self.stride = tuple(window), tuple(stride)
         self.forecaster, self.backbone, self.loss = forecaster, forecaster.backbone, loss
         if is_conditioned(self.forecaster) and not actions:
             raise ValueError("model=df3_actions forecasts from the ego's action of every step, read from the vehicle "
                              "files: set data.actions=true")
-        self.segmenter = frozen_segmenter
+        self.segmenter, self.readout = frozen_segmenter, frozen_readout
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in val_sets if v in HORIZON_OF_VAL_SET]
-        self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None, per_sample=True)
+        self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None, per_sample=True,
+                                    dense_tasks=() if frozen_readout is None else frozen_readout.tasks)
         if self.loss.lambda_task and self.segmenter is None:
             raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
                              "segmenter: set stage.segmenter_ckpt")
@@ -90,11 +92,13 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         self.context_cache = ContextCache() if context_cache else None
         self.rows: list[dict] = []
         self.features: dict | None = None  # PaperRows.compute_features of the last validation epoch
+        self.dense_differences: list[dict] = []  # PaperRows.compute_dense of the last validation epoch
 
     def train(self, mode: bool = True):
         super().train(mode)
-        if self.segmenter is not None:
-            self.segmenter.eval()  # stage 1 is done: its annealing and dropout stay off
+        for frozen in (self.segmenter, self.readout):
+            if frozen is not None:
+                frozen.eval()  # the read-outs are trained: their annealing and dropout stay off
         return self
 
     # --- features ----------------------------------------------------------------------------------------
@@ -196,9 +200,21 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
             self.paper_rows.update_cosine(horizon, method, patch_cosine(tokens[method], target, npt).mean(), bsz)
         self.paper_rows.update_samples(horizon, {m: self.sample_features(tokens[m], target, layout.num_windows)
                                                  for m in METHODS[1:]}, batch["has_label"])
-        if self.segmenter is None or not bool(batch["has_label"].any()):
-            return  # no read-out, or no label in this batch to score it against
+        if not bool(batch["has_label"].any()):
+            return  # no label in this batch to score a read-out against
         label = batch["label"]
+        if self.readout is not None:
+            missing = [t for t in self.readout.tasks if t not in batch]
+            if missing:
+                raise ValueError(f"stage.readout_ckpt reads {list(self.readout.tasks)}, but the batches carry no "
+                                 f"{missing}: set data.targets={list(self.readout.tasks)} (docs/data.md, *Depth and "
+                                 "normals*)")
+            for method, t in tokens.items():  # scored at the label's size, as segmentation is
+                outputs = stitched(self.readout(t), layout, tuple(label.shape[-2:]))
+                for task in self.readout.tasks:
+                    self.paper_rows.update_dense(horizon, method, task, outputs[task], batch[task])
+        if self.segmenter is None:
+            return
         for method, t in tokens.items():
             # scored at the label's size
             logits = stitch_windows(self.segmenter.semantic_logits(t, self.window), layout)
@@ -215,6 +231,13 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
 
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="df3")
+        if self.readout is not None:
+            self.paper_rows.compute_dense(self.rows)
+            self.dense_differences = self.paper_rows.dense_differences
+            for row in self.rows:
+                for k, v in row.items():
+                    if k.startswith(tuple(f"{t}_" for t in self.readout.tasks)):
+                        self.log(f"val/{row['horizon']}/{row['method']}/{k}", v)
         self.features = self.paper_rows.compute_features()
 
     def parameters_to_train(self):

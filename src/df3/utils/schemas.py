@@ -156,6 +156,7 @@ class ReadoutStageSchema(StageSchema):
 @dataclass
 class ForecastingStageSchema(StageSchema):
     segmenter_ckpt: str | None = None
+    readout_ckpt: str | None = None           # a stage=readout checkpoint: depth and normal rows (df3.dense_readout)
     init_from: str | None = None              # a stage-2 checkpoint whose forecaster weights the run starts from
     feature_cache: bool = False
     context_cache: bool = False

@@ -12,6 +12,7 @@ stage:
   val_sets: [eval_short, eval_mid]   # the validation loaders, in this order (data.val_sets reads it)
   monitor: val/short/df3/feature_cos
   segmenter_ckpt: null      # a stage-1 checkpoint; without it only feature cosine is reported
+  readout_ckpt: null        # a stage=readout checkpoint: depth and normal rows too (needs data.targets to load them)
   init_from: null           # a stage-2 checkpoint to fine-tune (e.g. a Cityscapes forecaster on your own videos): its
                             # forecaster's weights only (prediction queries, fusion), on the same backbone, of this
                             # run's shape (model, fusion, window). Fine-tuning, not resuming: the optimiser, step
