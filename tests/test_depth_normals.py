@@ -157,3 +157,14 @@ def test_the_reader_gives_the_labelled_frames_depth_and_normals_as_it_gives_the_
     write_png(victim, np.zeros((64, 64), np.uint8))  # an 8-bit disparity: named when read
     with pytest.raises(DatasetError, match="expected a 16-bit"):
         CityscapesSequences(broken, "train", "segmentation", image_size=(64, 64), targets=("depth",))[0]
+
+
+def test_the_per_cell_ceiling_of_depth_and_normals():
+    from df3.eval.ceiling import dense_cell_ceilings
+
+    world = SyntheticCityConfig.from_dict({"image_size": [64, 64], "num_sequences": {"train": 0, "val": 2}})
+    exact = dense_cell_ceilings(world, "val", 2, patch=1)  # one pixel per cell: the exact maps themselves
+    assert exact["depth"]["abs_rel"] < 1e-6 and exact["depth"]["delta1"] == 100.0
+    assert exact["normals"]["mean_angle"] < 0.1 and exact["normals"]["within_11_25"] == 100.0
+    cells = dense_cell_ceilings(world, "val", 2, patch=8)  # 8-px cells lose the detail within a cell
+    assert 0 < cells["depth"]["abs_rel"] < 0.3 and cells["normals"]["within_11_25"] < 100.0

@@ -6,7 +6,13 @@ import json
 from pathlib import Path
 
 from df3.data.synthetic import SyntheticCityConfig
-from df3.eval.ceiling import format_ceilings, format_label_ceilings, label_ceilings, warp_ceilings
+from df3.eval.ceiling import (
+    dense_cell_ceilings,
+    format_ceilings,
+    format_label_ceilings,
+    label_ceilings,
+    warp_ceilings,
+)
 from df3.lit.build import load_forecasting
 from df3.lit.common import build_datamodule
 
@@ -31,7 +37,14 @@ def main(argv: list[str] | None = None) -> None:
         world = SyntheticCityConfig(seed=seed)
         results = [{"seed": seed, **label_ceilings(world, args.split, args.labels, args.patch, steps=k)}
                    for k in (1, 3)]
-        print("\n\n".join(format_label_ceilings(r) for r in results))
+        dense = dense_cell_ceilings(world, args.split, args.labels, args.patch)
+        results.append({"seed": seed, "dense_cells": dense})
+        print("\n\n".join(format_label_ceilings(r) for r in results[:2]))
+        d, n = dense["depth"], dense["normals"]
+        print(f"\nper-cell read-out of the exact depth and normals (dense_cell_ceilings: the best a read-out of one "
+              f"value per {args.patch}-px cell does): AbsRel {d['abs_rel']:.3f}, RMSE {d['rmse']:.2f} m, delta1 "
+              f"{d['delta1']:.1f} %; normals {n['mean_angle']:.1f} deg mean angle, {n['within_11_25']:.1f} % within "
+              "11.25 deg")
         if args.json:
             Path(args.json).write_text(json.dumps(results, indent=2))
         return

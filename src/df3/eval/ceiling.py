@@ -43,7 +43,9 @@ from df3.data.cityscapes import (
     CityscapesSequences,
 )
 from df3.data.datamodule import collate
+from df3.data.depth_normals import DEPTH_CAP_M
 from df3.data.windows import stitch_windows
+from df3.eval.dense import SCORES, depth_stats, normal_stats
 from df3.eval.metrics import (
     SegmentationMetrics,
     bootstrap_gap_closed,
@@ -248,6 +250,40 @@ def label_ceilings(world: synthetic.SyntheticCityConfig, split: str = "val", sni
             "pixel_errors": {"copy_last": wrong["copy_last_pixels"] / max(visible[1], 1),
                              "warp_pixels": wrong["warp_pixels"] / max(visible[1], 1),
                              "warp_pixels_at_unseen": wrong["warp_pixels_unseen"] / max(wrong["warp_pixels"], 1)}}
+
+
+def exact_dense(frame: Mapping) -> tuple[torch.Tensor, torch.Tensor]:
+    """A rendered frame's exact depth [H, W] (0 on the sky, the hood and beyond the cap, as the world writes it)
+    and normals [3, H, W] (df3.data.synthetic.geometry.surface_normals)."""
+    surface = frame["surface"]
+    invalid = np.isin(surface, (synthetic.geometry.SKY, synthetic.geometry.HOOD)) | ~(frame["depth"] <= DEPTH_CAP_M)
+    depth = torch.from_numpy(np.where(invalid, 0.0, frame["depth"]).astype(np.float32))
+    normals = synthetic.geometry.surface_normals(surface, frame["side"])
+    return depth, torch.from_numpy(normals).permute(2, 0, 1).contiguous()
+
+
+def dense_cell_ceilings(world: synthetic.SyntheticCityConfig, split: str = "val", snippets: int = 16,
+                        patch: int = 8, to_t: int = synthetic.ANNOTATED_INDEX) -> dict:
+    """The best a per-cell read-out of the exact depth and normals does (the counterpart of ``oracle_cells``): each
+    cell predicts one depth (the median of its valid pixels) and one normal (their mean, normalised), upsampled
+    bilinearly as ``df3.dense_readout`` upsamples its heads' outputs, scored with df3.eval.dense's metrics on frame
+    ``to_t`` of the first ``snippets`` snippets. -> {"depth": {abs_rel, rmse, delta1}, "normals": {mean_angle,
+    within_11_25}}."""
+    sums = {"depth": 0.0, "normals": 0.0}
+    for index in range(snippets):
+        depth, normals = exact_dense(synthetic.renderer_of(world, split, index).frame(to_t))
+        H, W = depth.shape
+        cells = depth.unfold(0, patch, patch).unfold(1, patch, patch).reshape(H // patch, W // patch, -1)
+        valid = cells > 0
+        median = torch.where(valid, cells, torch.nan).nanmedian(-1).values
+        median = torch.where(valid.any(-1), median, torch.nanmedian(median))  # a cell with no valid pixel
+        pred_depth = F.interpolate(median[None, None], size=(H, W), mode="bilinear", align_corners=False)[0]
+        mean_normal = F.avg_pool2d(normals[None], patch)
+        pred_normals = F.normalize(F.interpolate(mean_normal, size=(H, W), mode="bilinear", align_corners=False),
+                                   dim=1)
+        sums["depth"] = sums["depth"] + depth_stats(pred_depth, depth[None]).sum(0)
+        sums["normals"] = sums["normals"] + normal_stats(pred_normals, normals[None]).sum(0)
+    return {task: {k: float(v) for k, v in SCORES[task](sums[task]).items()} for task in sums}
 
 
 def format_label_ceilings(result: Mapping) -> str:
