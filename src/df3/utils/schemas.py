@@ -45,6 +45,8 @@ class DataSchema:
     label_frames: str = MISSING               # annotated | any
     num_targets: int = MISSING
     actions: bool = False
+    targets: list[str] = field(default_factory=list)  # depth, normals: the labelled frame's (df3.data.depth_normals)
+    depth_source: str = "disparity"           # disparity (official disparity + camera) | pseudo (depth/ pseudo-labels)
     # data=video (df3.data.video); the other sources ignore them
     context_step_s: float = 3 / 17            # seconds per context step (Cityscapes' stride 3 at 17 fps)
     val_fraction: float = 0.2                 # share of the sources (by a hash of each path) in the val split
@@ -85,6 +87,12 @@ class ForecastingModuleSchema(ModuleSchema):
 
 @dataclass
 class SegmentationModuleSchema(ModuleSchema):
+    feature_cache: bool = False
+    export: str | None = None
+
+
+@dataclass
+class ReadoutModuleSchema(ModuleSchema):
     feature_cache: bool = False
     export: str | None = None
 
@@ -139,8 +147,16 @@ class SegmentationStageSchema(StageSchema):
 
 
 @dataclass
+class ReadoutStageSchema(StageSchema):
+    feature_cache: bool = False
+    export: str | None = None
+    module: ReadoutModuleSchema = field(default_factory=ReadoutModuleSchema)
+
+
+@dataclass
 class ForecastingStageSchema(StageSchema):
     segmenter_ckpt: str | None = None
+    readout_ckpt: str | None = None           # a stage=readout checkpoint: depth and normal rows (df3.dense_readout)
     init_from: str | None = None              # a stage-2 checkpoint whose forecaster weights the run starts from
     feature_cache: bool = False
     context_cache: bool = False
@@ -201,7 +217,7 @@ class BenchSchema:
 SCHEMAS = {("bench", "bench_schema"): BenchSchema, ("data", "data_schema"): DataSchema,
            ("loss", "feature_schema"): FeatureLossSchema,
            ("stage", "pretrain_schema"): PretrainStageSchema, ("stage", "segmentation_schema"): SegmentationStageSchema,
-           ("stage", "forecasting_schema"): ForecastingStageSchema,
+           ("stage", "forecasting_schema"): ForecastingStageSchema, ("stage", "readout_schema"): ReadoutStageSchema,
            ("stage", "foresight_head_schema"): ForesightHeadStageSchema,
            ("stage", "foresight_schema"): ForesightStageSchema}
 
