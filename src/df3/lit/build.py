@@ -169,49 +169,40 @@ def _segmenter(parts: Parts):
                                    _convert_="all")
 
 
-def _frozen_segmenter(parts: Parts):
-    """Stage 2's read-out: the stage-1 segmenter of ``stage.segmenter_ckpt`` (its config and weights), frozen, or
-    None. Its config is recorded as ``stage.segmenter_cfg`` in the run config, so that a forecasting checkpoint
-    rebuilds it (``from_checkpoint``: the weights then come with the forecasting checkpoint)."""
+def _frozen(parts: Parts, name: str, read: Callable):
+    """A frozen read-out of stage 2 (``name``: segmenter, readout) from ``stage.<name>_ckpt`` (its config and weights,
+    ``read``), or None. Its config is recorded as ``stage.<name>_cfg`` in the run config, so that a forecasting
+    checkpoint rebuilds it (``from_checkpoint``: the weights then come with the forecasting checkpoint)."""
     stage = parts.cfg["stage"]
-    seg_ckpt, state = stage.get("segmenter_ckpt"), None
-    if seg_ckpt and not parts.from_checkpoint:
-        stage["segmenter_cfg"], state = segmenter_from_checkpoint(seg_ckpt, parts.cfg["backbone"])
-    if not stage.get("segmenter_cfg"):
+    path, state = stage.get(f"{name}_ckpt"), None
+    if path and not parts.from_checkpoint:
+        stage[f"{name}_cfg"], state = read(path, parts.cfg["backbone"])
+    if not stage.get(f"{name}_cfg"):
         return None
-    segmenter = hydra.utils.instantiate(stage["segmenter_cfg"], backbone=parts["backbone"],
-                                        image_size=parts["window"], _convert_="all")
+    part = hydra.utils.instantiate(stage[f"{name}_cfg"], backbone=parts["backbone"], image_size=parts["window"],
+                                   _convert_="all")
     if state is not None:
-        result = segmenter.load_state_dict(state, strict=False)
+        result = part.load_state_dict(state, strict=False)
         bad = [k for k in result.missing_keys if not k.startswith("backbone.")] + result.unexpected_keys
         if bad:
-            raise RuntimeError(f"segmenter checkpoint {seg_ckpt} does not fit its own config: {bad[:5]}")
-    return segmenter.requires_grad_(False).eval()
+            raise RuntimeError(f"{name} checkpoint {path} does not fit its own config: {bad[:5]}")
+    return part.requires_grad_(False).eval()
+
+
+def _frozen_segmenter(parts: Parts):
+    """Stage 2's segmentation read-out: the stage-1 segmenter of ``stage.segmenter_ckpt``, frozen, or None."""
+    return _frozen(parts, "segmenter", segmenter_from_checkpoint)
+
+
+def _frozen_readout(parts: Parts):
+    """Stage 2's depth and normal read-out: the heads of ``stage.readout_ckpt``, frozen, or None."""
+    return _frozen(parts, "readout", readout_from_checkpoint)
 
 
 def _readout(parts: Parts):
     """The depth and normal read-out (readout group) on the shared backbone, to be trained."""
     return hydra.utils.instantiate(parts.cfg["readout"], backbone=parts["backbone"], image_size=parts["window"],
                                    _convert_="all")
-
-
-def _frozen_readout(parts: Parts):
-    """Stage 2's depth and normal read-out: the heads of ``stage.readout_ckpt`` (its config and weights), frozen, or
-    None. Its config is recorded as ``stage.readout_cfg``, as the segmenter's is (``_frozen_segmenter``)."""
-    stage = parts.cfg["stage"]
-    path, state = stage.get("readout_ckpt"), None
-    if path and not parts.from_checkpoint:
-        stage["readout_cfg"], state = readout_from_checkpoint(path, parts.cfg["backbone"])
-    if not stage.get("readout_cfg"):
-        return None
-    readout = hydra.utils.instantiate(stage["readout_cfg"], backbone=parts["backbone"], image_size=parts["window"],
-                                      _convert_="all")
-    if state is not None:
-        result = readout.load_state_dict(state, strict=False)
-        bad = [k for k in result.missing_keys if not k.startswith("backbone.")] + result.unexpected_keys
-        if bad:
-            raise RuntimeError(f"read-out checkpoint {path} does not fit its own config: {bad[:5]}")
-    return readout.requires_grad_(False).eval()
 
 
 def _vit(parts: Parts):

@@ -15,6 +15,7 @@ from torchmetrics import CatMetric, MeanMetric, SumMetric
 from df3.attention import ContextKV
 from df3.backbone import FrozenViT
 from df3.data.cityscapes import HORIZONS
+from df3.data.windows import clip_windows
 from df3.eval.dense import DEPTH_STATS, NORMAL_STATS, SCORES, bootstrap_dense_difference, depth_stats, normal_stats
 from df3.eval.metrics import SegmentationMetrics, bootstrap_mean_difference
 from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
@@ -175,6 +176,16 @@ class ContextCache:
         return [[ContextKV(*(torch.stack([frames[b * T + t][i][j] for b in range(B)]).to(context.device)
                              for j in (0, 1)))
                  for i in blocks] for t in range(T)]
+
+
+def encode_frames(backbone: FrozenViT, cache: FeatureCache | None, batch: Mapping, window, stride):
+    """L1 tokens of a batch of single labelled frames, window by window, through ``cache`` when there is one (stage 1
+    and the depth and normal read-out). batch["frames"]: [B, 1, 3, H, W] -> ([B*nw, N, C], the window layout)."""
+    windows, layout = clip_windows(batch["frames"], window, stride)
+    images = windows[:, 0]
+    if cache is not None:
+        return cache.encode(backbone, images, frame_keys(batch, "context_frame_ids", layout.num_windows)), layout
+    return backbone.encode(images), layout
 
 
 def frame_keys(batch: Mapping, field: str, num_windows: int) -> list[str]:

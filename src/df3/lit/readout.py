@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from df3.data.windows import clip_windows, label_windows, split_windows, stitch_windows
+from df3.data.windows import label_windows, split_windows, stitch_windows
 from df3.eval.dense import DenseMetrics
 from df3.lit.common import (
     FeatureCache,
@@ -18,7 +18,7 @@ from df3.lit.common import (
     StageModule,
     check_finite,
     command_line,
-    frame_keys,
+    encode_frames,
     is_backbone_key,
 )
 
@@ -66,12 +66,7 @@ class ReadoutModule(FrozenBackboneCheckpoint, StageModule):
 
     def encode(self, batch: Mapping) -> tuple[torch.Tensor, object]:
         # batch["frames"]: [B, 1, 3, H, W] -> L1 tokens of every window [B*nw, N, C]
-        windows, layout = clip_windows(batch["frames"], self.window, self.stride)
-        images = windows[:, 0]
-        if self.cache is not None:
-            return self.cache.encode(self.backbone, images, frame_keys(batch, "context_frame_ids",
-                                                                        layout.num_windows)), layout
-        return self.backbone.encode(images), layout
+        return encode_frames(self.backbone, self.cache, batch, self.window, self.stride)
 
     def training_step(self, batch, batch_idx):
         tokens, _ = self.encode(batch)
