@@ -26,7 +26,8 @@ def gains(run: Path) -> tuple[int, list[float]]:
 
 def main(out: Path, png_runs: list[Path]) -> str:
     sources = {"PNG tree (17 fps)": png_runs, "videos, 17 fps": sorted(out.glob("fps17/*/")),
-               "videos, 34 fps (context_step_s unchanged)": sorted(out.glob("fps34/*/"))}
+               "videos, 34 fps (context_step_s unchanged)": sorted(out.glob("fps34/*/")),
+               "videos, 17 fps, lossless": sorted(out.glob("lossless17/*/"))}
     lines = ["| trained on | seed | " + " | ".join(HEADER) + " |", "|---|---|" + "---|" * len(HEADER)]
     summary, png = [], None
     for name, runs in sources.items():

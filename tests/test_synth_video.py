@@ -105,3 +105,10 @@ def test_the_video_loader_is_timed_against_the_step_it_feeds(tmp_path, capsys):
     assert result["loader_over_step"] == pytest.approx(result["loader"]["frames_per_s"]
                                                        / result["step"]["frames_per_s"])
     assert "the loader yields" in capsys.readouterr().out
+
+
+def test_lossless_videos_hold_the_rendered_frames_bit_for_bit(tmp_path):
+    root = write_videos(CFG, tmp_path / "lossless", fps=17, lossless=True)
+    frames = decode(root / "train/synthtown/synthtown_000000.mp4")
+    rendered = [rgb for rgb, _ in render_snippet(CFG, "train", 0)]
+    assert len(frames) == SNIPPET_LENGTH and all(np.array_equal(a, b) for a, b in zip(frames, rendered))

@@ -5,7 +5,7 @@
     df3-synth bench=true            # also print dataloader samples/s for forecasting batches
     df3-synth counterfactual=true   # also the counterfactual set: every val snippet driven as logged, braking to a
                                     # stop and at twice the speed after its context (<root>/counterfactual/)
-    df3-synth format=video [fps=17] [crf=17]   # the same world as mp4 videos for data=video, seen at fps
+    df3-synth format=video [fps=17] [crf=17] [lossless=false]   # the world as mp4 videos for data=video, at fps
                                     # (root default data/<world folder>-video<fps>; df3.data.synthetic.video)
 
 Every run prints the world's statistics in patch units (patch_size: the backbone's patch, 8 for the shipped
@@ -38,7 +38,8 @@ from df3.data.synthetic.video import video_dir_name, write_videos
 from df3.data.vehicle import FPS
 
 DATA_DIR = "data"  # the default root is data/<world_dir_name(config)>, where df3-train's data=synthetic looks
-CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride", "counterfactual", "format", "fps", "crf"}
+CLI_KEYS = {"root", "bench", "stats_only", "patch_size", "context_stride", "counterfactual", "format", "fps", "crf",
+            "lossless"}
 FORMATS = ("png", "video")
 
 
@@ -59,7 +60,7 @@ def parse(argv: Sequence[str]) -> tuple[SyntheticCityConfig, dict]:
         raise SystemExit(f"df3-synth: arguments must be key=value, got {bad}; see `df3-synth --help`")
     overrides = OmegaConf.from_dotlist(list(argv))
     options = {"root": None, "bench": False, "stats_only": False, "patch_size": 8, "context_stride": 3,
-               "counterfactual": False, "format": "png", "fps": float(FPS), "crf": 17}
+               "counterfactual": False, "format": "png", "fps": float(FPS), "crf": 17, "lossless": False}
     for key in CLI_KEYS & set(overrides):
         options[key] = overrides.pop(key)
     if options["format"] not in FORMATS:
@@ -72,7 +73,8 @@ def parse(argv: Sequence[str]) -> tuple[SyntheticCityConfig, dict]:
     merged = OmegaConf.merge(OmegaConf.create(_yaml_defaults()), overrides)
     cfg = SyntheticCityConfig.from_dict(OmegaConf.to_container(merged))
     if options["root"] is None:
-        name = world_dir_name(cfg) if options["format"] == "png" else video_dir_name(cfg, float(options["fps"]))
+        name = (world_dir_name(cfg) if options["format"] == "png" else
+                video_dir_name(cfg, float(options["fps"]), bool(options["lossless"])))
         options["root"] = f"{DATA_DIR}/{name}"
     return cfg, options
 
@@ -85,7 +87,8 @@ def main(argv: Sequence[str] | None = None) -> None:
         return
     cfg, options = parse(argv)
     if options["format"] == "video" and not options["stats_only"]:
-        write_videos(cfg, options["root"], float(options["fps"]), int(options["crf"]), verbose=True)
+        write_videos(cfg, options["root"], float(options["fps"]), int(options["crf"]), bool(options["lossless"]),
+                     verbose=True)
     elif not options["stats_only"]:
         root = generate(cfg, options["root"], verbose=True)
         if options["counterfactual"]:

@@ -13,7 +13,9 @@ Layout under the root, per split:
 video at ``fps`` shows it at times k / fps (``plan.frame_times``), positions interpolated between the world's
 frames (``plan.resample``), textures and objects the same. At 17 fps the frames are the PNG tree's, before
 encoding. Encoded with PyAV's libx264 (PyAV, not OpenCV's VideoWriter: it sets the codec, its CRF and every
-frame's timestamp), yuv420p as a camera's mp4 is, one encoder thread so that equal worlds give equal bytes.
+frame's timestamp), yuv420p as a camera's mp4 is, one encoder thread so that equal worlds give equal bytes;
+``lossless``: libx264rgb at CRF 0, every decoded frame the rendered one bit for bit (to tell the codec's share of a
+difference between training from video and from the PNG tree).
 """
 
 from __future__ import annotations
@@ -38,9 +40,9 @@ from df3.data.video import SCENES_SUFFIX
 VIDEO_MARKER = "df3_video.json"
 
 
-def video_dir_name(cfg: SyntheticCityConfig, fps: float) -> str:
-    """``synthetic_city-<world id>-video<fps>``: the videos of one world at one frame rate."""
-    return f"{world_dir_name(cfg)}-video{fps:g}"
+def video_dir_name(cfg: SyntheticCityConfig, fps: float, lossless: bool = False) -> str:
+    """``synthetic_city-<world id>-video<fps>[-lossless]``: the videos of one world at one frame rate."""
+    return f"{world_dir_name(cfg)}-video{fps:g}{'-lossless' if lossless else ''}"
 
 
 def snippet_frames(cfg: SyntheticCityConfig, split: str, index: int, fps: float) -> list[np.ndarray]:
@@ -50,14 +52,16 @@ def snippet_frames(cfg: SyntheticCityConfig, split: str, index: int, fps: float)
     return [renderer.frame(t)["rgb"] for t in range(len(times))]
 
 
-def _encode(path: Path, snippets: list[list[np.ndarray]], fps: float, crf: int) -> list[list[float]]:
+def _encode(path: Path, snippets: list[list[np.ndarray]], fps: float, crf: int,
+            lossless: bool = False) -> list[list[float]]:
     """Write the snippets' frames one after another as one mp4 -> each snippet's [first, last] time (s)."""
     rate = Fraction(fps).limit_denominator(1001)
     height, width = snippets[0][0].shape[:2]
     spans, k = [], 0
     with av.open(str(path), "w") as container:
-        stream = container.add_stream("libx264", rate=rate, options={"crf": str(int(crf)), "threads": "1"})
-        stream.width, stream.height, stream.pix_fmt = width, height, "yuv420p"
+        codec, pix_fmt, crf = ("libx264rgb", "rgb24", 0) if lossless else ("libx264", "yuv420p", crf)
+        stream = container.add_stream(codec, rate=rate, options={"crf": str(int(crf)), "threads": "1"})
+        stream.width, stream.height, stream.pix_fmt = width, height, pix_fmt
         stream.time_base = 1 / rate
         for frames in snippets:
             spans.append([float(k / rate), float((k + len(frames) - 1) / rate)])
@@ -71,12 +75,12 @@ def _encode(path: Path, snippets: list[list[np.ndarray]], fps: float, crf: int) 
 
 
 def write_videos(cfg: SyntheticCityConfig, root: str | Path, fps: float = FPS, crf: int = 17,
-                 verbose: bool = False) -> Path:
+                 lossless: bool = False, verbose: bool = False) -> Path:
     """Write world ``cfg`` as videos at ``fps`` under ``root`` (built in ``<root>.tmp-<pid>``, renamed into place);
     a root that already holds these videos is left as it is, one that holds anything else is refused."""
     root = Path(root).expanduser().absolute()
     marker = {"format": FORMAT_VERSION, "world_id": world_id(cfg), "world": cfg.to_dict(), "fps": float(fps),
-              "crf": int(crf)}
+              "crf": 0 if lossless else int(crf), "lossless": bool(lossless)}
     if (root / VIDEO_MARKER).is_file():
         old = json.loads((root / VIDEO_MARKER).read_text())
         if {k: old.get(k) for k in marker} == marker:
@@ -102,11 +106,11 @@ def write_videos(cfg: SyntheticCityConfig, root: str | Path, fps: float = FPS, c
                 long.setdefault((split, city), []).append(frames)
                 continue
             (tmp / split / city).mkdir(parents=True, exist_ok=True)
-            _encode(tmp / split / city / f"{city}_{seq}.mp4", [frames], fps, crf)
+            _encode(tmp / split / city / f"{city}_{seq}.mp4", [frames], fps, crf, lossless)
             files += 1
         for (split, city), snippets in long.items():
             (tmp / split).mkdir(parents=True, exist_ok=True)
-            spans = _encode(tmp / split / f"{city}.mp4", snippets, fps, crf)
+            spans = _encode(tmp / split / f"{city}.mp4", snippets, fps, crf, lossless)
             (tmp / split / f"{city}{SCENES_SUFFIX}").write_text(json.dumps({"scenes": spans}, indent=1) + "\n")
             files += 1
         (tmp / VIDEO_MARKER).write_text(json.dumps({**marker, "sequences": dict(cfg.num_sequences)}, indent=2,
@@ -115,5 +119,6 @@ def write_videos(cfg: SyntheticCityConfig, root: str | Path, fps: float = FPS, c
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if verbose:
-        print(f"wrote {files} videos ({sum(cfg.num_sequences.values())} snippets at {fps:g} fps, crf {crf}) to {root}")
+        codec = "lossless RGB" if lossless else f"crf {crf}"
+        print(f"wrote {files} videos ({sum(cfg.num_sequences.values())} snippets at {fps:g} fps, {codec}) to {root}")
     return root
