@@ -3,8 +3,10 @@ checkpoints, the NaN guard, windows over clips, and the feature cache."""
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import hydra
 import lightning as L
@@ -87,6 +89,25 @@ class FrozenBackboneCheckpoint:
                 f"({len(result.unexpected_keys)} in all). Was it written with another model/fusion config?"
             )
         return result
+
+
+def export_part(module: L.LightningModule, name: str, path: str | Path, **card) -> Path:
+    """A checkpoint of one trained part (``module.<name>``, e.g. stage 1's segmenter, the depth and normal read-out)
+    without optimiser or loop state: its tensors under ``<name>.`` (the frozen backbone left out) and the run config,
+    written atomically, with a JSON card of how it was made (``card`` adds keys to it). What stage 2's
+    ``stage.<name>_ckpt`` reads."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    state = {f"{name}.{k}": v.detach().cpu().clone() for k, v in getattr(module, name).state_dict().items()
+             if not is_backbone_key(f"{name}.{k}")}  # fmt: skip
+    tmp = path.with_suffix(".tmp")
+    torch.save({"state_dict": state, "hyper_parameters": dict(module.hparams)}, tmp)
+    tmp.replace(path)
+    metrics = {k: float(v) for k, v in module.trainer.callback_metrics.items() if k.startswith("val/")}
+    record = {"file": path.name, **card, "steps": module.trainer.global_step, "seed": module.run_config["seed"],
+              "command": command_line(), "final_validation": metrics}
+    path.with_suffix(".json").write_text(json.dumps(record, indent=2, default=str))
+    return path
 
 
 def command_line() -> str | None:

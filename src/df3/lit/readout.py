@@ -3,7 +3,6 @@ segmentation; df3.dense_readout)."""
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -17,9 +16,8 @@ from df3.lit.common import (
     FrozenBackboneCheckpoint,
     StageModule,
     check_finite,
-    command_line,
     encode_frames,
-    is_backbone_key,
+    export_part,
 )
 
 
@@ -102,15 +100,4 @@ class ReadoutModule(FrozenBackboneCheckpoint, StageModule):
 def export_readout(module: ReadoutModule, path: str | Path) -> Path:
     """A read-out checkpoint without optimizer or loop state: what ``stage.readout_ckpt`` reads (the trained heads,
     the run config), written atomically, with a JSON card of how it was made."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {f"readout.{k}": v.detach().cpu().clone() for k, v in module.readout.state_dict().items()
-             if not is_backbone_key(f"readout.{k}")}  # fmt: skip
-    tmp = path.with_suffix(".tmp")
-    torch.save({"state_dict": state, "hyper_parameters": dict(module.hparams)}, tmp)
-    tmp.replace(path)
-    metrics = {k: float(v) for k, v in module.trainer.callback_metrics.items() if k.startswith("val/")}
-    card = {"file": path.name, "tasks": list(module.readout.tasks), "steps": module.trainer.global_step,
-            "seed": module.run_config["seed"], "command": command_line(), "final_validation": metrics}
-    path.with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
-    return path
+    return export_part(module, "readout", path, tasks=list(module.readout.tasks))

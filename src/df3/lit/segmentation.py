@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -15,9 +14,8 @@ from df3.lit.common import (
     FrozenBackboneCheckpoint,
     StageModule,
     check_finite,
-    command_line,
     encode_frames,
-    is_backbone_key,
+    export_part,
 )
 
 
@@ -78,16 +76,4 @@ class SegmentationModule(FrozenBackboneCheckpoint, StageModule):
 def export_segmenter(module: SegmentationModule, path: str | Path) -> Path:
     """A stage-1 checkpoint without optimizer or loop state: what ``stage.segmenter_ckpt`` reads (the trained
     task queries and heads, the run config), written atomically, with a JSON card of how it was made."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state = {f"segmenter.{k}": v.detach().cpu().clone() for k, v in module.segmenter.state_dict().items()
-             if not is_backbone_key(f"segmenter.{k}")}  # fmt: skip
-    tmp = path.with_suffix(".tmp")
-    torch.save({"state_dict": state, "hyper_parameters": dict(module.hparams)}, tmp)
-    tmp.replace(path)
-    metrics = {k: float(v) for k, v in module.trainer.callback_metrics.items() if k.startswith("val/")}
-    card = {"file": path.name, "steps": module.trainer.global_step, "seed": module.run_config["seed"],
-            "command": command_line(), "final_validation": metrics}  # fmt: skip
-    path.with_suffix(".json").write_text(json.dumps(card, indent=2, default=str))
-    return path
-
+    return export_part(module, "segmenter", path)
