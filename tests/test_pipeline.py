@@ -58,9 +58,12 @@ def seg_ckpt(tmp_path_factory, data_dir):
     """A stage-1 run through the df3-train console script; its checkpoint feeds stage 2."""
     cwd = tmp_path_factory.mktemp("seg")
     run_cli("df3-train", "stage=segmentation", *TINY, f"paths.data_dir={data_dir}", "trainer.max_steps=3",
-            "hydra.run.dir=run", cwd=cwd)
+            "hydra.run.dir=run", "stage.export=run/stage1.ckpt", cwd=cwd)
     ckpt = cwd / "run" / "checkpoints" / "last.ckpt"
     assert ckpt.is_file()
+    exported = torch.load(cwd / "run" / "stage1.ckpt", weights_only=True)["state_dict"]  # stage.export: the slim file
+    assert exported and all(k.startswith("segmenter.") and ".backbone." not in k for k in exported)
+    assert json.loads((cwd / "run" / "stage1.json").read_text())["steps"] == 3
     summary = json.loads((cwd / "run" / "metrics.json").read_text())
     assert summary["global_step"] == 3 and 0 <= summary["metrics"]["val/miou"] <= 100
     sd = torch.load(ckpt, weights_only=True)["state_dict"]
