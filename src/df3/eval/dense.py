@@ -8,8 +8,9 @@ resamples. ``DenseMetrics`` keeps the sums as torchmetrics states (summed across
 
 Valid pixels: depth where the label is in (0, ``cap``] (``DEPTH_CAP_M`` by default, the range the world writes);
 normals where the label is a unit vector (0 marks invalid). The prediction is clamped to [``MIN_DEPTH_M``, cap]
-before it is scored, the usual practice of depth benchmarks. Relative depth (a pseudo-label without scale) is
-scored after ``align_depth`` (median scaling, or least-squares scale and shift), per sample.
+before it is scored, the usual practice of depth benchmarks. Relative depth (a pseudo-label without scale) needs
+``align_depth`` first (median scaling, or least-squares scale and shift, per sample); the validation loops score
+metric depth and do not call it yet.
 """
 
 from __future__ import annotations
