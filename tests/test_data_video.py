@@ -137,6 +137,24 @@ def test_seconds_to_frames_at_a_non_integer_ratio(tmp_path):
     assert numbers(mid["frames"]) == [round(k * STEP * 30) for k in (0, 1, 2, 3)]
 
 
+def test_a_clip_starts_on_a_frame_drawn_as_the_png_reader_draws_it():
+    """A 30-frame snippet at 17 fps: the first context frame is uniform over the frames that leave room for the
+    span (0 .. 29 - span, as CityscapesSequences draws it), each clip on the 17 fps grid."""
+    source = video.VideoIndex(name="s.mp4", path=Path("s.mp4"), kind="video", times=np.arange(30) / 17,
+                              height=SIZE, width=SIZE)
+    ds = clips([source], train_strides=[4])
+    rng = np.random.default_rng(0)
+    firsts = []
+    for _ in range(4000):
+        context, targets, stride = ds.clip_times(0, rng)
+        ids = nearest_frames(source.times, context + targets)
+        np.testing.assert_allclose(source.times[ids], context + targets, atol=1e-9)  # every time is a frame's
+        assert stride == 4 and np.diff(ids).tolist() == [4] * 4
+        firsts.append(int(ids[0]))
+    counts = np.bincount(firsts, minlength=30)
+    assert counts[14:].sum() == 0 and counts[:14].min() > 0.8 * 4000 / 14  # starts 0..13 (span 16), end ones too
+
+
 def test_variable_frame_rate(tmp_path):
     """Irregular timestamps: each wanted time takes the frame with the nearest timestamp, whatever the count."""
     rng = np.random.default_rng(1)

@@ -537,7 +537,7 @@ class VideoClips(Dataset):
     snippet. A scene shorter than the longest clip gives none.
 
     - ``forecasting``: T context + K target frames, a stride drawn from ``train_strides`` (read in seconds,
-      ``stride_seconds``) and a random start inside the segment.
+      ``stride_seconds``) and a start on a random frame of the segment.
     - ``eval``: the protocol of ``horizon`` (``protocol_frame_ids``, in seconds), scored on the frame at
       num_context + 2 steps into the segment, so t+1 and t+3 score the same frame as in Cityscapes.
 
@@ -613,7 +613,7 @@ class VideoClips(Dataset):
 
     def clip_times(self, index: int, rng: np.random.Generator) -> tuple[list[float], list[float], int]:
         """(context times, target times, stride) of item ``index``, in seconds from the source's first frame."""
-        _, start, end = self.segments[index]
+        source, start, end = self.segments[index]
         step = self.context_step_s
         if self.mode == "eval":  # the Cityscapes protocol with its stride in seconds
             context, targets = protocol_frame_ids(self.scored_time(index), self.horizon, step, self.num_context)
@@ -623,7 +623,11 @@ class VideoClips(Dataset):
         behind_s = stride_seconds(stride, step, self.eval_stride)
         ahead_s = stride_seconds(ahead, step, self.eval_stride)
         span = (self.num_context - 1) * behind_s + self.num_targets * ahead_s
-        t0 = start + float(rng.uniform(0.0, max(0.0, end - start - span)))
+        # The clip starts on a frame, drawn uniformly among the segment's frames that leave room for the span (as
+        # the Cityscapes reader draws its first frame); a uniform time would give the end frames half a share.
+        times = self.sources[source].times
+        first, last = np.searchsorted(times, [start - 1e-6, max(start, end - span) + 1e-6], side="left")
+        t0 = float(times[first + int(rng.integers(0, max(1, last - first)))])
         context = [t0 + behind_s * k for k in range(self.num_context)]
         return context, [context[-1] + ahead_s * (k + 1) for k in range(self.num_targets)], stride
 
