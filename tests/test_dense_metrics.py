@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from df3.data.datamodule import DF3DataModule
 from df3.eval.dense import (
     DenseMetrics,
     align_depth,
@@ -17,6 +18,7 @@ from df3.eval.dense import (
     normal_scores,
     normal_stats,
 )
+from df3.lit.common import PaperRows
 
 
 def test_depth_metrics_by_hand():
@@ -44,6 +46,18 @@ def test_depth_is_pooled_over_pixels_and_relative_depth_is_aligned():
     assert torch.allclose(scaled[target > 0], target[target > 0])
     with pytest.raises(ValueError, match="alignment"):
         align_depth(pred, target, "mean")
+    # data.depth_alignment: the metric and the stage-2 rows score the aligned prediction
+    aligned = DenseMetrics("depth", alignment="median")
+    aligned.update(target * 7.0, target)
+    assert aligned.compute()["abs_rel"] == pytest.approx(0.0, abs=1e-6)
+    rows = PaperRows(["short"], ["oracle", "copy_last", "df3"], dense_tasks=["depth"], depth_alignment="lstsq")
+    for method, p in (("oracle", relative), ("copy_last", target * 2.0), ("df3", relative)):
+        rows.update_dense("short", method, "depth", p, target)
+    out = [{"method": m, "horizon": "short"} for m in ("oracle", "copy_last", "df3")]
+    rows.compute_dense(out, draws=10)
+    assert all(r["depth_abs_rel"] == pytest.approx(0.0, abs=1e-5) for r in out)
+    with pytest.raises(ValueError, match="data.depth_alignment='mean'"):
+        DF3DataModule(root="x", source="cityscapes", depth_alignment="mean")
 
 
 def test_normal_metrics_by_hand():

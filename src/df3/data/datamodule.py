@@ -17,6 +17,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset, Subset, default_collate, get_worker_info
 
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES, CityscapesSequences
+from df3.data.depth_normals import DEPTH_ALIGNMENTS
 from df3.data.synthetic import MARKER, SyntheticCityConfig, ensure_synthetic
 from df3.data.synthetic.family import FAMILY_MARKER, FrameFamilyConfig, ensure_family
 from df3.data.transforms import IMAGENET_MEAN, IMAGENET_STD
@@ -76,7 +77,8 @@ class DF3DataModule(L.LightningDataModule):
     ``forecasting`` train mode and the eval val sets only, a context step of ``context_step_s`` seconds, split by
     source (``val_fraction``), indexed once in ``index_dir`` (df3.data.video); the other sources ignore these keys.
     ``targets``: items also carry the labelled frame's depth and / or normals (``depth_source``: the official
-    disparity or ``depth/`` pseudo-labels; df3.data.depth_normals).
+    disparity or ``depth/`` pseudo-labels; df3.data.depth_normals); ``depth_alignment``: how the modules that score
+    depth align a relative prediction to its label first (null for metric depth; df3.eval.dense.align_depth).
     ``source='synthetic_family'``: single labelled frames of many worlds (``family``, df3.data.synthetic.family;
     ``synthetic`` is the base world), the ``segmentation`` train mode and val set only: what pretraining reads.
     """
@@ -118,8 +120,13 @@ class DF3DataModule(L.LightningDataModule):
         family: Mapping | FrameFamilyConfig | None = None,
         targets: Sequence[str] = (),
         depth_source: str = "disparity",
+        depth_alignment: str | None = None,
     ) -> None:
         super().__init__()
+        if depth_alignment not in DEPTH_ALIGNMENTS:
+            raise ValueError(f"data.depth_alignment={depth_alignment!r}; expected one of {list(DEPTH_ALIGNMENTS)} (null: "
+                             "metric depth; median or lstsq: relative pseudo-depth, aligned per sample before scoring)")
+        self.depth_alignment = depth_alignment  # read by the modules that score depth (df3.eval.dense.align_depth)
         if source not in DATA_SOURCES:
             raise ValueError(f"unknown data source {source!r}; expected one of {list(DATA_SOURCES)}")
         if train_mode not in TRAIN_MODES:

@@ -36,6 +36,7 @@ from df3.data.errors import DatasetError
 DISPARITY_DIR, CAMERA_DIR, DEPTH_DIR, NORMALS_DIR = "disparity", "camera", "depth", "normals"
 DENSE_TARGETS = ("depth", "normals")  # data.targets
 DEPTH_SOURCES = ("disparity", "pseudo")  # data.depth_source
+DEPTH_ALIGNMENTS = (None, "median", "lstsq")  # data.depth_alignment: none (metric), or per sample before scoring
 SEQUENCE = "_sequence"  # disparity_sequence/, camera_sequence/, normals_sequence/: every frame
 DEPTH_CAP_M = 80.0  # depth beyond is invalid: the range depth is written up to and scored in
 PSEUDO_DEPTH_SCALE = 256.0  # depth/ pseudo-labels: depth (m) = p / 256

@@ -9,8 +9,8 @@ resamples. ``DenseMetrics`` keeps the sums as torchmetrics states (summed across
 Valid pixels: depth where the label is in (0, ``cap``] (``DEPTH_CAP_M`` by default, the range the world writes);
 normals where the label is a unit vector (0 marks invalid). The prediction is clamped to [``MIN_DEPTH_M``, cap]
 before it is scored, the usual practice of depth benchmarks. Relative depth (a pseudo-label without scale) needs
-``align_depth`` first (median scaling, or least-squares scale and shift, per sample); the validation loops score
-metric depth and do not call it yet.
+``align_depth`` first (median scaling, or least-squares scale and shift, per sample): ``data.depth_alignment``
+names it, and the rows, the intervals and ``DenseMetrics`` then score the aligned prediction.
 """
 
 from __future__ import annotations
@@ -20,14 +20,14 @@ import math
 import torch
 from torchmetrics import Metric
 
-from df3.data.depth_normals import DEPTH_CAP_M
+from df3.data.depth_normals import DEPTH_ALIGNMENTS, DEPTH_CAP_M
 from df3.eval.metrics import paired_bootstrap
 
 MIN_DEPTH_M = 1e-3
 DEPTH_STATS = ("pixels", "abs_rel", "sq_err", "delta1")  # per sample: valid pixels, then sums over them
 NORMAL_STATS = ("pixels", "angle", "within")  # valid pixels, sum of angles (degrees), count within WITHIN_DEG
 WITHIN_DEG = 11.25
-ALIGNMENTS = (None, "median", "lstsq")
+ALIGNMENTS = DEPTH_ALIGNMENTS  # data.depth_alignment
 
 
 def _depth_valid(target: torch.Tensor, cap: float) -> torch.Tensor:
@@ -103,23 +103,34 @@ def normal_scores(stats: torch.Tensor) -> dict[str, torch.Tensor]:
 SCORES = {"depth": depth_scores, "normals": normal_scores}
 
 
+def dense_stats(task: str, pred: torch.Tensor, target: torch.Tensor, cap: float = DEPTH_CAP_M,
+                alignment: str | None = None) -> torch.Tensor:
+    """Per-sample sums of ``task``'s metrics (``depth_stats`` after ``align_depth(alignment)``, or
+    ``normal_stats``): [B, k] float64."""
+    if task == "depth":
+        return depth_stats(align_depth(pred, target, alignment, cap), target, cap)
+    return normal_stats(pred, target)
+
+
 class DenseMetrics(Metric):
-    """The sums of one task's metric over a set (``task``: depth or normals), as torchmetrics states;
-    ``update(pred, target)``, ``compute()`` -> its scores (``depth_scores`` / ``normal_scores``) as floats."""
+    """The sums of one task's metric over a set (``task``: depth or normals; ``alignment``: of a relative depth
+    prediction, ``align_depth``), as torchmetrics states; ``update(pred, target)``, ``compute()`` -> its scores
+    (``depth_scores`` / ``normal_scores``) as floats."""
 
     full_state_update = False
 
-    def __init__(self, task: str, cap: float = DEPTH_CAP_M, **kwargs):
+    def __init__(self, task: str, cap: float = DEPTH_CAP_M, alignment: str | None = None, **kwargs):
         super().__init__(**kwargs)
         if task not in SCORES:
             raise ValueError(f"DenseMetrics task={task!r}; expected one of {list(SCORES)}")
-        self.task, self.cap = task, float(cap)
+        if alignment not in ALIGNMENTS:
+            raise ValueError(f"DenseMetrics alignment={alignment!r}; expected one of {list(ALIGNMENTS)}")
+        self.task, self.cap, self.alignment = task, float(cap), alignment
         size = len(DEPTH_STATS if task == "depth" else NORMAL_STATS)
         self.add_state("sums", default=torch.zeros(size, dtype=torch.float64), dist_reduce_fx="sum")
 
     def update(self, pred: torch.Tensor, target: torch.Tensor) -> None:
-        stats = depth_stats(pred, target, self.cap) if self.task == "depth" else normal_stats(pred, target)
-        self.sums += stats.sum(0)
+        self.sums += dense_stats(self.task, pred, target, self.cap, self.alignment).sum(0)
 
     def compute(self) -> dict[str, float]:
         return {k: float(v) for k, v in SCORES[self.task](self.sums).items()}

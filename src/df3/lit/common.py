@@ -18,7 +18,7 @@ from df3.attention import ContextKV
 from df3.backbone import FrozenViT
 from df3.data.cityscapes import HORIZONS
 from df3.data.windows import clip_windows
-from df3.eval.dense import DEPTH_STATS, NORMAL_STATS, SCORES, bootstrap_dense_difference, depth_stats, normal_stats
+from df3.eval.dense import DEPTH_STATS, NORMAL_STATS, SCORES, bootstrap_dense_difference, dense_stats
 from df3.eval.metrics import SegmentationMetrics, bootstrap_mean_difference
 from df3.lit.checkpoint import CONFIG_VERSION, VERSION_KEY
 
@@ -229,12 +229,13 @@ class PaperRows(nn.Module):
     for the feature-level rows and their paired bootstrap (``compute_features``), and count the labelled samples:
     a horizon that saw none (a labelless set such as ``data=video``) has no mIoU in its rows."""
 
-    def __init__(self, horizons, methods, scored: bool = True, per_sample: bool = False, dense_tasks=()):
+    def __init__(self, horizons, methods, scored: bool = True, per_sample: bool = False, dense_tasks=(),
+                 depth_alignment: str | None = None):
         super().__init__()
         self.horizons, self.methods, self.scored = list(horizons), list(methods), scored
         # depth / normals (a read-out of df3.dense_readout): per-sample sums of each method's metric (df3.eval.dense),
         # for the rows and the paired bootstrap of each method against copy-last
-        self.dense_tasks = tuple(dense_tasks)
+        self.dense_tasks, self.depth_alignment = tuple(dense_tasks), depth_alignment
         self.dense = nn.ModuleDict({f"{h}_{m}_{t}": CatMetric(nan_strategy="disable") for h in self.horizons
                                     for m in self.methods for t in self.dense_tasks})
         self.dense_differences: list[dict] = []
@@ -257,7 +258,7 @@ class PaperRows(nn.Module):
 
     def update_dense(self, horizon: str, method: str, task: str, pred: torch.Tensor, target: torch.Tensor) -> None:
         """pred, target: depth [B, H, W] or normals [B, 3, H, W] at the label's size (0 = invalid target)."""
-        stats = depth_stats(pred, target) if task == "depth" else normal_stats(pred, target)
+        stats = dense_stats(task, pred, target, alignment=self.depth_alignment)
         self.dense[f"{horizon}_{method}_{task}"].update(stats.float())
 
     def compute_dense(self, rows: list[dict], draws: int = 1000, seed: int = 0, level: float = 0.95) -> None:

@@ -59,7 +59,8 @@ class ReadoutModule(FrozenBackboneCheckpoint, StageModule):
         self.window, self.stride = tuple(window), tuple(stride)
         self.readout, self.backbone = readout, readout.backbone
         self.export = export
-        self.val_metrics = torch.nn.ModuleDict({t: DenseMetrics(t) for t in readout.tasks})
+        alignment = config["data"].get("depth_alignment")  # relative pseudo-depth: aligned per sample, then scored
+        self.val_metrics = torch.nn.ModuleDict({t: DenseMetrics(t, alignment=alignment) for t in readout.tasks})
         self.cache = FeatureCache() if feature_cache else None
 
     def encode(self, batch: Mapping) -> tuple[torch.Tensor, object]:

@@ -47,6 +47,7 @@ class DataSchema:
     actions: bool = False
     targets: list[str] = field(default_factory=list)  # depth, normals: the labelled frame's (df3.data.depth_normals)
     depth_source: str = "disparity"           # disparity (official disparity + camera) | pseudo (depth/ pseudo-labels)
+    depth_alignment: str | None = None        # null (metric depth) | median | lstsq (relative pseudo-depth)
     # data=video (df3.data.video); the other sources ignore them
     context_step_s: float = 3 / 17            # seconds per context step (Cityscapes' stride 3 at 17 fps)
     val_fraction: float = 0.2                 # share of the sources (by a hash of each path) in the val split

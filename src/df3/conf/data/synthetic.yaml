@@ -31,6 +31,7 @@ actions: false                    # ego actions per step from vehicle_sequence/ 
                                   # model=df3_actions needs them
 targets: []                       # depth, normals: also the labelled frame's (docs/data.md, *Depth and normals*)
 depth_source: disparity           # disparity: official disparity + camera files; pseudo: depth/ pseudo-labels
+depth_alignment: null             # null: metric depth; median | lstsq: relative pseudo-depth, aligned per sample to score
 synthetic:                        # df3.data.synthetic.SyntheticCityConfig; a different config needs another root
   seed: 0
   num_sequences: {train: 48, val: 48}
