@@ -63,3 +63,14 @@ def test_the_pixel_flow_prior_is_its_own_row():
     runs[1]["config"]["model"] = {"pixel_flow": "dis"}
     assert [r[:4] for r in report_tables(runs)["table2_fusion"][1]] == [
         ["warp_xcorr", "yes", "0", 60.0], ["warp_xcorr + pixel-flow prior", "yes", "0", 63.0]]
+
+
+def test_the_multitask_table_is_in_dino_foresights_column_order():
+    dense = {"depth_delta1": 80.0, "depth_abs_rel": 0.1234, "normals_mean_angle": 20.0, "normals_within_11_25": 40.0}
+    run = {"config": {"fusion": {"name": "warp_xcorr"}},
+           "rows": [{"method": m, "horizon": h, "miou": 50.0, "mo_miou": 40.0, **dense}
+                    for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")]}
+    header, body = report_tables([run, _run("concat", 60.0)])["multitask"]  # a run without depth: not in it
+    assert header[:8] == ["method", "fusion", "short mIoU", "short MO-mIoU", "short δ1", "short AbsRel",
+                          "short normals m (°)", "short normals 11.25°"] and header[8] == "mid mIoU"
+    assert len(body) == 3 and body[2][:6] == ["DF³", "warp_xcorr", "50.0", "40.0", "80.0", "0.123"]

@@ -238,7 +238,8 @@ def _fusion_label(run: Mapping) -> str:
 
 
 def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[list]]]:
-    """Tables I (main results), II (fusion ablation) and III (radius ablation) from a set of runs."""
+    """Tables I (main results), II (fusion ablation) and III (radius ablation) from a set of runs, and the
+    multi-task table (segmentation, depth, normals) of the runs that read depth or normals."""
     ok = [r for r in runs if "rows" in r]
     tables: dict[str, tuple[list[str], list[list]]] = {}
     # Table I: oracle, copy-last, DF³ (and the baseline), short and mid, with efficiency columns where known.
@@ -288,6 +289,21 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
                                [[k[0], "r={" + ", ".join(map(str, k[1])) + "}", *_over_seeds(t3[k])]
                                 for k in sorted(t3, key=lambda k: (not k[0].startswith("warp_xcorr"), k[0], len(k[1]),
                                                                    k[1]))])  # fmt: skip
+    # The multi-task table, in DINO-Foresight's layout: per horizon, segmentation (mIoU, MO-mIoU), depth (δ1,
+    # AbsRel), normals (mean angle, 11.25°), for the runs that read the forecast as depth or normals.
+    formats = {"miou": "{:.1f}", "mo_miou": "{:.1f}", **{k: f for k, _, f in DENSE_COLUMNS}}  # AbsRel: 3 digits
+    multi = []
+    for run in ok:
+        if not any(r.get(k) is not None for r in run["rows"] for k, _, _ in DENSE_COLUMNS):
+            continue
+        for method in ("oracle", "copy_last", "df3", "foresight"):
+            s, m = _row(run, method, "short"), _row(run, method, "mid")
+            if s or m:
+                multi.append([METHOD_NAMES.get(method, method), _fusion_label(run),
+                              *(None if (row or {}).get(k) is None else f.format(row[k])
+                                for row in (s, m) for k, f in formats.items())])
+    names = ["mIoU", "MO-mIoU", *(name for _, name, _ in DENSE_COLUMNS)]
+    tables["multitask"] = (["method", "fusion", *(f"{h} {n}" for h in ("short", "mid") for n in names)], multi)
     return tables
 
 
