@@ -52,6 +52,13 @@ def angular_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     return torch.acos(cos.clamp(-1 + 1e-6, 1 - 1e-6)).mean()
 
 
+def bins_to_depth(logits: torch.Tensor, centres: torch.Tensor, dim: int = -1) -> torch.Tensor:
+    """The depth probe's read: the softmax over the bins (``dim`` of ``logits``) weighting their centres (metres).
+    logits [..., bins, ...] -> depth with ``dim`` removed."""
+    probs = logits.softmax(dim).movedim(dim, -1)
+    return probs @ centres.to(probs)
+
+
 class DenseReadout(nn.Module):
     """Per-patch linear depth and normal heads after the frozen terminal blocks (module docstring).
 
@@ -103,8 +110,7 @@ class DenseReadout(nn.Module):
         x = self.patches(tokens, grid).movedim(1, -1)  # [B, h, w, C]
         out = {}
         if "depth" in self.heads:
-            probs = self.heads["depth"](x).softmax(-1)  # [B, h, w, bins]
-            depth = probs @ self.bin_centres.to(probs)  # [B, h, w]
+            depth = bins_to_depth(self.heads["depth"](x), self.bin_centres)  # [B, h, w, bins] -> [B, h, w]
             out["depth"] = F.interpolate(depth[:, None], size=size, mode="bilinear", align_corners=False)[:, 0]
         if "normals" in self.heads:
             n = self.heads["normals"](x).movedim(-1, 1)  # [B, 3, h, w]

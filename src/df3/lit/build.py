@@ -31,7 +31,7 @@ from df3.lit.checkpoint import (
     segmenter_from_checkpoint,
 )
 from df3.lit.common import build_backbone, is_backbone_key, window_of
-from df3.lit.foresight import build_head
+from df3.lit.foresight import DenseHeads, build_head
 from df3.utils.cfg import plain
 
 DF3_MODELS = ("df3.forecaster.DF3Forecaster",  # conf/model/df3.yaml
@@ -127,7 +127,8 @@ def _shape_keys(cfg: Mapping) -> dict:
 
 
 def _head_checkpoint(parts: Parts):
-    """(``stage.dpt``, PCA state, head state) of the baseline's step 1 (``stage.head_ckpt``), or None."""
+    """(``stage.dpt``, PCA state, head state, dense tasks, their heads' state) of the baseline's step 1
+    (``stage.head_ckpt``), or None."""
     head_ckpt = parts.cfg["stage"].get("head_ckpt")
     return head_from_checkpoint(head_ckpt, parts.cfg) if head_ckpt else None
 
@@ -146,10 +147,21 @@ def _frozen_head(parts: Parts):
     """Step 1's DPT head (``stage.head_ckpt``), frozen, or None: the baseline's read-out."""
     if parts["head_checkpoint"] is None:
         return None
-    dpt, _, state = parts["head_checkpoint"]
+    dpt, _, state, _, _ = parts["head_checkpoint"]
     head = build_head(parts["backbone"], len(parts["predictor"].layers), dpt)
     head.load_state_dict(state)
     return head.requires_grad_(False).eval()
+
+
+def _frozen_dense_heads(parts: Parts):
+    """Step 1's depth and normal DPT heads (``stage.head_ckpt`` trained with ``stage.dense_tasks``), frozen, or
+    None."""
+    if parts["head_checkpoint"] is None or not parts["head_checkpoint"][3]:
+        return None
+    dpt, _, _, tasks, state = parts["head_checkpoint"]
+    heads = DenseHeads(parts["backbone"], len(parts["predictor"].layers), dpt, tasks)
+    heads.load_state_dict(state)
+    return heads.requires_grad_(False).eval()
 
 
 def _feature_layers(parts: Parts) -> list[int]:
@@ -235,6 +247,7 @@ PARTS: dict[str, Callable[[Parts], object]] = {
     "head_checkpoint": _head_checkpoint,
     "predictor": _predictor,
     "frozen_head": _frozen_head,
+    "frozen_dense_heads": _frozen_dense_heads,
     "feature_layers": _feature_layers,
     "pca": _pca,
     "segmenter": _segmenter,

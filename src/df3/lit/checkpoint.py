@@ -73,7 +73,7 @@ FORBIDDEN_KEYS = {
 # The constructor arguments df3.lit.build hands a stage module built (its PARTS; tests/test_build.py keeps the two
 # in step): an old stored stage's keys of these names are not the module node's.
 PART_NAMES = frozenset({"config", "backbone", "window", "stride", "forecaster", "head_checkpoint", "predictor",
-                        "frozen_head", "feature_layers", "pca", "segmenter", "frozen_segmenter", "readout",
+                        "frozen_head", "frozen_dense_heads", "feature_layers", "pca", "segmenter", "frozen_segmenter", "readout",
                         "frozen_readout", "vit", "loss", "val_sets", "train_mode", "num_targets", "actions"})
 LIGHTNING_SPECIAL_CKPT = ("last", "best", "hpc", "registry")  # ckpt_path values Lightning resolves itself
 
@@ -348,8 +348,9 @@ def forecaster_from_checkpoint(path: str | Path, backbone_cfg: Mapping) -> tuple
     return cfg, state, ckpt
 
 
-def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, dict]:
-    """(``stage.dpt``, PCA state, head state) of a ``stage=foresight_head`` checkpoint made for this run's features."""
+def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, dict, list[str], dict]:
+    """(``stage.dpt``, PCA state, head state, ``stage.dense_tasks``, their heads' state) of a ``stage=foresight_head``
+    checkpoint made for this run's features."""
     head_cfg, ckpt = load_run(path, "stage.head_ckpt")  # its stored config passes the allowlist first
     if head_cfg.get("stage", {}).get("name") != HEAD_STAGE:
         raise ValueError(f"stage.head_ckpt={str(path)!r} is not a stage={HEAD_STAGE} checkpoint (its stage.name is "
@@ -364,4 +365,5 @@ def head_from_checkpoint(path: str | Path, cfg: Mapping) -> tuple[dict, dict, di
                              f"model.{key}={ours}: set the same value in both steps")
     state = ckpt["state_dict"]
     part = lambda prefix: {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}  # noqa: E731
-    return dict(head_cfg["stage"].get("dpt") or {}), part("pca."), part("head.")
+    return (dict(head_cfg["stage"].get("dpt") or {}), part("pca."), part("head."),
+            list(head_cfg["stage"].get("dense_tasks") or []), part("dense_heads."))

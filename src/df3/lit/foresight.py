@@ -22,15 +22,20 @@ from collections.abc import Mapping
 
 import torch
 import torch.nn.functional as F
+from torch import nn
 
 from df3.baselines.dpt import DPTHead
 from df3.baselines.foresight import FeaturePCA, image_features
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
+from df3.data.depth_normals import DENSE_TARGETS, DEPTH_CAP_M
 from df3.data.windows import clip_windows, label_windows, stitch_windows
+from df3.dense_readout import angular_loss, bins_to_depth, silog_loss
+from df3.eval.dense import DenseMetrics
 from df3.eval.metrics import SegmentationMetrics
 from df3.lit.checkpoint import HEAD_STAGE
 from df3.lit.common import FrozenBackboneCheckpoint, PaperRows, StageModule, check_finite
 from df3.lit.forecasting import HORIZON_OF_VAL_SET
+from df3.lit.readout import stitched, target_windows
 
 ROWS = ("oracle", "copy_last", "foresight")  # all read out by the same DPT head
 
@@ -39,6 +44,45 @@ def build_head(backbone, num_layers: int, dpt: Mapping | None) -> DPTHead:
     """The DPT head on ``num_layers`` layers of ``backbone`` (``stage.dpt``: its kwargs)."""
     return DPTHead(backbone.embed_dim, num_layers=num_layers, num_classes=NUM_CLASSES, patch_size=backbone.patch_size,
                    **dict(dpt or {}))
+
+
+DEPTH_BINS, MIN_DEPTH_M = 256, 0.5  # the depth head's bins, as df3's read-out's (conf/readout/linear.yaml)
+
+
+class DenseHeads(nn.Module):
+    """DINO-Foresight's depth and normal heads: one DPT head per task on the same multi-layer features as the
+    segmentation head. Depth: classification over ``DEPTH_BINS`` bins from ``MIN_DEPTH_M`` to the depth cap, read
+    as their softmax-weighted mean (``bins_to_depth``); normals: three channels, normalised. Trained with the losses
+    of df3's read-out (SiLog, the angle)."""
+
+    def __init__(self, backbone, num_layers: int, dpt: Mapping | None, tasks):
+        super().__init__()
+        unknown = sorted(set(tasks) - set(DENSE_TARGETS))
+        if unknown:
+            raise ValueError(f"stage.dense_tasks={list(tasks)}: expected some of {list(DENSE_TARGETS)}")
+        self.tasks = tuple(t for t in DENSE_TARGETS if t in tasks)
+        channels = {"depth": DEPTH_BINS, "normals": 3}
+        self.heads = nn.ModuleDict({t: DPTHead(backbone.embed_dim, num_layers=num_layers, num_classes=channels[t],
+                                               patch_size=backbone.patch_size, **dict(dpt or {})) for t in self.tasks})
+        self.register_buffer("bin_centres", torch.linspace(MIN_DEPTH_M, DEPTH_CAP_M, DEPTH_BINS), persistent=False)
+
+    def forward(self, feats: torch.Tensor, grid, size) -> dict[str, torch.Tensor]:
+        """feats [M, hw, LC] (PCA-reconstructed) -> {"depth": [M, H, W] m, "normals": [M, 3, H, W] unit}."""
+        out = {}
+        if "depth" in self.heads:
+            out["depth"] = bins_to_depth(self.heads["depth"](feats, grid, size), self.bin_centres, dim=1)
+        if "normals" in self.heads:
+            out["normals"] = F.normalize(self.heads["normals"](feats, grid, size), dim=1)
+        return out
+
+    def loss(self, outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        total = 0.0
+        if "depth" in outputs:
+            depth = targets["depth"]
+            total = total + silog_loss(outputs["depth"], depth, (depth > 0) & (depth <= DEPTH_CAP_M))
+        if "normals" in outputs:
+            total = total + angular_loss(outputs["normals"], targets["normals"])
+        return total
 
 
 def read_out(head: DPTHead, pca: FeaturePCA, feats: torch.Tensor, grid, size) -> torch.Tensor:
@@ -55,9 +99,10 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
     """
 
     def __init__(self, backbone, window, stride, feature_layers, pca, train_mode: str, pca_batches: int = 8,
-                 dpt: Mapping | None = None, *, optimizer, scheduler, config: Mapping):
+                 dpt: Mapping | None = None, dense_tasks=(), *, optimizer, scheduler, config: Mapping):
         """backbone, window, stride, feature_layers (model.layers resolved), pca (model.pca_dim components,
-        unfitted), train_mode (the data group's) come from df3.lit.build; pca_batches and dpt (DPTHead kwargs) from
+        unfitted), train_mode (the data group's) come from df3.lit.build; pca_batches, dpt (DPTHead kwargs) and
+        dense_tasks (depth, normals: a ``DenseHeads`` head each, trained beside segmentation's) from
         ``stage.module``."""
         super().__init__(optimizer, scheduler, config)
         if train_mode != "segmentation":
@@ -66,9 +111,12 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
         self.backbone, self.window, self.stride = backbone, tuple(window), tuple(stride)
         self.layers, self.pca = list(feature_layers), pca
         self.head = build_head(self.backbone, len(self.layers), dpt)
+        self.dense_heads = DenseHeads(self.backbone, len(self.layers), dpt, dense_tasks) if dense_tasks else None
         self.grid = self.backbone.grid_size(self.window)
         self.pca_batches = int(pca_batches)
         self.val_metrics = SegmentationMetrics()
+        alignment = config["data"].get("depth_alignment")
+        self.dense_metrics = nn.ModuleDict({t: DenseMetrics(t, alignment=alignment) for t in dense_tasks})
 
     def window_features(self, batch: Mapping):
         # batch["frames"]: [B, 1, 3, H, W] (one annotated frame) -> features of every window [B*nw, hw, LC], layout
@@ -90,6 +138,10 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
         labels = label_windows(batch["label"], self.window, self.stride)
         logits = read_out(self.head, self.pca, feats, self.grid, self.window)
         loss = F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
+        if self.dense_heads is not None:
+            targets = target_windows(batch, self.dense_heads.tasks, self.window, self.stride)
+            outputs = self.dense_heads(self.pca.inverse(self.pca.transform(feats)), self.grid, self.window)
+            loss = loss + self.dense_heads.loss(outputs, targets)
         check_finite(loss, self)
         self.log("train/loss", loss, prog_bar=True, batch_size=len(labels))
         return loss
@@ -98,14 +150,24 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
         feats, layout = self.window_features(batch)
         logits = stitch_windows(read_out(self.head, self.pca, feats, self.grid, self.window), layout)
         self.val_metrics.update(logits, batch["label"])  # upsampled to the label's size (data.score_at)
+        if self.dense_heads is not None:
+            outputs = stitched(self.dense_heads(self.pca.inverse(self.pca.transform(feats)), self.grid, self.window),
+                               layout, tuple(batch["label"].shape[-2:]))
+            for task, metric in self.dense_metrics.items():
+                metric.update(outputs[task], batch[task])
 
     def on_validation_epoch_end(self):
         m = self.val_metrics.compute()
         self.log_dict({"val/miou": m["miou"], "val/mo_miou": m["mo_miou"]}, prog_bar=True)
         self.val_metrics.reset()
+        for task, metric in self.dense_metrics.items():
+            self.log_dict({f"val/{task}_{k}": v for k, v in metric.compute().items()})
+            metric.reset()
 
     def parameters_to_train(self):
-        return self.head.parameters()
+        if self.dense_heads is None:
+            return self.head.parameters()
+        return [*self.head.parameters(), *self.dense_heads.parameters()]
 
 
 class ForesightModule(FrozenBackboneCheckpoint, StageModule):
@@ -117,25 +179,30 @@ class ForesightModule(FrozenBackboneCheckpoint, StageModule):
     """
 
     def __init__(self, predictor, frozen_head, window, stride, val_sets, num_targets: int = 1, pca_batches: int = 8,
-                 *, optimizer, scheduler, config: Mapping):
-        """predictor (model=foresight, with step 1's PCA loaded), frozen_head (step 1's DPT head or None), window,
-        stride, val_sets and num_targets (the data group's) come from df3.lit.build; pca_batches from
-        ``stage.module``."""
+                 frozen_dense_heads=None, *, optimizer, scheduler, config: Mapping):
+        """predictor (model=foresight, with step 1's PCA loaded), frozen_head (step 1's DPT head or None),
+        frozen_dense_heads (step 1's depth and normal heads, or None), window, stride, val_sets and num_targets (the
+        data group's) come from df3.lit.build; pca_batches from ``stage.module``."""
         super().__init__(optimizer, scheduler, config)
         if int(num_targets) != 1:
             raise ValueError(f"stage=foresight trains one-step forecasts (DINO-Foresight): set data.num_targets=1, "
                              f"got {num_targets}")
         self.window, self.stride = tuple(window), tuple(stride)
         self.forecaster, self.backbone, self.head = predictor, predictor.backbone, frozen_head
+        self.dense_heads = frozen_dense_heads
         self.pca_batches = int(pca_batches)
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in val_sets if v in HORIZON_OF_VAL_SET]
-        self.paper_rows = PaperRows(self.horizons, ROWS, scored=self.head is not None)
+        self.paper_rows = PaperRows(self.horizons, ROWS, scored=self.head is not None,
+                                    dense_tasks=() if frozen_dense_heads is None else frozen_dense_heads.tasks,
+                                    depth_alignment=config["data"].get("depth_alignment"))
         self.rows: list[dict] = []
+        self.dense_differences: list[dict] = []  # PaperRows.compute_dense of the last validation epoch
 
     def train(self, mode: bool = True):
         super().train(mode)
-        if self.head is not None:
-            self.head.eval()  # step 1 is done: its batch norm statistics stay as trained
+        for frozen in (self.head, self.dense_heads):
+            if frozen is not None:
+                frozen.eval()  # step 1 is done: its batch norm statistics stay as trained
         return self
 
     # --- features ----------------------------------------------------------------------------------------
@@ -184,9 +251,22 @@ class ForesightModule(FrozenBackboneCheckpoint, StageModule):
                 self.paper_rows.update_cosine(horizon, method, cos, bsz)
             if self.head is not None:
                 self.paper_rows.update_segmentation(horizon, method, self.segment(f, layout), batch["label"])
+            if self.dense_heads is not None:
+                missing = [t for t in self.dense_heads.tasks if t not in batch]
+                if missing:
+                    raise ValueError(f"stage.head_ckpt has {list(self.dense_heads.tasks)} heads, but the batches carry "
+                                     f"no {missing}: set data.targets={list(self.dense_heads.tasks)}")
+                pca = self.forecaster.pca
+                outputs = stitched(self.dense_heads(pca.inverse(pca.transform(f)), self.forecaster.grid, self.window),
+                                   layout, tuple(batch["label"].shape[-2:]))
+                for task in self.dense_heads.tasks:
+                    self.paper_rows.update_dense(horizon, method, task, outputs[task], batch[task])
 
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="foresight")
+        if self.dense_heads is not None:
+            self.paper_rows.compute_dense(self.rows)
+            self.dense_differences = self.paper_rows.dense_differences
 
     def parameters_to_train(self):
         return self.forecaster.parameters()

@@ -110,6 +110,7 @@ class PretrainModuleSchema(ModuleSchema):
 class ForesightHeadModuleSchema(ModuleSchema):
     pca_batches: int = MISSING
     dpt: dict[str, Any] = field(default_factory=dict)
+    dense_tasks: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -168,6 +169,7 @@ class ForecastingStageSchema(StageSchema):
 class ForesightHeadStageSchema(StageSchema):
     pca_batches: int = MISSING
     dpt: dict[str, Any] = field(default_factory=dict)   # df3.baselines.dpt.DPTHead keyword arguments
+    dense_tasks: list[str] = field(default_factory=list)  # depth, normals: a DPT head each, beside segmentation's
     module: ForesightHeadModuleSchema = field(default_factory=ForesightHeadModuleSchema)
 
 

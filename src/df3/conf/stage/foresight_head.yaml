@@ -17,12 +17,14 @@ stage:
   dpt:                      # DPTHead kwargs (the paper: features 256, out_channels 128, 256, 512, 512)
     features: 256
     out_channels: [128, 256, 512, 512]
+  dense_tasks: []           # depth, normals: one more DPT head each (DINO-Foresight's), trained with segmentation's
   # the LightningModule, built by df3.lit.build with its parts: the backbone, model.layers and model.pca_dim's PCA;
   # the optimiser and scheduler arrive as partials
   module:
     _target_: df3.lit.foresight.ForesightHeadModule
     pca_batches: ${stage.pca_batches}
     dpt: ${stage.dpt}
+    dense_tasks: ${stage.dense_tasks}
     optimizer:
       _target_: torch.optim.AdamW
       _partial_: true
@@ -32,3 +34,5 @@ stage:
       _target_: df3.lit.common.warmup_cosine
       _partial_: true
       warmup: 0.05           # a share of all steps, or a step count
+data:
+  targets: ${stage.dense_tasks}   # the annotated frames' depth and normals (df3.data.depth_normals)
