@@ -76,6 +76,29 @@ def test_stages_add_up_and_follow_what_each_method_encodes():
     assert fc["predictor"] == pytest.approx(fs["predictor"])  # its predictor still sees all T+1 frames
 
 
+def test_each_read_out_of_depth_and_normals_is_counted_as_its_own_stage():
+    """``dense: [depth, normals]``: DF³'s read-out is one more terminal-block pass and a linear layer per task, the
+    baseline's a DPT head per task; what they add is exactly their stages, so a table can state each one's cost."""
+    cfg = tiny_cfg()
+    names = ["df3_warp_xcorr", "df3_dense", "foresight", "foresight_dense"]
+    pipes = build(cfg, names, "meta")
+    flops = {n: count_flops(p, batch=1) for n, p in pipes.items()}
+    bb, nw = pipes["df3_dense"].backbone, 2
+    h, w = bb.grid_size(cfg["window"])
+    for dense, base, parts in (("df3_dense", "df3_warp_xcorr", ("dense_readout", "depth_head", "normals_head")),
+                               ("foresight_dense", "foresight", ("dense_readout", "depth_head", "normals_head"))):
+        d = flops[dense]["flops_breakdown"]
+        assert flops[dense]["gflops"] - flops[base]["gflops"] == pytest.approx(sum(d[p] for p in parts)), dense
+        assert all(d[p] > 0 for p in parts), dense
+    d = flops["df3_dense"]["flops_breakdown"]
+    assert d["depth_head"] == pytest.approx(nw * 2 * h * w * bb.embed_dim * 256 / 1e9)  # one linear layer per patch
+    assert d["normals_head"] == pytest.approx(nw * 2 * h * w * bb.embed_dim * 3 / 1e9)
+    f = flops["foresight_dense"]["flops_breakdown"]
+    assert f["depth_head"] > f["normals_head"] > 100 * d["normals_head"]  # a DPT head per task
+    assert count_params(pipes["df3_dense"])["params_trainable"] > count_params(pipes["df3_warp_xcorr"])[
+        "params_trainable"]
+
+
 def test_parameters_count_the_shared_backbone_once():
     cfg = tiny_cfg()
     pipes = build(cfg, ["df3_warp_xcorr", "foresight"], "meta")

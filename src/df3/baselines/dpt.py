@@ -1,4 +1,5 @@
-"""The DPT head DINO-Foresight reads segmentation out of (multi-layer) ViT features with.
+"""The DPT head DINO-Foresight reads segmentation out of (multi-layer) ViT features with, and its depth and normal
+heads (``DenseHeads``).
 
 Ranftl et al., "Vision Transformers for Dense Prediction" (2021), in the Depth Anything form DINO-Foresight's
 code imports: per layer a 1x1 projection and a reassemble to 4x, 2x, 1x, 1/2x of the patch grid; 3x3 convs to
@@ -9,11 +10,14 @@ to the label size (DINO-Foresight upsamples its logits bicubically).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+
+from df3.data.depth_normals import DENSE_TARGETS, DEPTH_CAP_M
+from df3.dense_readout import angular_loss, bins_to_depth, silog_loss
 
 REASSEMBLE_SCALES = (4.0, 2.0, 1.0, 0.5)  # per layer, shallow to deep
 
@@ -103,3 +107,45 @@ class DPTHead(nn.Module):
         logits = self.classifier(path)
         size = tuple(out_size) if out_size is not None else (h * self.patch_size, w * self.patch_size)
         return F.interpolate(logits, size=size, mode="bilinear", align_corners=False)
+
+
+DEPTH_BINS, MIN_DEPTH_M = 256, 0.5  # the depth head's bins, as df3's read-out's (conf/readout/linear.yaml)
+
+
+class DenseHeads(nn.Module):
+    """DINO-Foresight's depth and normal heads: one DPT head per task on the same multi-layer features as the
+    segmentation head. Depth: classification over ``DEPTH_BINS`` bins from ``MIN_DEPTH_M`` to the depth cap, read
+    as their softmax-weighted mean (``bins_to_depth``); normals: three channels, normalised. Trained with the losses
+    of df3's read-out (SiLog, the angle)."""
+
+    def __init__(self, backbone, num_layers: int, dpt: Mapping | None, tasks):
+        """backbone: the ViT (its width and patch size); num_layers: layers of the features; dpt: ``DPTHead``
+        kwargs (``stage.dpt``); tasks: some of ``DENSE_TARGETS``."""
+        super().__init__()
+        unknown = sorted(set(tasks) - set(DENSE_TARGETS))
+        if unknown:
+            raise ValueError(f"stage.dense_tasks={list(tasks)}: expected some of {list(DENSE_TARGETS)}")
+        self.tasks = tuple(t for t in DENSE_TARGETS if t in tasks)
+        channels = {"depth": DEPTH_BINS, "normals": 3}
+        self.heads = nn.ModuleDict({t: DPTHead(backbone.embed_dim, num_layers=num_layers, num_classes=channels[t],
+                                               patch_size=backbone.patch_size, **dict(dpt or {})) for t in self.tasks})
+        self.register_buffer("bin_centres", torch.linspace(MIN_DEPTH_M, DEPTH_CAP_M, DEPTH_BINS), persistent=False)
+
+    def forward(self, feats: torch.Tensor, grid, size) -> dict[str, torch.Tensor]:
+        """feats [M, hw, LC] (PCA-reconstructed) -> {"depth": [M, H, W] m, "normals": [M, 3, H, W] unit}."""
+        out = {}
+        if "depth" in self.heads:
+            out["depth"] = bins_to_depth(self.heads["depth"](feats, grid, size), self.bin_centres, dim=1)
+        if "normals" in self.heads:
+            out["normals"] = F.normalize(self.heads["normals"](feats, grid, size), dim=1)
+        return out
+
+    def loss(self, outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        """The sum of the tasks' losses: SiLog on the valid depth pixels, the angle on the valid normals."""
+        total = 0.0
+        if "depth" in outputs:
+            depth = targets["depth"]
+            total = total + silog_loss(outputs["depth"], depth, (depth > 0) & (depth <= DEPTH_CAP_M))
+        if "normals" in outputs:
+            total = total + angular_loss(outputs["normals"], targets["normals"])
+        return total

@@ -1,5 +1,8 @@
 """df3-bench's pipelines: one class per kind of method, from context frames to the next frame's per-pixel class
-logits (windows cut and stitched as in evaluation), timed and FLOP-counted by named stage through ``StageMeter``."""
+logits (windows cut and stitched as in evaluation), timed and FLOP-counted by named stage through ``StageMeter``.
+A method with ``dense: [depth, normals]`` also reads the forecast as depth and normals: DF³ and copy-last through
+df3's read-out (one more pass of the terminal blocks, then a linear head per task), the DINO-Foresight-style
+baseline through a DPT head per task, as DINO-Foresight does."""
 
 from __future__ import annotations
 
@@ -16,7 +19,8 @@ from df3.data.vehicle import ACTION_DIM
 from df3.data.windows import clip_windows, split_windows, stitch_windows
 
 STAGES = ("embed", "context_blocks", "context_pass", "forecast_terminal", "fusion", "task",  # DF³, copy-last
-          "backbone_blocks", "predictor", "dpt_head")  # the DINO-Foresight-style baseline
+          "backbone_blocks", "predictor", "dpt_head",  # the DINO-Foresight-style baseline
+          "dense_readout", "depth_head", "normals_head")  # ``dense``: the read-outs' heads, and the rest of them
 
 
 class StageMeter:
@@ -75,6 +79,8 @@ class Pipeline:
         self.num_context = int(cfg["num_context"])
         self.num_classes = NUM_CLASSES  # the label set (df3.data.cityscapes)
         self.window_batch = window_batch(cfg)
+        self.dense = tuple(spec.get("dense") or ())  # depth, normals: read out of the forecast too
+        self.dense_outputs: dict[str, torch.Tensor] = {}  # the last window chunk's, for inspection
 
     def modules(self) -> list[nn.Module]:
         raise NotImplementedError
@@ -121,10 +127,23 @@ class EoMTReadOutPipeline(Pipeline):
         seg = dict(cfg["segmenter"] or {})
         from df3.segmenter import EoMTSegmenter  # lazy: df3.bench imports torch only
         self.segmenter = EoMTSegmenter(backbone, self.window, num_classes=self.num_classes, **seg).eval()
+        self.readout = None
+        if self.dense:
+            from df3.dense_readout import DenseReadout  # lazy: df3.bench imports torch only
+            self.readout = DenseReadout(backbone, self.window, tasks=self.dense).eval()
+
+    def read_outs(self) -> list[nn.Module]:
+        return [self.segmenter] + ([self.readout] if self.readout is not None else [])
 
     def _task(self, tokens: torch.Tensor, meter: StageMeter) -> torch.Tensor:
+        # tokens: [M, N, C] -> logits [M, K, h, w] (and, with ``dense``, depth and normals in dense_outputs)
         with meter("task"):
-            return self.segmenter.semantic_logits(tokens, self.window)
+            logits = self.segmenter.semantic_logits(tokens, self.window)
+        if self.readout is not None:
+            heads = {f"{t}_head": self.readout.heads[t] for t in self.readout.tasks}
+            with meter("dense_readout", split=heads):
+                self.dense_outputs = self.readout(tokens)
+        return logits
 
 
 BENCH_ACTIONS = ("off", "flow")  # bench.action: the paper's forecaster, or the action-conditioned one
@@ -165,7 +184,7 @@ class DF3Pipeline(EoMTReadOutPipeline):
                                                     compile=cfg["compile"]).eval()
 
     def modules(self):
-        return [self.backbone, self.forecaster, self.segmenter]
+        return [self.backbone, self.forecaster, *self.read_outs()]
 
     def inputs(self, batch, device):
         return {**super().inputs(batch, device), **self._action_input(batch, device)}
@@ -245,7 +264,7 @@ class CopyLastPipeline(EoMTReadOutPipeline):
         self.forecaster = CopyLast()
 
     def modules(self):
-        return [self.backbone, self.segmenter]
+        return [self.backbone, *self.read_outs()]
 
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"][:, -1:], self.window)
@@ -267,9 +286,13 @@ class ForesightPipeline(Pipeline):
         from df3.baselines.dpt import DPTHead  # lazy: df3.bench imports torch only
         self.head = DPTHead(backbone.embed_dim, num_layers=len(self.forecaster.layers), num_classes=self.num_classes,
                             patch_size=backbone.patch_size, **dict(cfg["dpt"] or {})).eval()
+        self.dense_heads = None
+        if self.dense:
+            from df3.baselines.dpt import DenseHeads  # lazy: df3.bench imports torch only
+            self.dense_heads = DenseHeads(backbone, len(self.forecaster.layers), cfg["dpt"], self.dense).eval()
 
     def modules(self):
-        return [self.backbone, self.forecaster, self.head]
+        return [self.backbone, self.forecaster, self.head] + ([self.dense_heads] if self.dense_heads else [])
 
     def _features(self, images: torch.Tensor, meter: StageMeter) -> torch.Tensor:
         # images: [M, 3, h, w] -> [M, hw, 4C]
@@ -287,7 +310,12 @@ class ForesightPipeline(Pipeline):
         with meter("predictor"):
             pred = self.forecaster(feats)
         with meter("dpt_head"):
-            return self.head(pred, self.grid, self.window)
+            logits = self.head(pred, self.grid, self.window)
+        if self.dense_heads is not None:  # one DPT head per task, on the same forecast
+            heads = {f"{t}_head": self.dense_heads.heads[t] for t in self.dense_heads.tasks}
+            with meter("dense_readout", split=heads):
+                self.dense_outputs = self.dense_heads(pred, self.grid, self.window)
+        return logits
 
     def run(self, inputs, meter):
         win, layout = clip_windows(inputs["frames"], self.window)

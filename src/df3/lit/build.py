@@ -21,6 +21,7 @@ import hydra
 import torch
 from hydra.errors import InstantiationException
 
+from df3.baselines.dpt import DenseHeads
 from df3.baselines.foresight import FeaturePCA, ForesightForecaster, resolve_layers
 from df3.data.synthetic import SyntheticCityConfig, world_at, world_dir_name
 from df3.lit.checkpoint import (
@@ -31,7 +32,7 @@ from df3.lit.checkpoint import (
     segmenter_from_checkpoint,
 )
 from df3.lit.common import build_backbone, is_backbone_key, window_of
-from df3.lit.foresight import DenseHeads, build_head
+from df3.lit.foresight import build_head
 from df3.utils.cfg import plain
 
 DF3_MODELS = ("df3.forecaster.DF3Forecaster",  # conf/model/df3.yaml

@@ -24,12 +24,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from df3.baselines.dpt import DPTHead
+from df3.baselines.dpt import DenseHeads, DPTHead
 from df3.baselines.foresight import FeaturePCA, image_features
 from df3.data.cityscapes import IGNORE_INDEX, NUM_CLASSES
-from df3.data.depth_normals import DENSE_TARGETS, DEPTH_CAP_M
 from df3.data.windows import clip_windows, label_windows, stitch_windows
-from df3.dense_readout import angular_loss, bins_to_depth, silog_loss
 from df3.eval.dense import DenseMetrics
 from df3.eval.metrics import SegmentationMetrics
 from df3.lit.checkpoint import HEAD_STAGE
@@ -44,45 +42,6 @@ def build_head(backbone, num_layers: int, dpt: Mapping | None) -> DPTHead:
     """The DPT head on ``num_layers`` layers of ``backbone`` (``stage.dpt``: its kwargs)."""
     return DPTHead(backbone.embed_dim, num_layers=num_layers, num_classes=NUM_CLASSES, patch_size=backbone.patch_size,
                    **dict(dpt or {}))
-
-
-DEPTH_BINS, MIN_DEPTH_M = 256, 0.5  # the depth head's bins, as df3's read-out's (conf/readout/linear.yaml)
-
-
-class DenseHeads(nn.Module):
-    """DINO-Foresight's depth and normal heads: one DPT head per task on the same multi-layer features as the
-    segmentation head. Depth: classification over ``DEPTH_BINS`` bins from ``MIN_DEPTH_M`` to the depth cap, read
-    as their softmax-weighted mean (``bins_to_depth``); normals: three channels, normalised. Trained with the losses
-    of df3's read-out (SiLog, the angle)."""
-
-    def __init__(self, backbone, num_layers: int, dpt: Mapping | None, tasks):
-        super().__init__()
-        unknown = sorted(set(tasks) - set(DENSE_TARGETS))
-        if unknown:
-            raise ValueError(f"stage.dense_tasks={list(tasks)}: expected some of {list(DENSE_TARGETS)}")
-        self.tasks = tuple(t for t in DENSE_TARGETS if t in tasks)
-        channels = {"depth": DEPTH_BINS, "normals": 3}
-        self.heads = nn.ModuleDict({t: DPTHead(backbone.embed_dim, num_layers=num_layers, num_classes=channels[t],
-                                               patch_size=backbone.patch_size, **dict(dpt or {})) for t in self.tasks})
-        self.register_buffer("bin_centres", torch.linspace(MIN_DEPTH_M, DEPTH_CAP_M, DEPTH_BINS), persistent=False)
-
-    def forward(self, feats: torch.Tensor, grid, size) -> dict[str, torch.Tensor]:
-        """feats [M, hw, LC] (PCA-reconstructed) -> {"depth": [M, H, W] m, "normals": [M, 3, H, W] unit}."""
-        out = {}
-        if "depth" in self.heads:
-            out["depth"] = bins_to_depth(self.heads["depth"](feats, grid, size), self.bin_centres, dim=1)
-        if "normals" in self.heads:
-            out["normals"] = F.normalize(self.heads["normals"](feats, grid, size), dim=1)
-        return out
-
-    def loss(self, outputs: Mapping[str, torch.Tensor], targets: Mapping[str, torch.Tensor]) -> torch.Tensor:
-        total = 0.0
-        if "depth" in outputs:
-            depth = targets["depth"]
-            total = total + silog_loss(outputs["depth"], depth, (depth > 0) & (depth <= DEPTH_CAP_M))
-        if "normals" in outputs:
-            total = total + angular_loss(outputs["normals"], targets["normals"])
-        return total
 
 
 def read_out(head: DPTHead, pca: FeaturePCA, feats: torch.Tensor, grid, size) -> torch.Tensor:

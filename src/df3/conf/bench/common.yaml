@@ -10,6 +10,8 @@ methods:
   df3_streaming: {pipeline: df3_streaming, fusion: warp_xcorr}   # per new frame, context_attention=frame
   copy_last: {pipeline: copy_last}                               # encodes only the last frame
   foresight: {pipeline: foresight}                               # DINO-Foresight-style, all T frames
+  df3_dense: {pipeline: df3, fusion: warp_xcorr, dense: [depth, normals]}   # + depth and normals (df3's read-out)
+  foresight_dense: {pipeline: foresight, dense: [depth, normals]}          # + a DPT head per task (DINO-Foresight's)
   foresight_cached: {pipeline: foresight_cached}                 # the same with earlier frames' features cached
 only: null                 # a list of method names to run a subset
 action: "off"              # the DF³ methods' forecaster (a method may set its own; docs/actions.md): off (the paper's
