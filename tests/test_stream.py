@@ -270,6 +270,51 @@ def test_df3_predict_cli_writes_video_and_stream_json(tmp, video, checkpoint_dir
     assert first[:, W:].mean() < 0.5 * last[:, W:].mean()  # the warm-up tiles are dimmed, the ready ones are not
 
 
+def save_readout_checkpoint(cfg: dict, path: Path) -> Path:
+    """A Lightning checkpoint of an untrained stage=readout module (random-init depth and normal heads) on the same
+    backbone as ``cfg``'s forecaster."""
+    from df3.lit.build import build_module
+
+    cfg = plain(compose_train(["stage=readout", *TINY, *WINDOWED, f"paths.data_dir={cfg['paths']['data_dir']}",
+                               f"paths.output_dir={path.parent / 'readout_run'}"]))
+    L.seed_everything(cfg["seed"], verbose=False)
+    module = build_module(cfg)
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, accelerator="cpu", devices=1)
+    trainer.strategy.connect(module)
+    trainer.save_checkpoint(path)
+    return path
+
+
+def test_df3_predict_renders_the_depth_of_the_frame_and_of_each_forecast(tmp, video, checkpoint_dir):
+    """readout_ckpt=<stage=readout checkpoint>: a second row of tiles, the depth the read-out gives the frame's
+    tokens and each forecast's, and its cost in the timings."""
+    from df3.cli.predict import predict
+    from df3.lit.build import load_forecasting, load_readout
+    from df3.lit.checkpoint import checkpoint_file
+    from df3.viz import DEPTH_CAP_M, depth_rgb
+
+    readout_ckpt = save_readout_checkpoint(tiny_cfg(tmp), tmp / "readout.ckpt")
+    out = tmp / "pred_depth"
+    report = predict({"input": str(video), "checkpoint_dir": str(checkpoint_dir), "output": str(out), "png": True,
+                      "progress": False, "context_step_s": "every_frame", "readout_ckpt": str(readout_ckpt)})
+    assert report["error"] is None and all("readout" in f["timings"] for f in report["frames"])
+    last = cv2.cvtColor(cv2.imread(str(sorted((out / "frames").glob("*.png"))[-1])), cv2.COLOR_BGR2RGB)
+    assert last.shape == (2 * H, 3 * W, 3)  # segmentation row over depth row: now | t+1 | t+3
+    module, _ = load_forecasting(checkpoint_file(checkpoint_dir), horizon="short")
+    stream = StreamingForecaster.from_module(module, readout=load_readout(readout_ckpt, module))
+    results = [stream.push(f) for f in FrameSource(video)]
+    r = results[-1]
+    assert r.depth.shape == (H, W) and set(r.forecast_depths) == {1, 3}
+    assert torch.allclose(r.depth, stream.read_depth([r.features], (H, W))[0])  # the frame's own tokens, read out
+    assert not torch.allclose(r.forecast_depths[1], r.depth)  # the forecast's tokens, not the frame's
+    tile = depth_rgb(r.depth, DEPTH_CAP_M)[20:]  # below the label band
+    assert np.abs(last[H + 20:, :W].astype(int) - tile.astype(int)).mean() < 8  # the rendered tile (PNG of mp4 size)
+    with pytest.raises(ValueError, match="runtime=torch"):
+        predict({"input": str(video), "checkpoint_dir": str(checkpoint_dir), "output": str(tmp / "x"),
+                 "runtime": "onnx", "readout_ckpt": str(readout_ckpt), "progress": False})
+
+
 def test_predict_reject_stops_at_the_changed_frame_and_keeps_the_log(tmp, checkpoint_dir):
     from df3.cli.predict import predict
 

@@ -1,6 +1,6 @@
-"""Figures: the paper's Fig. 4 (segmentations of oracle / copy-last / DF³), feature PCA, training curves, the
-planner figure of docs/deployment.md, the candidate-actions figure of docs/actions.md, and the tiles of
-df3-predict's video.
+"""Figures: the paper's Fig. 4 (segmentations of oracle / copy-last / DF³), the multi-task figure (one forecast read
+as segmentation, depth and normals), feature PCA, training curves, the planner figure of docs/deployment.md, the
+candidate-actions figure of docs/actions.md, and the tiles of df3-predict's video.
 
 Matplotlib through its object API on the Agg canvas (no pyplot state, no display). Figures have fixed pixel sizes
 (``dpi`` x inches, no tight bounding box), so a caller knows what it gets: a panel is ``PANEL_PX`` wide.
@@ -20,6 +20,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from df3.data.cityscapes import PALETTE
+from df3.data.depth_normals import DEPTH_CAP_M
 from df3.data.transforms import denormalize
 
 DPI = 100
@@ -136,6 +137,66 @@ def fig4(samples: Sequence[Mapping], path: str | Path, titles: Mapping[str, str]
                 continue
             image = np.asarray(sample[key]) if key == "context" else colorize(sample[key])
             ax.imshow(image, interpolation="nearest")
+    return _save(fig, path)
+
+
+MULTITASK_COLUMNS = {  # sample key -> column title: frame T, then each task's truth and DF³'s t+1 forecast
+    "context": "frame T",
+    "ground_truth": "segmentation, truth",
+    "df3": "DF³, t+1",
+    "depth_truth": "depth, truth",
+    "depth_df3": "DF³, t+1",
+    "normals_truth": "normals, truth",
+    "normals_df3": "DF³, t+1",
+}
+
+
+def depth_rgb(depth, max_depth: float) -> np.ndarray:
+    """[H, W] metres -> [H, W, 3] uint8: inverse depth on matplotlib's magma (near bright, far dark, one scale for
+    every panel: 1/depth from 1/max_depth to 1 m^-1); invalid (0) black."""
+    from matplotlib import colormaps
+
+    d = _numpy(depth).astype(np.float64)
+    valid = d > 0
+    inverse = np.where(valid, 1.0 / np.clip(d, 1.0, max_depth), 0.0)
+    scale = (inverse - 1.0 / max_depth) / (1.0 - 1.0 / max_depth)
+    rgb = (colormaps["magma"](np.clip(scale, 0, 1))[..., :3] * 255 + 0.5).astype(np.uint8)
+    rgb[~valid] = 0
+    return rgb
+
+
+def normals_rgb(normals) -> np.ndarray:
+    """[3, H, W] unit normals (0 = invalid) -> [H, W, 3] uint8, the pseudo-label encoding c = 255 (n + 1) / 2;
+    invalid black."""
+    n = _numpy(normals).astype(np.float64)
+    rgb = np.clip(np.round(255 * (n + 1) / 2), 0, 255).astype(np.uint8).transpose(1, 2, 0)
+    rgb[np.linalg.norm(n, axis=0) < 0.5] = 0
+    return rgb
+
+
+def multitask_figure(samples: Sequence[Mapping], path: str | Path, max_depth: float) -> Path:
+    """One forecast read three ways: per sample (row), frame T, then the segmentation, depth and normals of the true
+    frame T+1 next to those read out of DF³'s t+1 forecast (``MULTITASK_COLUMNS``; a task a sample lacks is left
+    out). Keys: ``context`` RGB uint8 [H, W, 3]; ``ground_truth``, ``df3`` trainIds [H, W]; ``depth_*`` metres
+    [H, W] (0 invalid); ``normals_*`` [3, H, W]."""
+    if not samples:
+        raise ValueError("multitask_figure: no samples")
+    columns = [k for k in MULTITASK_COLUMNS if all(k in s for s in samples)]
+    if "context" not in columns or len(columns) < 3:
+        raise ValueError(f"multitask_figure: samples need 'context' and a task's truth and forecast; got keys "
+                         f"{sorted(samples[0])}")
+    hw = np.asarray(samples[0]["context"]).shape[:2]
+    ph = _panel_height(hw)
+    fig = _new_figure(PANEL_PX * len(columns), ph * len(samples) + TITLE_PX)
+    axes = _panel_grid(fig, len(samples), len(columns), (PANEL_PX, ph), TITLE_PX)
+    for r, sample in enumerate(samples):
+        for c, key in enumerate(columns):
+            if r == 0:
+                axes[r][c].set_title(MULTITASK_COLUMNS[key], fontsize=9, pad=3)
+            value = sample[key]
+            image = (np.asarray(value) if key == "context" else depth_rgb(value, max_depth) if key.startswith("depth")
+                     else normals_rgb(value) if key.startswith("normals") else colorize(value))
+            axes[r][c].imshow(image, interpolation="nearest")
     return _save(fig, path)
 
 
@@ -312,7 +373,9 @@ def stream_frame(image: np.ndarray, result, alpha: float = 0.5, tile_width: int 
     each horizon over the current frame ("t+1", "t+3"), or a warm-up tile while the stream is not ready.
 
     image: RGB uint8 [H, W, 3] (the frame as pushed); result: its ``StreamResult`` -> RGB uint8 [h, n * w, 3],
-    tiles scaled to ``tile_width`` (never enlarged; None = the frame's width).
+    tiles scaled to ``tile_width`` (never enlarged; None = the frame's width). A result with depth (a stream with a
+    depth read-out) adds a second row: the frame's depth and each forecast's (``depth_rgb``, one scale to
+    ``DEPTH_CAP_M``), so the canvas is [2h, n * w, 3].
     """
     horizons = list(result.forecast_segmentations) if horizons is None else list(horizons)
     if image.shape[:2] != tuple(result.input_size):
@@ -331,9 +394,17 @@ def stream_frame(image: np.ndarray, result, alpha: float = 0.5, tile_width: int 
             cv2.putText(tile, text, org, cv2.FONT_HERSHEY_SIMPLEX, scale, (255, 255, 255), 1, cv2.LINE_AA)
             tiles.append(tile)
     canvas = np.concatenate(tiles, 1)
+    rows = 1
+    if getattr(result, "depth", None) is not None:  # the ONNX runner's results have no depth
+        depths = [_label(depth_rgb(result.depth, DEPTH_CAP_M), f"depth t={result.frame_index}")]
+        for h in horizons:
+            depth = result.forecast_depths.get(h)
+            depths.append(_label(np.zeros_like(image) if depth is None else depth_rgb(depth, DEPTH_CAP_M),
+                                 f"depth t+{h}"))
+        canvas, rows = np.concatenate([canvas, np.concatenate(depths, 1)], 0), 2
     if tile_width and image.shape[1] > tile_width:
         h = round(image.shape[0] * tile_width / image.shape[1])
-        canvas = cv2.resize(canvas, (tile_width * len(tiles), h), interpolation=cv2.INTER_AREA)
+        canvas = cv2.resize(canvas, (tile_width * len(tiles), rows * h), interpolation=cv2.INTER_AREA)
     return canvas
 
 

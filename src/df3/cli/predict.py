@@ -36,7 +36,7 @@ from df3.deploy.export import default_artifact, export_checkpoint
 from df3.deploy.frames import FrameSource
 from df3.deploy.onnx_runner import OnnxStream
 from df3.deploy.stream import StreamingForecaster, latency_summary
-from df3.lit.build import load_forecasting
+from df3.lit.build import load_forecasting, load_readout
 from df3.lit.checkpoint import checkpoint_file, load_run
 from df3.utils.cfg import plain
 from df3.viz import stream_frame
@@ -160,10 +160,15 @@ def open_stream(cfg: dict, checkpoint, out: Path) -> tuple[StreamingForecaster |
     horizons, on_size_change = cfg.get("horizons", (1, 3)), cfg.get("on_size_change", "resize")
     if runtime == "torch":
         module, run_cfg = load_forecasting(checkpoint_file(checkpoint), horizon="short")
+        extra = {"readout": load_readout(cfg["readout_ckpt"], module)} if cfg.get("readout_ckpt") else {}
         return StreamingForecaster.from_module(module, horizons=horizons, device=cfg.get("device", "cpu"),
-                                               dtype=cfg.get("dtype"), on_size_change=on_size_change), run_cfg
+                                               dtype=cfg.get("dtype"), on_size_change=on_size_change,
+                                               **extra), run_cfg
     if runtime != "onnx":
         raise ValueError(f"runtime={runtime!r}; expected one of {RUNTIMES}")
+    if cfg.get("readout_ckpt"):
+        raise ValueError("readout_ckpt= renders depth with runtime=torch; the ONNX export holds the segmentation "
+                         "read-out only")
     if str(cfg.get("dtype") or "float32") != "float32":
         raise ValueError(f"runtime=onnx runs the float32 export; dtype={cfg['dtype']!r} is for runtime=torch")
     path = onnx_artifact(cfg, checkpoint, out)

@@ -1,7 +1,8 @@
 # df3-predict input=<video or frame folder> checkpoint_dir=<dir with forecaster.ckpt> output=<dir>
 # Streams the input's frames, one per context step (context_step_s), through a trained forecaster
 # (df3.deploy.stream.StreamingForecaster) and writes a video of the current segmentation and the forecasts at each
-# horizon side by side, plus stream.json with per-frame latency and each pushed frame's source index and time.
+# horizon side by side (and, with a depth read-out, their depth below), plus stream.json with per-frame latency and
+# each pushed frame's source index and time.
 defaults:
   - _self_
   - paths: default
@@ -11,6 +12,8 @@ task_name: predict
 input: ???                 # a video OpenCV can read (cv2.VideoCapture) or a folder of PNG/JPG frames (sorted)
 checkpoint_dir: null       # a directory with forecaster.ckpt (the demo's outputs/demo/checkpoints)
 checkpoint: null           # or a forecasting .ckpt directly (df3-train's <run>/checkpoints/last.ckpt); wins
+readout_ckpt: null         # a stage=readout checkpoint with depth (the demo's checkpoints/readout.ckpt): a second row of
+                           # tiles, the frame's depth and each forecast's; null = the forecaster's own (stage.readout_ckpt)
 output: ${paths.output_dir}
 horizons: [1, 3]           # forecast horizons in frames; t+3 rolls out on the stream's context
 device: cpu                # cpu | cuda | cuda:0 | auto

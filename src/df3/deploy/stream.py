@@ -28,6 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from df3.actions.forecaster import is_conditioned
 from df3.data.transforms import apply_to_image, full_frame, normalize
@@ -59,6 +60,8 @@ class StreamResult:
     ``actions`` [steps, A]: the actions the forecasts were made with (conditioned forecasters); ``candidates``
     [K, steps, A] and ``imagined`` / ``imagined_segmentations`` (horizon -> [K, nw, N, C] / [K, H, W]): the
     candidate actions pushed with this frame and their forecasts (empty while warming up or without candidates).
+    With a depth read-out, ``depth`` [H, W] and ``forecast_depths`` (horizon -> [H, W]) are metres (float32, CPU) at
+    the input's resolution, and ``timings`` has ``readout``.
     """
 
     frame_index: int
@@ -75,6 +78,8 @@ class StreamResult:
     candidates: torch.Tensor | None = None
     imagined: dict[int, torch.Tensor] = field(default_factory=dict)
     imagined_segmentations: dict[int, torch.Tensor] = field(default_factory=dict)
+    depth: torch.Tensor | None = None
+    forecast_depths: dict[int, torch.Tensor] = field(default_factory=dict)
 
 
 PlannerHook = Callable[[StreamResult], Any]
@@ -128,13 +133,15 @@ class StreamingForecaster:
         hooks: planner hooks (``PlannerHook``) called with every result.
         on_size_change: a frame whose size differs from the stream's first one is ``resize``d to it or
             ``reject``ed (``FrameSizeError``).
+        readout: a ``df3.dense_readout.DenseReadout`` with depth on the same backbone, or None: the frame's depth
+            and each forecast's, read out as the segmentation is.
     """
 
     def __init__(self, backbone, forecaster, segmenter, image_size: Sequence[int],
                  window: Sequence[int] | None = None, stride: Sequence[int] | None = None,
                  horizons: Sequence[int] = (1, 3), device: str | torch.device | None = "cpu",
                  dtype: str | torch.dtype | None = None, hooks: Iterable[PlannerHook] = (),
-                 on_size_change: str = "resize"):
+                 on_size_change: str = "resize", readout=None):
         if segmenter is None:
             raise ValueError("StreamingForecaster needs a segmenter (task queries): this forecaster was trained "
                              "without a stage-1 segmenter (stage.segmenter_ckpt)")
@@ -148,6 +155,9 @@ class StreamingForecaster:
         self.backbone = backbone.to(self.device).eval()
         self.forecaster = forecaster.to(self.device).eval()
         self.segmenter = segmenter.to(self.device).eval()
+        if readout is not None and "depth" not in readout.tasks:
+            raise ValueError(f"the stream renders depth: its read-out reads {list(readout.tasks)}, without depth")
+        self.readout = None if readout is None else readout.to(self.device).eval()
         self.image_size = (int(image_size[0]), int(image_size[1]))
         self.window = self.image_size if window is None else (int(window[0]), int(window[1]))
         self.stride = self.window if stride is None else (int(stride[0]), int(stride[1]))
@@ -166,7 +176,11 @@ class StreamingForecaster:
     # --- construction ------------------------------------------------------------------------------------
     @classmethod
     def from_module(cls, module, **kwargs) -> StreamingForecaster:
-        """From a ``df3.lit.forecasting.ForecastingModule`` (its backbone, forecaster, segmenter and config)."""
+        """From a ``df3.lit.forecasting.ForecastingModule`` (its backbone, forecaster, segmenter, config and, where
+        it was trained with one that reads depth, its read-out; ``readout=`` gives another)."""
+        readout = getattr(module, "readout", None)
+        readout = readout if readout is not None and "depth" in readout.tasks else None
+        kwargs.setdefault("readout", readout)
         return cls(module.backbone, module.forecaster, module.segmenter, module.run_config["data"]["image_size"],
                    module.window, module.stride, **kwargs)
 
@@ -303,6 +317,15 @@ class StreamingForecaster:
             maps = np.stack([cv2.resize(m, (size[1], size[0]), interpolation=cv2.INTER_NEAREST) for m in maps])
         return [torch.from_numpy(m).long() for m in maps]
 
+    def read_depth(self, token_sets: Sequence[torch.Tensor], size: tuple[int, int]) -> list[torch.Tensor]:
+        """Depth maps [H, W] (metres, float32, CPU) at ``size`` of each L1 token set [nw, N, C], in one read-out
+        batch: per window, stitched at image_size, then resized bilinearly to ``size``."""
+        tokens = torch.cat(list(token_sets))  # [S * nw, N, C]
+        depth = self.readout(tokens)["depth"][:, None].float()  # [S * nw, 1, h, w]
+        layout = WindowLayout(len(token_sets), self.layout.size, self.layout.window, self.layout.origins)
+        depth = F.interpolate(stitch_windows(depth, layout), size=size, mode="bilinear", align_corners=False)
+        return list(depth[:, 0].cpu())
+
     def push(self, frame: np.ndarray | torch.Tensor, action=None, candidates=None) -> StreamResult:
         """Add one RGB frame; return its segmentation and, once T frames are in, the forecasts (``StreamResult``).
 
@@ -329,7 +352,9 @@ class StreamingForecaster:
             t3 = self._sync()
             sets = [tokens, *forecasts.values(), *(k for h in imagined.values() for k in h)]
             maps = self.segment(sets, size)
-        t4 = self._sync()
+            t4 = self._sync()
+            depths = [] if self.readout is None else self.read_depth(sets[:1 + len(forecasts)], size)
+        t_depth = self._sync()
         K = 0 if candidates is None else candidates.shape[0]
         rest = maps[1 + len(forecasts):]
         imagined_maps = {h: torch.stack(rest[i * K:(i + 1) * K]) for i, h in enumerate(imagined)}
@@ -341,12 +366,15 @@ class StreamingForecaster:
             frame_index=self.frame_index, ready=ready, message=message, input_size=size, segmentation=maps[0],
             features=tokens, forecasts=forecasts, forecast_segmentations=dict(zip(forecasts, maps[1:])),
             actions=actions, candidates=candidates, imagined=imagined, imagined_segmentations=imagined_maps,
+            depth=depths[0] if depths else None, forecast_depths=dict(zip(forecasts, depths[1:])),
         )  # fmt: skip
         for hook in self.hooks:
             result.hooks[hook_name(hook)] = hook(result)
         t5 = self._sync()
-        result.timings = {k: 1e3 * v for k, v in zip(TIMING_KEYS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4,
-                                                                   t5 - t0))}
+        result.timings = {k: 1e3 * v for k, v in zip(TIMING_KEYS, (t1 - t0, t2 - t1, t3 - t2, t4 - t3,
+                                                                   t5 - t_depth, t5 - t0))}
+        if self.readout is not None:
+            result.timings["readout"] = 1e3 * (t_depth - t4)
         self.frame_index += 1
         return result
 

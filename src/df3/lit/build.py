@@ -192,14 +192,26 @@ def _frozen(parts: Parts, name: str, read: Callable):
         stage[f"{name}_cfg"], state = read(path, parts.cfg["backbone"])
     if not stage.get(f"{name}_cfg"):
         return None
-    part = hydra.utils.instantiate(stage[f"{name}_cfg"], backbone=parts["backbone"], image_size=parts["window"],
-                                   _convert_="all")
+    return _frozen_part(stage[f"{name}_cfg"], state, parts["backbone"], parts["window"], name, path)
+
+
+def _frozen_part(cfg: Mapping, state: Mapping | None, backbone, window, name: str, path):
+    """A read-out built from its stored config on ``backbone`` at ``window``, with ``state`` (its trained tensors,
+    every one of them expected), frozen."""
+    part = hydra.utils.instantiate(cfg, backbone=backbone, image_size=window, _convert_="all")
     if state is not None:
         result = part.load_state_dict(state, strict=False)
         bad = [k for k in result.missing_keys if not k.startswith("backbone.")] + result.unexpected_keys
         if bad:
             raise RuntimeError(f"{name} checkpoint {path} does not fit its own config: {bad[:5]}")
     return part.requires_grad_(False).eval()
+
+
+def load_readout(path: str | Path, module):
+    """A ``stage=readout`` checkpoint's depth and normal read-out on a loaded forecasting module's backbone and
+    window (df3-predict ``readout_ckpt``), frozen; refused when it was trained on another backbone."""
+    cfg, state = readout_from_checkpoint(path, module.run_config["backbone"])
+    return _frozen_part(cfg, state, module.backbone, module.window, "readout", path)
 
 
 def _frozen_segmenter(parts: Parts):
