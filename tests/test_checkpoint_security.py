@@ -311,3 +311,35 @@ def test_interpolations_and_code_fetching_keys_in_a_stored_config_are_refused(ru
         assert str(bad) in str(err.value) and f"{key}=" in str(err.value)
     assert not (tmp_path / "victim_dir").exists() and not (tmp_path / "out").exists()
 
+
+
+@pytest.fixture(scope="module")
+def readout_ckpt(runs):
+    """A genuine stage=readout checkpoint (untrained depth and normal heads) on the runs' backbone."""
+    from df3.lit.build import build_module
+
+    cfg = plain(compose_train(["stage=readout", *TINY, f"paths.data_dir={runs['tmp'] / 'data'}",
+                               f"paths.output_dir={runs['tmp'] / 'readout'}"]))
+    return save_checkpoint(build_module(cfg), runs["tmp"] / "readout.ckpt")
+
+
+@pytest.mark.parametrize("entry", ["readout_ckpt", "predict"])
+@pytest.mark.parametrize("key,kind", [("readout", "open"), ("backbone", "copy"), ("data", "hub"),
+                                      ("stage.module.optimizer", "open")])
+def test_a_crafted_readout_checkpoint_is_refused_like_the_others(runs, readout_ckpt, tmp_path, victim, entry, key,
+                                                                 kind):
+    """The depth and normal read-out's checkpoint, at both places that take one: stage 2's stage.readout_ckpt and
+    df3-predict's readout_ckpt."""
+    bad = craft(readout_ckpt, tmp_path / "readout.ckpt", key, foreign(kind, victim))
+    out = tmp_path / "out"
+    with pytest.raises(UntrustedConfigError) as err:
+        if entry == "readout_ckpt":
+            cfg = copy.deepcopy(runs["fc_cfg"])
+            cfg["paths"]["output_dir"], cfg["stage"]["readout_ckpt"] = str(out), str(bad)
+            cfg["data"]["targets"] = ["depth", "normals"]
+            train(cfg)
+        else:
+            predict({**copy.deepcopy(runs["predict"]), "checkpoint": str(runs["fc"]), "output": str(out),
+                     "readout_ckpt": str(bad)})
+    assert_refused(err, bad, f"{key}._target_", foreign(kind, victim)["_target_"])
+    assert victim.read_text() == PRECIOUS
