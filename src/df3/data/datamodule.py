@@ -124,8 +124,9 @@ class DF3DataModule(L.LightningDataModule):
     ) -> None:
         super().__init__()
         if depth_alignment not in DEPTH_ALIGNMENTS:
-            raise ValueError(f"data.depth_alignment={depth_alignment!r}; expected one of {list(DEPTH_ALIGNMENTS)} (null: "
-                             "metric depth; median or lstsq: relative pseudo-depth, aligned per sample before scoring)")
+            raise ValueError(f"data.depth_alignment={depth_alignment!r}; expected one of {list(DEPTH_ALIGNMENTS)} "
+                             "(null: metric depth; median or lstsq: relative pseudo-depth, aligned per sample before "
+                             "scoring)")
         self.depth_alignment = depth_alignment  # read by the modules that score depth (df3.eval.dense.align_depth)
         if source not in DATA_SOURCES:
             raise ValueError(f"unknown data source {source!r}; expected one of {list(DATA_SOURCES)}")

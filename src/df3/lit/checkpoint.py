@@ -73,8 +73,9 @@ FORBIDDEN_KEYS = {
 # The constructor arguments df3.lit.build hands a stage module built (its PARTS; tests/test_build.py keeps the two
 # in step): an old stored stage's keys of these names are not the module node's.
 PART_NAMES = frozenset({"config", "backbone", "window", "stride", "forecaster", "head_checkpoint", "predictor",
-                        "frozen_head", "frozen_dense_heads", "feature_layers", "pca", "segmenter", "frozen_segmenter", "readout",
-                        "frozen_readout", "vit", "loss", "val_sets", "train_mode", "num_targets", "actions"})
+                        "frozen_head", "frozen_dense_heads", "feature_layers", "pca", "segmenter", "frozen_segmenter",
+                        "readout", "frozen_readout", "vit", "loss", "val_sets", "train_mode", "num_targets",
+                        "actions"})
 LIGHTNING_SPECIAL_CKPT = ("last", "best", "hpc", "registry")  # ckpt_path values Lightning resolves itself
 
 
