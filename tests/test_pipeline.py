@@ -259,8 +259,9 @@ def test_ddp_on_two_cpu_processes_matches_single_process(tmp_path, data_dir, seg
 
 
 def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monkeypatch):
-    """stage=foresight_head (PCA + DPT head on annotated frames only, its own checkpoint), then stage=foresight
-    (predictor steps against that PCA, the head frozen) and its rows in results.json."""
+    """stage=foresight_head (PCA + DPT heads for segmentation, depth and normals on annotated frames only, its own
+    checkpoint), then stage=foresight (predictor steps against that PCA, the heads frozen) and its rows, with depth
+    and normals, in results.json."""
     from df3.lit.foresight import ForesightHeadModule
 
     seen, original = [], ForesightHeadModule.training_step
@@ -271,8 +272,9 @@ def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monk
     step1 = train(compose_train(["model=foresight", "stage=foresight_head", *baseline,
                                  f"paths.output_dir={tmp_path / 'head'}",
                                  "data.label_frames=annotated", "stage.pca_batches=1", "stage.dpt.features=16",
-                                 "stage.dpt.out_channels=[8,16,32,32]"]))
+                                 "stage.dpt.out_channels=[8,16,32,32]", "stage.dense_tasks=[depth,normals]"]))
     assert step1["global_step"] == 2 and len(seen) == 2 and bool(step1["module"].pca.fitted)
+    assert 0 < step1["metrics"]["val/depth_abs_rel"] and 0 <= step1["metrics"]["val/normals_within_11_25"] <= 100
     for batch in seen:  # the world labels every frame; the head still learns on the annotated (20th) frames only
         assert batch["has_label"].all() and batch["frames"].shape[1] == 1
         assert torch.equal(batch["context_frame_ids"][:, 0], batch["annotated_frame_id"])
@@ -280,34 +282,47 @@ def test_foresight_baseline_trains_in_the_same_pipeline(tmp_path, data_dir, monk
     head_ckpt = Path(step1["checkpoint"])
     assert head_ckpt.is_file()
     state = torch.load(head_ckpt, weights_only=True)["state_dict"]
-    assert {k.split(".")[0] for k in state} == {"pca", "head"}  # its own checkpoint: no predictor, no backbone
+    assert {k.split(".")[0] for k in state} == {"pca", "head", "dense_heads"}  # no predictor, no backbone
 
     out = train(compose_train(["model=foresight", "stage=foresight", *baseline, f"paths.output_dir={tmp_path / 'fc'}",
                                f"stage.head_ckpt={head_ckpt}", "model.depth=1", "model.hidden_dim=48",
-                               "model.num_heads=2", "data.val_sets=[eval_short]"]))
+                               "model.num_heads=2", "data.val_sets=[eval_short]", "data.targets=[depth,normals]"]))
     assert out["global_step"] == 2
-    head = out["module"].head.state_dict()
-    assert all(torch.equal(head[k], state[f"head.{k}"]) for k in head)  # frozen through the forecasting steps
-    rows = json.loads((tmp_path / "fc" / "results.json").read_text())["rows"]
+    for name, prefix in (("head", "head."), ("dense_heads", "dense_heads.")):  # frozen through the forecasting steps
+        part = getattr(out["module"], name).state_dict()
+        assert part and all(torch.equal(part[k], state[f"{prefix}{k}"]) for k in part)
+    results = json.loads((tmp_path / "fc" / "results.json").read_text())
+    rows = results["rows"]
     assert {r["method"] for r in rows} == {"oracle", "copy_last", "foresight"}
-    assert all(0 <= r["miou"] <= 100 and r["label_size"] == [64, 128] for r in rows)
+    assert all(0 <= r["miou"] <= 100 and r["label_size"] == [64, 128] and r["depth_abs_rel"] > 0
+               and 0 <= r["normals_within_11_25"] <= 100 for r in rows)
+    assert {(d["method"], d["task"]) for d in results["dense"]} == {("foresight", "depth"), ("foresight", "normals")}
 
 
 def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
-    """df3-demo end to end on a much smaller preset: both stages, the rows, floors, efficiency and figures."""
+    """df3-demo end to end on a much smaller preset: the three stages, the rows (segmentation, depth, normals),
+    floors, efficiency and figures."""
     small = [*TINY, "backbone.model_kwargs.depth=4", f"paths.data_dir={data_dir}", "schedule.segmentation.epochs=1",
-             "schedule.forecasting.epochs=1",
-             "schedule.segmentation.val_every=1", "schedule.forecasting.val_every=1"]
+             "schedule.forecasting.epochs=1", "schedule.readout.epochs=1",
+             "schedule.segmentation.val_every=1", "schedule.forecasting.val_every=1", "schedule.readout.val_every=1"]
     # typed as df3-train overrides on df3-demo's own command line: they reach every stage
-    out = run_cli("df3-demo", *small, "demo.output_dir=demo", "demo.segmenter_ckpt=null", cwd=tmp_path).stdout
+    out = run_cli("df3-demo", *small, "demo.output_dir=demo", "demo.segmenter_ckpt=null", "demo.readout_ckpt=null",
+                  cwd=tmp_path).stdout
     assert "floors:" in out and "Oracle" in out
     demo = tmp_path / "demo"
     results = json.loads((demo / "results.json").read_text())
     assert {(r["method"], r["horizon"]) for r in results["rows"]} == {
         (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
+    # the same forecast read as depth and normals: their columns, DF³ − copy-last with intervals, what they cost
+    assert all(0 < r["depth_abs_rel"] and 0 <= r["normals_within_11_25"] <= 100 for r in results["rows"])
+    assert {(d["task"], d["horizon"]) for d in results["dense"]} == {(t, h) for t in ("depth", "normals")
+                                                                     for h in ("short", "mid")}
+    assert "δ1" in out and "AbsRel" in out and "## Depth and normals" in out and results["readout_seconds"] > 0
+    assert "depth and normal read-outs:" in out and "read-out trained in this run" in out
+    assert set(results["readout_cell_ceilings"]) == {"depth", "normals"} and "per-cell read-out" in out
     assert {c["floor"].split(" ")[0] for c in results["floors"]} == {"finishes", "oracle", "copy-last", "warp_true",
-                                                                    "DF³"}
-    assert len(results["floors"]) == 13 and "torch threads" in out and "loss.supervise=last" in results["extensions"]
+                                                                    "DF³", "depth:"}
+    assert len(results["floors"]) == 15 and "torch threads" in out and "loss.supervise=last" in results["extensions"]
     assert results["efficiency"]["df3"]["gflops"] > results["efficiency"]["copy_last"]["gflops"] > 0
     # the headroom rows: f_T warped by the world's true motion, read out by the same segmenter
     assert [c["horizon"] for c in results["warp_ceilings"]] == ["short", "mid"]
@@ -324,7 +339,8 @@ def test_tiny_demo_preset_runs_the_whole_pipeline(tmp_path, data_dir):
         (m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
     assert unseen["rows"] != results["rows"] and [c["horizon"] for c in unseen["warp_ceilings"]] == ["short", "mid"]
     assert "on a world it never saw: the val split of world 9" in (demo / "results.md").read_text()
-    for name in ("segmenter.ckpt", "forecaster.ckpt"):
+    assert {d["task"] for d in unseen["dense"]} == {"depth", "normals"}
+    for name in ("segmenter.ckpt", "readout.ckpt", "forecaster.ckpt"):
         assert (demo / "checkpoints" / name).is_file()
     assert sorted(p.name for p in (demo / "figures").glob("*.png")) == ["feature_pca.png", "fig4.png",
-                                                                        "training_curves.png"]
+                                                                        "multitask.png", "training_curves.png"]

@@ -16,20 +16,23 @@ from omegaconf import DictConfig, OmegaConf
 from df3.bench import run_bench
 from df3.cli.runner import build_trainer, train
 from df3.data.cityscapes import HORIZONS
+from df3.data.synthetic import SyntheticCityConfig
 from df3.data.windows import stitch_windows
-from df3.eval.ceiling import format_ceilings, warp_ceilings
-from df3.eval.results import gap_closed, rows_table, write_results
+from df3.eval.ceiling import dense_cell_ceilings, format_ceilings, warp_ceilings
+from df3.eval.results import dense_section, gap_closed, rows_table, write_results
 from df3.lit.build import load_forecasting
 from df3.lit.checkpoint import checkpoint_file, load_run
 from df3.lit.common import build_datamodule
-from df3.viz import feature_pca, fig4, to_image, training_curves
+from df3.lit.readout import stitched
+from df3.viz import feature_pca, fig4, multitask_figure, to_image, training_curves
 
 log = logging.getLogger("df3.demo")
 
 
 
 def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: int = 3) -> list[Path]:
-    """fig4.png, feature_pca.png and training_curves.png for the demo's checkpoints.
+    """fig4.png, feature_pca.png, training_curves.png and (with a depth and normal read-out) multitask.png for the
+    demo's checkpoints.
 
     From ``checkpoint_dir/forecaster.ckpt``: the first ``num_samples`` short-term validation samples (t+1) of its
     own data; curves from the demo's run dirs ``checkpoint_dir.parent / {segmentation, forecasting}``.
@@ -54,10 +57,18 @@ def demo_figures(checkpoint_dir: str | Path, out_dir: str | Path, num_samples: i
             return stitch_windows(module.segmenter.semantic_logits(tokens, module.window), layout).argmax(1)
 
         maps = {"oracle": segment(target), "copy_last": segment(context[:, -1]), "df3": segment(forecast)}
+        dense = {} if module.readout is None else stitched(module.readout(forecast), layout,
+                                                           tuple(batch["label"].shape[-2:]))
     mean, std = module.backbone.mean, module.backbone.std
     samples = [{"context": to_image(batch["frames"][b, -1], mean, std), "ground_truth": batch["label"][b],
                 **{k: v[b] for k, v in maps.items()}} for b in range(batch["frames"].shape[0])]
     paths = [fig4(samples, out_dir / "fig4.png")]
+    if dense:  # the same forecast read as depth and normals, next to the truth of frame T+1
+        for b, sample in enumerate(samples):
+            sample.update({f"{task}_{k}": v[b] for task in dense for k, v in (("truth", batch[task]),
+                                                                               ("df3", dense[task]))})
+        paths.append(multitask_figure(samples, out_dir / "multitask.png", float(module.readout.bin_centres[-1])
+                                      if "depth" in dense else 1.0))
     rows = min(3, target.shape[0])
     paths.append(feature_pca(target[:rows], forecast[:rows], module.forecaster.grid, out_dir / "feature_pca.png"))
     runs = [checkpoint_dir.parent / name for name in ("segmentation", "forecasting")]
@@ -74,9 +85,11 @@ def _stage(name: str, overrides: Sequence[str], out: Path) -> dict:
     return train(cfg)
 
 
-def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: float, floors: Mapping) -> list[dict]:
+def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: float, floors: Mapping,
+                 dense: Sequence[Mapping] = ()) -> list[dict]:
     """The demo's floors (headroom, DF³ learns the future, still fast), each with its value and whether
-    it is met. rows: the demo's rows; ceilings: df3.eval.ceiling results (warp_true), one per horizon."""
+    it is met. rows: the demo's rows; ceilings: df3.eval.ceiling results (warp_true), one per horizon; dense: the
+    depth and normal differences DF³ − copy-last with their bootstrap intervals (``PaperRows.compute_dense``)."""
     by = {(r["horizon"], r["method"]): r for r in rows}
     checks = [{"floor": f"finishes in under {floors['minutes']} min", "value": round(minutes, 2),
                "met": minutes < floors["minutes"]}]
@@ -107,6 +120,12 @@ def check_floors(rows: Sequence[Mapping], ceilings: Sequence[Mapping], minutes: 
         for metric, name in (("miou", "mIoU"), ("mo_miou", "MO-mIoU")):
             add(f"DF³ closes >= {low}% of the t+{HORIZONS[horizon]} gap in {name}", gap_closed(rows, horizon, metric),
                 lambda v, low=low: v >= low)
+    depth = next((d for d in dense if d["task"] == "depth" and d["horizon"] == "short" and d["method"] == "df3"), None)
+    for metric in floors.get("depth_beats_copy_last") or () if depth else ():
+        b, lower_better = depth[metric], metric in ("abs_rel", "rmse")  # the interval's side nearest zero
+        checks.append({"floor": f"depth: DF³ beats copy-last at t+1 in {metric}, the {b['level']:.0%} interval "
+                                "excluding zero", "value": round(b["value"], 4), "interval": [b["low"], b["high"]],
+                       "met": b["high"] < 0 if lower_better else b["low"] > 0})
     return checks
 
 
@@ -120,8 +139,30 @@ def score_on_world(checkpoint: str | Path, run_cfg: Mapping, seed: int, ceilings
     trainer = build_trainer({"trainer": {**cfg["trainer"], "enable_progress_bar": False}, "logger": None},
                             with_callbacks=False)
     trainer.validate(module, datamodule=dm, verbose=False)
-    return {"seed": int(seed), "root": cfg["data"]["root"], "rows": module.rows,
+    return {"seed": int(seed), "root": cfg["data"]["root"], "rows": module.rows, "dense": module.dense_differences,
+            "readout_seconds": module.readout_seconds,
             "warp_ceilings": [warp_ceilings(module, h) for h in module.horizons] if ceilings else []}
+
+
+def readout_ceilings(run_cfg: Mapping, patch: int) -> dict:
+    """The oracle's depth and normals next to the best any per-cell read-out of the exact ones reaches on the run's
+    world's val split (df3.eval.ceiling.dense_cell_ceilings: one value per ``patch``-px cell)."""
+    world = SyntheticCityConfig.from_dict(run_cfg["data"]["synthetic"])
+    return dense_cell_ceilings(world, "val", world.num_sequences["val"], patch)
+
+
+def dense_lines(rows: Sequence[Mapping], cells: Mapping | None, seconds: float) -> list[str]:
+    """The demo's printed depth and normal lines: the oracle against the per-cell ceiling, and what they cost."""
+    lines = [f"depth and normal read-outs: {seconds:.1f} s of this run's wall time (the read-out of three rows per "
+             "horizon, its metrics and their bootstrap intervals)"]
+    oracle = next((r for r in rows if r["method"] == "oracle" and r["horizon"] == "short"), {})
+    if cells:
+        d, n = cells["depth"], cells["normals"]
+        lines.append(f"oracle vs the best per-cell read-out of the exact labels (python -m df3.cli.ceiling --labels): "
+                     f"AbsRel {oracle.get('depth_abs_rel', float('nan')):.3f} vs {d['abs_rel']:.3f}, δ1 "
+                     f"{oracle.get('depth_delta1', float('nan')):.1f} vs {d['delta1']:.1f} %; normals "
+                     f"{oracle.get('normals_mean_angle', float('nan')):.1f} vs {n['mean_angle']:.1f}° mean angle")
+    return lines
 
 
 def run_demo(cfg: DictConfig) -> dict:
@@ -153,7 +194,23 @@ def run_demo(cfg: DictConfig) -> dict:
         configs["segmentation"] = res["module"].run_config
         stage1 = "stage 1 trained in this run"
 
-    res = _stage("forecasting", [*d.forecasting, *common, f"stage.segmenter_ckpt={ckpt_dir / 'segmenter.ckpt'}"], out)
+    readout = []  # stage 2's overrides that read the forecast as depth and normals too
+    if d.get("dense"):
+        if d.readout_ckpt and not d.pretrain:  # made the documented way (experiment=readout_family), shipped
+            log.info("stage readout: the shipped read-out %s", d.readout_ckpt)
+            shutil.copyfile(d.readout_ckpt, ckpt_dir / "readout.ckpt")
+            configs["readout"] = load_run(ckpt_dir / "readout.ckpt", "demo.readout_ckpt")[0]
+            run_readout = f"shipped read-out {Path(d.readout_ckpt).name} (demo.readout_ckpt; null trains it here)"
+        else:
+            res = _stage("readout", [*d.readout, *common], out)
+            shutil.copyfile(res["checkpoint"], ckpt_dir / "readout.ckpt")
+            configs["readout"] = res["module"].run_config
+            run_readout = "read-out trained in this run"
+        tasks = ",".join(configs["readout"]["readout"]["tasks"])
+        readout = [f"stage.readout_ckpt={ckpt_dir / 'readout.ckpt'}", f"data.targets=[{tasks}]"]
+
+    res = _stage("forecasting", [*d.forecasting, *common, f"stage.segmenter_ckpt={ckpt_dir / 'segmenter.ckpt'}",
+                                 *readout], out)
     shutil.copyfile(res["checkpoint"], ckpt_dir / "forecaster.ckpt")
     configs["forecasting"] = res["module"].run_config
 
@@ -171,28 +228,43 @@ def run_demo(cfg: DictConfig) -> dict:
         unseen = score_on_world(ckpt_dir / "forecaster.ckpt", configs["forecasting"], d.unseen_seed,
                                 ceilings=bool(d.get("ceilings")))
 
+    dense, dense_md = res["module"].dense_differences, []
+    if readout:
+        start = time.time()
+        cells = (readout_ceilings(configs["forecasting"], res["module"].backbone.patch_size)
+                 if configs["forecasting"]["data"].get("source") == "synthetic" else None)
+        seconds = res["module"].readout_seconds + (unseen or {}).get("readout_seconds", 0.0) + time.time() - start
+        dense_md = dense_lines(rows, cells, seconds)
+
     efficiency = _efficiency(configs["forecasting"])
     figures = [str(p) for p in demo_figures(ckpt_dir, out / "figures")]
     minutes = (time.time() - t0) / 60
-    checks = check_floors(rows, ceilings, minutes, d.floors)
+    checks = check_floors(rows, ceilings, minutes, d.floors, dense)
     run = {"minutes": round(minutes, 2), "torch_threads": torch.get_num_threads(),
            "extensions": _extensions(configs["forecasting"]), "stage1": stage1}
+    if readout:
+        run.update(readout=run_readout, readout_seconds=round(seconds, 2), readout_cell_ceilings=cells)
     write_results(out, rows, configs, efficiency=efficiency,
                   extra={"floors": checks, **run, "figures": figures, "warp_ceilings": ceilings,
                          "unseen_world": unseen},
-                  title="df3 demo (embedded default: synthetic world, shipped small ViT)")
+                  title="df3 demo (embedded default: synthetic world, shipped small ViT)", dense=dense)
     unseen_md = [] if unseen is None else [
         f"## on a world it never saw: the val split of world {unseen['seed']} (demo.unseen_seed)", "",
-        rows_table(unseen["rows"]), "", *(format_ceilings(c) + "\n" for c in unseen["warp_ceilings"])]
+        rows_table(unseen["rows"]), "", *([dense_section(unseen["dense"])] if unseen.get("dense") else []),
+        *(format_ceilings(c) + "\n" for c in unseen["warp_ceilings"])]
     floors = [f"  [{'ok' if c['met'] else 'MISSED'}] {c['floor']}: {c['value']}" for c in checks]
     with open(out / "results.md", "a") as f:
+        if dense_md:
+            f.write("\n" + "\n\n".join(dense_md) + "\n")
         f.write("\n## floors\n\n" + "\n".join(floors) + "\n")
         if ceilings:
             f.write("\n## headroom: warping f_T by the world's true motion (python -m df3.cli.ceiling)\n\n"
                     + "\n\n".join(format_ceilings(c) for c in ceilings) + "\n")
         if unseen_md:
             f.write("\n" + "\n".join(unseen_md))
-    print("\n".join([rows_table(rows), "", f"segmenter: {stage1}", f"DF³ as trained here: {run['extensions']}",
+    print("\n".join([rows_table(rows), "", *([dense_section(dense)] if dense else []), *dense_md,
+                      f"segmenter: {stage1}", *([f"depth and normals: {run_readout}"] if readout else []),
+                      f"DF³ as trained here: {run['extensions']}",
                       f"finished in {minutes:.1f} min wall time, {run['torch_threads']} torch threads; "
                       f"results in {out}",
                       "floors:", *floors,

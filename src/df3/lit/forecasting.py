@@ -10,6 +10,7 @@ the batch's ``actions`` (``data.actions=true``), one per forecast step, in train
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 
 import torch
@@ -73,7 +74,8 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         self.segmenter, self.readout = frozen_segmenter, frozen_readout
         self.horizons = [HORIZON_OF_VAL_SET[v] for v in val_sets if v in HORIZON_OF_VAL_SET]
         self.paper_rows = PaperRows(self.horizons, METHODS, scored=self.segmenter is not None, per_sample=True,
-                                    dense_tasks=() if frozen_readout is None else frozen_readout.tasks)
+                                    dense_tasks=() if frozen_readout is None else frozen_readout.tasks,
+                                    depth_alignment=config["data"].get("depth_alignment"))
         if self.loss.lambda_task and self.segmenter is None:
             raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
                              "segmenter: set stage.segmenter_ckpt")
@@ -93,6 +95,7 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         self.rows: list[dict] = []
         self.features: dict | None = None  # PaperRows.compute_features of the last validation epoch
         self.dense_differences: list[dict] = []  # PaperRows.compute_dense of the last validation epoch
+        self.readout_seconds = 0.0  # wall time the depth and normal read-out took in the last validation epoch
 
     def train(self, mode: bool = True):
         super().train(mode)
@@ -209,10 +212,12 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
                 raise ValueError(f"stage.readout_ckpt reads {list(self.readout.tasks)}, but the batches carry no "
                                  f"{missing}: set data.targets={list(self.readout.tasks)} (docs/data.md, *Depth and "
                                  "normals*)")
+            start = time.perf_counter()
             for method, t in tokens.items():  # scored at the label's size, as segmentation is
                 outputs = stitched(self.readout(t), layout, tuple(label.shape[-2:]))
                 for task in self.readout.tasks:
                     self.paper_rows.update_dense(horizon, method, task, outputs[task], batch[task])
+            self.readout_seconds += time.perf_counter() - start
         if self.segmenter is None:
             return
         for method, t in tokens.items():
@@ -229,10 +234,15 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
                   **{k: torch.stack([t[k] for t in terms]) for k in terms[0]}}
         return {k: v.detach().float().unflatten(0, (-1, num_windows)).mean(1) for k, v in values.items()}
 
+    def on_validation_epoch_start(self):
+        self.readout_seconds = 0.0
+
     def on_validation_epoch_end(self):
         self.rows = self.paper_rows.compute(self, prog_bar_method="df3")
         if self.readout is not None:
+            start = time.perf_counter()
             self.paper_rows.compute_dense(self.rows)
+            self.readout_seconds += time.perf_counter() - start  # the rows' scores and their bootstrap intervals
             self.dense_differences = self.paper_rows.dense_differences
             for row in self.rows:
                 for k, v in row.items():

@@ -9,6 +9,7 @@ defaults:
 seed: 0
 schedule:
   segmentation: {epochs: 90, lr: 1.0e-3, val_every: 90}
+  readout: {epochs: 30, lr: 1.0e-3, val_every: 30}
   forecasting: {epochs: 60, lr: 1.0e-3, val_every: 60}   # 6 batches per epoch: 360 steps
 model:
   pixel_flow: dis           # the warp branch's prior: optical flow of frames T-1 -> T per cell (df3's extension)
