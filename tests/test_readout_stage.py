@@ -7,8 +7,10 @@ import json
 
 import pytest
 import torch
+from hydra import compose, initialize_config_dir
 
 from df3.cli.runner import train
+from df3.config import CONF_DIR
 from df3.lit.common import is_backbone_key
 from test_pipeline import TINY, compose_train
 
@@ -52,6 +54,14 @@ def test_stage2_reads_the_forecast_out_as_depth_and_normals(tmp, exported):
     summary = train(cfg)
     rows = {(r["method"], r["horizon"]): r for r in summary["rows"]}
     assert set(rows) == {(m, h) for m in ("oracle", "copy_last", "df3") for h in ("short", "mid")}
+    # the read-out changes nothing of stage 2: the same forecaster trained, the same segmentation rows
+    bare = train(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp / 'data'}",
+                                f"paths.output_dir={tmp / 'stage2_bare'}", "trainer.max_steps=2",
+                                "schedule.forecasting.epochs=1"]))
+    with_readout = summary["module"].forecaster.state_dict()
+    assert all(torch.equal(v, with_readout[k]) for k, v in bare["module"].forecaster.state_dict().items())
+    assert [(r["method"], r["horizon"], r.get("feature_cos")) for r in bare["rows"]] == [
+        (r["method"], r["horizon"], r.get("feature_cos")) for r in summary["rows"]]
     for r in rows.values():
         assert 0 < r["depth_abs_rel"] < 10 and 0 <= r["depth_delta1"] <= 100 and 0 <= r["normals_mean_angle"] <= 180
     module = summary["module"]
@@ -74,3 +84,24 @@ def test_stage2_reads_the_forecast_out_as_depth_and_normals(tmp, exported):
         stage2 = tmp / "stage2" / "checkpoints" / "last.ckpt"
         train(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp / 'data'}",
                              f"paths.output_dir={tmp / 'stage2c'}", f"stage.readout_ckpt={stage2}"]))
+
+
+def test_df3_eval_reads_any_forecaster_out_with_a_readout_checkpoint(tmp, exported):
+    """df3-eval readout_ckpt=<file>: a forecaster trained without a read-out gets depth and normal rows, as stage 2
+    gives them, with data.targets set from the read-out's tasks."""
+    from df3.cli.runner import evaluate
+    from df3.utils.cfg import plain
+    from test_stream import save_forecasting_checkpoint
+
+    export, _ = exported
+    cfg = plain(compose_train(["stage=forecasting", *TINY, f"paths.data_dir={tmp / 'data'}",
+                               f"paths.output_dir={tmp / 'bare'}"]))
+    save_forecasting_checkpoint(cfg, tmp / "bare" / "forecaster.ckpt")
+    with initialize_config_dir(str(CONF_DIR), version_base="1.3"):
+        eval_cfg = plain(compose("eval", overrides=[f"checkpoint={tmp / 'bare' / 'forecaster.ckpt'}",
+                                                    f"readout_ckpt={export}", f"paths.output_dir={tmp / 'ev'}",
+                                                    f"paths.data_dir={tmp / 'data'}", "horizon=short"]))
+    result = evaluate(eval_cfg)
+    assert all(r["depth_abs_rel"] > 0 and 0 <= r["normals_mean_angle"] <= 180 for r in result["rows"])
+    dense = json.loads((tmp / "ev" / "results.json").read_text())["dense"]
+    assert {(d["task"], d["horizon"]) for d in dense} == {("depth", "short"), ("normals", "short")}

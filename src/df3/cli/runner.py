@@ -117,7 +117,8 @@ def evaluate(cfg: DictConfig | Mapping) -> dict:
     terms, DF³ − copy-last with its paired bootstrap interval) are scored with neither (e.g. data.source=video)."""
     cfg = plain(cfg)
     module, run_cfg = load_forecasting(cfg["checkpoint"], cfg.get("data"), cfg.get("horizon", "both"),
-                                       cfg.get("model"), data_dir=cfg["paths"]["data_dir"])
+                                       cfg.get("model"), data_dir=cfg["paths"]["data_dir"],
+                                       readout=cfg.get("readout_ckpt"))
     if module.segmenter is None:
         log.info("%s has no stage-1 segmenter (stage.segmenter_ckpt): feature-level rows only", cfg["checkpoint"])
     dm = build_datamodule(run_cfg, module.backbone)

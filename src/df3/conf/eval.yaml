@@ -10,6 +10,8 @@ defaults:
   - _self_                # after trainer: one validation pass, not the stage schedule trainer/cpu.yaml reads
 
 checkpoint: ???
+readout_ckpt: null         # a stage=readout checkpoint on the same backbone: depth and normal rows too, whatever read-out
+                           # the forecaster was trained with (null: its own, stage.readout_ckpt, if any)
 horizon: both
 task_name: eval
 trainer:
@@ -27,6 +29,8 @@ data:            # overrides merged into the checkpoint's data config (null = ke
   max_val_samples: null
   num_workers: null
   score_at: null   # native: score at the labels' resolution (Cityscapes' default); model: at data.image_size (fast)
+  depth_source: null     # disparity|pseudo: which depth labels (docs/data.md, Depth and normals)
+  depth_alignment: null  # median|lstsq: relative pseudo-depth, aligned per sample before scoring
   synthetic:       # keys of the checkpoint's synthetic world changed, e.g. data.synthetic.seed=3: another world of the
     seed: null     # same generator, read (and generated) at data.root or ${paths.data_dir}/<its folder>
 model:           # overrides of the checkpoint's model config (null = keep the checkpoint's)

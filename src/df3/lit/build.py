@@ -220,8 +220,11 @@ def _frozen_segmenter(parts: Parts):
 
 
 def _frozen_readout(parts: Parts):
-    """Stage 2's depth and normal read-out: the heads of ``stage.readout_ckpt``, frozen, or None."""
-    return _frozen(parts, "readout", readout_from_checkpoint)
+    """Stage 2's depth and normal read-out: the heads of ``stage.readout_ckpt``, frozen, or None. Its weights come
+    from a file, so building it leaves the run's random stream where it was: stage 2 trains the same forecaster, and
+    its segmentation rows are the same, with or without a read-out."""
+    with torch.random.fork_rng(devices=[]):
+        return _frozen(parts, "readout", readout_from_checkpoint)
 
 
 def _readout(parts: Parts):
@@ -305,7 +308,8 @@ EVAL_MODEL_KEYS = ("context_attention", "rollout_warp")  # model keys an evaluat
 
 
 def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = None, horizon: str = "both",
-                     model_overrides: Mapping | None = None, data_dir: str | Path | None = None):
+                     model_overrides: Mapping | None = None, data_dir: str | Path | None = None,
+                     readout: str | Path | None = None):
     """A ``ForecastingModule`` rebuilt from its checkpoint (weights_only=True; the stored config passes
     allowlist above first). ``data_overrides`` and ``model_overrides`` (``EVAL_MODEL_KEYS`` only) are the user's
     own (command line). ``data_overrides["synthetic"]`` changes keys of the stored world's config (e.g. its seed:
@@ -316,7 +320,10 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
     the user gave (or under the user's ``data_dir``); at the stored one it must already exist
     (``data.generate=false``). ``data_overrides["source"]`` other than the stored one (e.g. ``video``: the same
     forecaster on your own camera's videos, df3.data.video) needs a ``root`` with it: the stored one holds the
-    checkpoint's own training data."""
+    checkpoint's own training data.
+
+    ``readout``: a ``stage=readout`` checkpoint on the same backbone that reads the forecast as depth and normals,
+    in place of the forecaster's own read-out (if it had one); ``data.targets`` then loads its tasks."""
     if horizon not in HORIZON_SETS:
         raise ValueError(f"horizon={horizon!r}; expected one of {sorted(HORIZON_SETS)}")
     run_cfg, ckpt = load_run(checkpoint, "checkpoint")
@@ -349,6 +356,13 @@ def load_forecasting(checkpoint: str | Path, data_overrides: Mapping | None = No
                          f"{['model.' + k for k in EVAL_MODEL_KEYS]} of a checkpoint's model (the others shape its "
                          "parameters)")
     run_cfg["model"] = {**run_cfg["model"], **model}
+    state = ckpt["state_dict"]
+    if readout:
+        readout_cfg, readout_state = readout_from_checkpoint(readout, run_cfg["backbone"])
+        run_cfg["stage"] = {**run_cfg["stage"], "readout_ckpt": str(readout), "readout_cfg": readout_cfg}
+        run_cfg["data"]["targets"] = list(user.get("targets") or readout_cfg.get("tasks") or [])
+        state = {**{k: v for k, v in state.items() if not k.startswith("readout.")},
+                 **{f"readout.{k}": v for k, v in readout_state.items()}}
     module = build_module(run_cfg, from_checkpoint=True)
-    module.load_state_dict(ckpt["state_dict"])
+    module.load_state_dict(state)
     return module, run_cfg
