@@ -152,14 +152,13 @@ MULTITASK_COLUMNS = {  # sample key -> column title: frame T, then each task's t
 
 
 def depth_rgb(depth, max_depth: float) -> np.ndarray:
-    """[H, W] metres -> [H, W, 3] uint8: inverse depth on matplotlib's magma (near bright, far dark, one scale for
-    every panel: 1/depth from 1/max_depth to 1 m^-1); invalid (0) black."""
+    """[H, W] metres -> [H, W, 3] uint8: log depth on matplotlib's magma, one scale for every panel (1 m bright to
+    ``max_depth`` dark; a street's 3-30 m spread over most of it); invalid (0) black."""
     from matplotlib import colormaps
 
     d = _numpy(depth).astype(np.float64)
     valid = d > 0
-    inverse = np.where(valid, 1.0 / np.clip(d, 1.0, max_depth), 0.0)
-    scale = (inverse - 1.0 / max_depth) / (1.0 - 1.0 / max_depth)
+    scale = 1.0 - np.log(np.clip(d, 1.0, max_depth)) / np.log(max_depth)
     rgb = (colormaps["magma"](np.clip(scale, 0, 1))[..., :3] * 255 + 0.5).astype(np.uint8)
     rgb[~valid] = 0
     return rgb

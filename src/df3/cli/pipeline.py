@@ -153,8 +153,8 @@ def readout_ceilings(run_cfg: Mapping, patch: int) -> dict:
 
 def dense_lines(rows: Sequence[Mapping], cells: Mapping | None, seconds: float) -> list[str]:
     """The demo's printed depth and normal lines: the oracle against the per-cell ceiling, and what they cost."""
-    lines = [f"depth and normal read-outs: {seconds:.1f} s of this run's wall time (the read-out of three rows per "
-             "horizon, its metrics and their bootstrap intervals)"]
+    lines = [f"depth and normal read-outs: {seconds:.1f} s of this run's wall time (reading the oracle, copy-last and "
+             "DF³ rows out on both worlds, their metrics and intervals, and the per-cell ceiling)"]
     oracle = next((r for r in rows if r["method"] == "oracle" and r["horizon"] == "short"), {})
     if cells:
         d, n = cells["depth"], cells["normals"]
