@@ -124,19 +124,25 @@ def fig4(samples: Sequence[Mapping], path: str | Path, titles: Mapping[str, str]
     missing = [k for k in ("context", "df3") if k not in columns]
     if missing:
         raise ValueError(f"fig4: samples need {missing}; got keys {sorted(samples[0])}")
+    return _sample_panels(samples, columns, titles, lambda key, v: np.asarray(v) if key == "context" else colorize(v),
+                          path)
+
+
+def _sample_panels(samples: Sequence[Mapping], columns: Sequence[str], titles: Mapping[str, str], image_of,
+                   path: str | Path) -> Path:
+    """One row per sample, one ``PANEL_PX``-wide panel per column (``titles[key]`` above the first row), at the
+    aspect of ``samples[0]["context"]``; ``image_of(key, value)`` -> RGB uint8. A sample without a column's key
+    leaves that panel empty."""
     hw = np.asarray(samples[0]["context"]).shape[:2]
     ph = _panel_height(hw)
     fig = _new_figure(PANEL_PX * len(columns), ph * len(samples) + TITLE_PX)
     axes = _panel_grid(fig, len(samples), len(columns), (PANEL_PX, ph), TITLE_PX)
     for r, sample in enumerate(samples):
         for c, key in enumerate(columns):
-            ax = axes[r][c]
             if r == 0:
-                ax.set_title(titles[key], fontsize=9, pad=3)
-            if key not in sample:
-                continue
-            image = np.asarray(sample[key]) if key == "context" else colorize(sample[key])
-            ax.imshow(image, interpolation="nearest")
+                axes[r][c].set_title(titles[key], fontsize=9, pad=3)
+            if key in sample:
+                axes[r][c].imshow(image_of(key, sample[key]), interpolation="nearest")
     return _save(fig, path)
 
 
@@ -184,19 +190,15 @@ def multitask_figure(samples: Sequence[Mapping], path: str | Path, max_depth: fl
     if "context" not in columns or len(columns) < 3:
         raise ValueError(f"multitask_figure: samples need 'context' and a task's truth and forecast; got keys "
                          f"{sorted(samples[0])}")
-    hw = np.asarray(samples[0]["context"]).shape[:2]
-    ph = _panel_height(hw)
-    fig = _new_figure(PANEL_PX * len(columns), ph * len(samples) + TITLE_PX)
-    axes = _panel_grid(fig, len(samples), len(columns), (PANEL_PX, ph), TITLE_PX)
-    for r, sample in enumerate(samples):
-        for c, key in enumerate(columns):
-            if r == 0:
-                axes[r][c].set_title(MULTITASK_COLUMNS[key], fontsize=9, pad=3)
-            value = sample[key]
-            image = (np.asarray(value) if key == "context" else depth_rgb(value, max_depth) if key.startswith("depth")
-                     else normals_rgb(value) if key.startswith("normals") else colorize(value))
-            axes[r][c].imshow(image, interpolation="nearest")
-    return _save(fig, path)
+
+    def image_of(key: str, value) -> np.ndarray:
+        if key == "context":
+            return np.asarray(value)
+        if key.startswith("depth"):
+            return depth_rgb(value, max_depth)
+        return normals_rgb(value) if key.startswith("normals") else colorize(value)
+
+    return _sample_panels(samples, columns, MULTITASK_COLUMNS, image_of, path)
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -183,29 +183,25 @@ def run_demo(cfg: DictConfig) -> dict:
         configs["pretrain"] = res["module"].run_config
         common.append(f"backbone.checkpoint={backbone_file}")
 
-    if d.segmenter_ckpt and not d.pretrain:  # stage 1 made the documented way (docs/segmenter.md), shipped
-        log.info("stage segmentation: the shipped stage-1 checkpoint %s", d.segmenter_ckpt)
-        shutil.copyfile(d.segmenter_ckpt, ckpt_dir / "segmenter.ckpt")
-        configs["segmentation"] = load_run(ckpt_dir / "segmenter.ckpt", "demo.segmenter_ckpt")[0]
-        stage1 = f"shipped stage-1 checkpoint {Path(d.segmenter_ckpt).name} (demo.segmenter_ckpt; null trains it here)"
-    else:
-        res = _stage("segmentation", [*d.segmentation, *common], out)
-        shutil.copyfile(res["checkpoint"], ckpt_dir / "segmenter.ckpt")
-        configs["segmentation"] = res["module"].run_config
-        stage1 = "stage 1 trained in this run"
+    def read_out(stage: str, file: str, key: str, what: str) -> str:
+        """A read-out stage 2 takes frozen: the shipped checkpoint ``demo.<key>`` (made the documented way,
+        docs/segmenter.md) copied in, or, when it is null or the demo pretrains its own backbone, trained here
+        (``df3-train`` with the stage's ``demo.<stage>`` overrides). Returns how it came."""
+        shipped = d.get(key)
+        if shipped and not d.pretrain:
+            log.info("stage %s: the shipped %s %s", stage, what, shipped)
+            shutil.copyfile(shipped, ckpt_dir / file)
+            configs[stage] = load_run(ckpt_dir / file, f"demo.{key}")[0]
+            return f"shipped {what} {Path(shipped).name} (demo.{key}; null trains it here)"
+        res = _stage(stage, [*d[stage], *common], out)
+        shutil.copyfile(res["checkpoint"], ckpt_dir / file)
+        configs[stage] = res["module"].run_config
+        return f"{what} trained in this run"
 
+    stage1 = read_out("segmentation", "segmenter.ckpt", "segmenter_ckpt", "stage-1 checkpoint")
     readout = []  # stage 2's overrides that read the forecast as depth and normals too
     if d.get("dense"):
-        if d.readout_ckpt and not d.pretrain:  # made the documented way (experiment=readout_family), shipped
-            log.info("stage readout: the shipped read-out %s", d.readout_ckpt)
-            shutil.copyfile(d.readout_ckpt, ckpt_dir / "readout.ckpt")
-            configs["readout"] = load_run(ckpt_dir / "readout.ckpt", "demo.readout_ckpt")[0]
-            run_readout = f"shipped read-out {Path(d.readout_ckpt).name} (demo.readout_ckpt; null trains it here)"
-        else:
-            res = _stage("readout", [*d.readout, *common], out)
-            shutil.copyfile(res["checkpoint"], ckpt_dir / "readout.ckpt")
-            configs["readout"] = res["module"].run_config
-            run_readout = "read-out trained in this run"
+        run_readout = read_out("readout", "readout.ckpt", "readout_ckpt", "read-out")
         tasks = ",".join(configs["readout"]["readout"]["tasks"])
         readout = [f"stage.readout_ckpt={ckpt_dir / 'readout.ckpt'}", f"data.targets=[{tasks}]"]
 
