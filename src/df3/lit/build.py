@@ -156,11 +156,12 @@ def _frozen_head(parts: Parts):
 
 def _frozen_dense_heads(parts: Parts):
     """Step 1's depth and normal DPT heads (``stage.head_ckpt`` trained with ``stage.dense_tasks``), frozen, or
-    None."""
+    None; built without moving the run's random stream, as ``_frozen_readout``."""
     if parts["head_checkpoint"] is None or not parts["head_checkpoint"][3]:
         return None
     dpt, _, _, tasks, state = parts["head_checkpoint"]
-    heads = DenseHeads(parts["backbone"], len(parts["predictor"].layers), dpt, tasks)
+    with torch.random.fork_rng(devices=[]):
+        heads = DenseHeads(parts["backbone"], len(parts["predictor"].layers), dpt, tasks)
     heads.load_state_dict(state)
     return heads.requires_grad_(False).eval()
 
