@@ -1,6 +1,7 @@
 """Which link limits DF³ at t+1 (docs/results.md): the same forecaster with its warp branch's flow
 replaced by a given one (the world's exact motion, the camera's motion only, a DIS optical flow of the last two
-frames), f_T warped by the exact motion, by the exact motion of the previous step (constant velocity) and by DIS;
+frames), f_T warped by the exact motion, by the exact motion of the previous step (constant velocity), by the exact
+motion of the two steps before extrapolated to second order (constant acceleration) and by DIS;
 and the mean end-point error (in patches) of each flow against the exact motion, on all cells and on the cells of
 moving objects (where the exact motion differs from the camera's by more than a quarter patch).
 
@@ -45,23 +46,26 @@ def warped(last, flow):  # f_T [B, N, C] moved by a cell flow [B, hw, 2]
     return torch.cat([last[:, :P], moved.flatten(2).transpose(1, 2)], 1)
 
 
-conf = {k: [] for k in ("oracle", "copy_last", "warp_true", "warp_cv_true", "warp_cv_dis", "df3", "df3_true_flow",
-                        "df3_ego_flow", "df3_cv_dis")}
-errors = {k: [] for k in ("df3", "none", "ego", "cv_true", "cv_dis")}
+conf = {k: [] for k in ("oracle", "copy_last", "warp_true", "warp_cv_true", "warp_ca_true", "warp_cv_dis", "df3",
+                        "df3_true_flow", "df3_ego_flow", "df3_ca_true", "df3_cv_dis")}
+errors = {k: [] for k in ("df3", "none", "ego", "cv_true", "ca_true", "cv_dis")}
 moving_cells = []
 for batch, context, layout, target in val_short(module, cfg):
     last = context[:, -1]
-    flows = {"warp_ego": [], "warp_true": [], "cv_true": []}
+    flows = {"warp_ego": [], "warp_true": [], "cv_true": [], "ca_true": []}
     for b in range(last.shape[0]):
         key = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
         offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX
-        t_last, t_prev = (int(batch["context_frame_ids"][b, i]) - offset for i in (-1, -2))
+        t_last, t_prev, t_prev2 = (int(batch["context_frame_ids"][b, i]) - offset for i in (-1, -2, -3))
         cells = cell_flows(world, *key, int(batch["target_frame_ids"][b, -1]) - offset, t_last, patch)
         flows["warp_ego"].append(cells["warp_ego"])
         flows["warp_true"].append(cells["warp_true"])
-        flows["cv_true"].append(cell_flows(world, *key, t_last, t_prev, patch)["warp_true"])  # the step before
-    true, ego, cv_true = (torch.cat(flows[k]).to(last).flatten(2).transpose(1, 2)
-                          for k in ("warp_true", "warp_ego", "cv_true"))  # [B, hw, 2] each
+        d1 = cell_flows(world, *key, t_last, t_prev, patch)["warp_true"]  # frame T's content, one step back
+        d2 = cell_flows(world, *key, t_last, t_prev2, patch)["warp_true"]  # the same content, two steps back
+        flows["cv_true"].append(d1)  # the step before, again
+        flows["ca_true"].append(3 * d1 - d2)  # positions T-2, T-1, T of each point fitted by a parabola, one step on
+    true, ego, cv_true, ca_true = (torch.cat(flows[k]).to(last).flatten(2).transpose(1, 2)
+                                   for k in ("warp_true", "warp_ego", "cv_true", "ca_true"))  # [B, hw, 2] each
     cv_dis = dis_cell_flow(batch["frames"][:, -2], batch["frames"][:, -1], patch, module.backbone.mean,
                            module.backbone.std)
     with torch.no_grad():
@@ -70,12 +74,14 @@ for batch, context, layout, target in val_short(module, cfg):
         moving = (true - ego).norm(dim=-1) > 0.25
         moving_cells.append(moving.flatten())
         for name, flow in (("df3", recorded[0]), ("none", torch.zeros_like(true)), ("ego", ego),
-                           ("cv_true", cv_true), ("cv_dis", cv_dis)):
+                           ("cv_true", cv_true), ("ca_true", ca_true), ("cv_dis", cv_dis)):
             errors[name].append((flow - true).norm(dim=-1).flatten())
         tokens = {"oracle": target, "copy_last": last, "warp_true": warped(last, true),
-                  "warp_cv_true": warped(last, cv_true), "warp_cv_dis": warped(last, cv_dis), "df3": forecast,
+                  "warp_cv_true": warped(last, cv_true), "warp_ca_true": warped(last, ca_true),
+                  "warp_cv_dis": warped(last, cv_dis), "df3": forecast,
                   "df3_true_flow": module.forecaster(context, known_flow=true),
                   "df3_ego_flow": module.forecaster(context, known_flow=ego),
+                  "df3_ca_true": module.forecaster(context, known_flow=ca_true),
                   "df3_cv_dis": module.forecaster(context, known_flow=cv_dis)}
     for k, t in tokens.items():
         conf[k].append(confusions(module.segmenter, t, layout, batch["label"], module.window))
