@@ -1,7 +1,9 @@
 """Which link limits DF³ at t+1 (docs/results.md): the same forecaster with its warp branch's flow
 replaced by a given one (the world's exact motion, the camera's motion only, a DIS optical flow of the last two
 frames), f_T warped by the exact motion, by the exact motion of the previous step (constant velocity), by the exact
-motion of the two steps before extrapolated to second order (constant acceleration) and by DIS;
+motion of the two steps before extrapolated to second order (constant acceleration), by the exact motion of the step
+before carried to where it lands (constant velocity splatted forward onto frame T+1's pixels, nearer content
+winning) and by DIS;
 and the mean end-point error (in patches) of each flow against the exact motion, on all cells and on the cells of
 moving objects (where the exact motion differs from the camera's by more than a quarter patch).
 
@@ -10,7 +12,9 @@ moving objects (where the exact motion differs from the camera's by more than a 
 
 import sys
 
+import numpy as np
 import torch
+import torch.nn.functional as F
 from common import confusions, load, report, val_short
 
 from df3.data import synthetic
@@ -37,6 +41,50 @@ def replaced(q, motion=None, known_flow=None):
 branch.flow = replaced
 
 
+def land(flow: np.ndarray, nearness: np.ndarray) -> torch.Tensor:
+    """Constant velocity sampled where it lands: the content at pixel x of frame T moved the last step by flow(x)
+    [2, H, W] (pixels); it will be at x + flow(x) in frame T+1, moving the same, so flow(x) is written there (of two
+    contents landing on one pixel, the larger ``nearness`` [H, W] wins; a pixel nothing lands on keeps frame T's own
+    flow). -> cells [1, 2, h, w]."""
+    H, W = flow.shape[1:]
+    ys, xs = np.mgrid[0:H, 0:W]
+    tx, ty = np.rint(xs + flow[0]).astype(int), np.rint(ys + flow[1]).astype(int)
+    inside = (tx >= 0) & (tx < W) & (ty >= 0) & (ty < H)
+    order = np.argsort(nearness[inside], kind="stable")  # the farthest first: a nearer content written later wins
+    landed = flow.copy()
+    landed[:, ty[inside][order], tx[inside][order]] = flow[:, inside][:, order]
+    return F.avg_pool2d(torch.from_numpy(landed)[None], patch) / patch
+
+
+def landed_flow(split: str, index: int, t_last: int, t_prev: int) -> torch.Tensor:
+    """``land`` of the exact motion of frame T since T-1, the nearer content (by the world's depth) winning."""
+    renderer = synthetic.renderer_of(world, split, index)
+    geometry = renderer.frame(t_last)
+    flow = synthetic.true_flow(synthetic.Camera.of(world), renderer.plan, geometry, t_last, t_prev)  # [2, H, W]
+    return land(flow, -np.where(np.isfinite(geometry["depth"]), geometry["depth"], 1e9))
+
+
+def dis_cells(previous: torch.Tensor, current: torch.Tensor, preset: str = "MEDIUM", landed: bool = False):
+    """DIS's motion of frames T-1 -> T per cell, as model.pixel_flow=dis reads it (preset MEDIUM, at frame T's
+    cells), ``preset="FINEST"`` (MEDIUM down to the full resolution: finest scale 0, 8-px patches every 2 px, twice the
+    variational refinement), or ``landed`` (``land``, the faster-moving content winning: no depth in pixels,
+    and in a street nearer content moves faster). previous, current: [B, 3, h, w] normalised -> [B, hw, 2]."""
+    import cv2
+
+    from df3.fusion.pixel_flow import _gray
+
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    if preset == "FINEST":
+        dis.setFinestScale(0), dis.setPatchSize(8), dis.setPatchStride(2), dis.setVariationalRefinementIterations(10)
+    cells = []
+    for p, c in zip(_gray(previous, module.backbone.mean, module.backbone.std),
+                    _gray(current, module.backbone.mean, module.backbone.std)):
+        motion = -dis.calc(c, p, None).transpose(2, 0, 1)  # [2, h, w]: what brought each pixel's content there
+        cells.append(land(motion, np.linalg.norm(motion, axis=0)) if landed else
+                     F.avg_pool2d(torch.from_numpy(np.ascontiguousarray(motion))[None], patch) / patch)
+    return torch.cat(cells).flatten(2).transpose(1, 2)
+
+
 def tokens_of(flow):  # [B, hw, 2] -> the flow as df3.fusion.warp.warp's map [B, 2, h, w]
     return flow.transpose(1, 2).unflatten(2, grid)
 
@@ -47,12 +95,14 @@ def warped(last, flow):  # f_T [B, N, C] moved by a cell flow [B, hw, 2]
 
 
 conf = {k: [] for k in ("oracle", "copy_last", "warp_true", "warp_cv_true", "warp_ca_true", "warp_cv_dis", "df3",
-                        "df3_true_flow", "df3_ego_flow", "df3_ca_true", "df3_cv_dis")}
-errors = {k: [] for k in ("df3", "none", "ego", "cv_true", "ca_true", "cv_dis")}
+                        "df3_true_flow", "df3_ego_flow", "df3_ca_true", "warp_cv_landed", "df3_cv_dis", "warp_dis_landed",
+                        "df3_dis_landed", "warp_dis_fine", "df3_dis_fine")}
+errors = {k: [] for k in ("df3", "none", "ego", "cv_true", "ca_true", "cv_landed", "cv_dis", "dis_landed",
+                          "dis_fine")}
 moving_cells = []
 for batch, context, layout, target in val_short(module, cfg):
     last = context[:, -1]
-    flows = {"warp_ego": [], "warp_true": [], "cv_true": [], "ca_true": []}
+    flows = {"warp_ego": [], "warp_true": [], "cv_true": [], "ca_true": [], "cv_landed": []}
     for b in range(last.shape[0]):
         key = snippets[(batch["city"][b], batch["sequence"][b], int(batch["annotated_frame_id"][b]))]
         offset = int(batch["annotated_frame_id"][b]) - synthetic.ANNOTATED_INDEX
@@ -64,25 +114,34 @@ for batch, context, layout, target in val_short(module, cfg):
         d2 = cell_flows(world, *key, t_last, t_prev2, patch)["warp_true"]  # the same content, two steps back
         flows["cv_true"].append(d1)  # the step before, again
         flows["ca_true"].append(3 * d1 - d2)  # positions T-2, T-1, T of each point fitted by a parabola, one step on
-    true, ego, cv_true, ca_true = (torch.cat(flows[k]).to(last).flatten(2).transpose(1, 2)
-                                   for k in ("warp_true", "warp_ego", "cv_true", "ca_true"))  # [B, hw, 2] each
+        flows["cv_landed"].append(landed_flow(*key, t_last, t_prev))
+    true, ego, cv_true, ca_true, cv_landed = (torch.cat(flows[k]).to(last).flatten(2).transpose(1, 2) for k in
+                                              ("warp_true", "warp_ego", "cv_true", "ca_true", "cv_landed"))
     cv_dis = dis_cell_flow(batch["frames"][:, -2], batch["frames"][:, -1], patch, module.backbone.mean,
                            module.backbone.std)
+    dis_landed = dis_cells(batch["frames"][:, -2], batch["frames"][:, -1], landed=True).to(last)
+    dis_fine = dis_cells(batch["frames"][:, -2], batch["frames"][:, -1], "FINEST").to(last)
     with torch.no_grad():
         recorded.clear()
         forecast = module.forecaster(context)
         moving = (true - ego).norm(dim=-1) > 0.25
         moving_cells.append(moving.flatten())
         for name, flow in (("df3", recorded[0]), ("none", torch.zeros_like(true)), ("ego", ego),
-                           ("cv_true", cv_true), ("ca_true", ca_true), ("cv_dis", cv_dis)):
+                           ("cv_true", cv_true), ("ca_true", ca_true), ("cv_landed", cv_landed), ("cv_dis", cv_dis),
+                           ("dis_landed", dis_landed), ("dis_fine", dis_fine)):
             errors[name].append((flow - true).norm(dim=-1).flatten())
         tokens = {"oracle": target, "copy_last": last, "warp_true": warped(last, true),
                   "warp_cv_true": warped(last, cv_true), "warp_ca_true": warped(last, ca_true),
+                  "warp_cv_landed": warped(last, cv_landed),
                   "warp_cv_dis": warped(last, cv_dis), "df3": forecast,
                   "df3_true_flow": module.forecaster(context, known_flow=true),
                   "df3_ego_flow": module.forecaster(context, known_flow=ego),
                   "df3_ca_true": module.forecaster(context, known_flow=ca_true),
-                  "df3_cv_dis": module.forecaster(context, known_flow=cv_dis)}
+                  "df3_cv_dis": module.forecaster(context, known_flow=cv_dis),
+                  "warp_dis_landed": warped(last, dis_landed),
+                  "df3_dis_landed": module.forecaster(context, known_flow=dis_landed),
+                  "warp_dis_fine": warped(last, dis_fine),
+                  "df3_dis_fine": module.forecaster(context, known_flow=dis_fine)}
     for k, t in tokens.items():
         conf[k].append(confusions(module.segmenter, t, layout, batch["label"], module.window))
 moving = torch.cat(moving_cells)
