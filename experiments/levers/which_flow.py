@@ -95,8 +95,8 @@ def warped(last, flow):  # f_T [B, N, C] moved by a cell flow [B, hw, 2]
 
 
 conf = {k: [] for k in ("oracle", "copy_last", "warp_true", "warp_cv_true", "warp_ca_true", "warp_cv_dis", "df3",
-                        "df3_true_flow", "df3_ego_flow", "df3_ca_true", "warp_cv_landed", "df3_cv_dis", "warp_dis_landed",
-                        "df3_dis_landed", "warp_dis_fine", "df3_dis_fine")}
+                        "df3_true_flow", "df3_ego_flow", "df3_ca_true", "warp_cv_landed", "df3_cv_dis",
+                        "warp_dis_landed", "df3_dis_landed", "warp_dis_fine", "df3_dis_fine")}
 errors = {k: [] for k in ("df3", "none", "ego", "cv_true", "ca_true", "cv_landed", "cv_dis", "dis_landed",
                           "dis_fine")}
 moving_cells = []
