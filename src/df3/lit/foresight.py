@@ -44,11 +44,11 @@ def build_head(backbone, num_layers: int, dpt: Mapping | None) -> DPTHead:
                    **dict(dpt or {}))
 
 
-def read_out(head: DPTHead, pca: FeaturePCA, feats: torch.Tensor, grid, size) -> torch.Tensor:
-    """The head on PCA-reconstructed features, what it was trained on. feats: [M, hw, LC] -> logits [M, K, *size].
-
-    A forecast is already a PCA reconstruction; projecting it again leaves it as it is (orthonormal components)."""
-    return head(pca.inverse(pca.transform(feats)), grid, size)
+def projected(pca: FeaturePCA, feats: torch.Tensor) -> torch.Tensor:
+    """What the heads read and were trained on: the features reconstructed from the PCA. feats: [M, hw, LC] ->
+    [M, hw, LC]. A forecast is already a PCA reconstruction; projecting it again leaves it as it is (orthonormal
+    components)."""
+    return pca.inverse(pca.transform(feats))
 
 
 class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
@@ -95,11 +95,12 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
     def training_step(self, batch, batch_idx):
         feats, _ = self.window_features(batch)
         labels = label_windows(batch["label"], self.window, self.stride)
-        logits = read_out(self.head, self.pca, feats, self.grid, self.window)
+        feats = projected(self.pca, feats)
+        logits = self.head(feats, self.grid, self.window)
         loss = F.cross_entropy(logits, labels, ignore_index=IGNORE_INDEX)
         if self.dense_heads is not None:
             targets = target_windows(batch, self.dense_heads.tasks, self.window, self.stride)
-            outputs = self.dense_heads(self.pca.inverse(self.pca.transform(feats)), self.grid, self.window)
+            outputs = self.dense_heads(feats, self.grid, self.window)
             loss = loss + self.dense_heads.loss(outputs, targets)
         check_finite(loss, self)
         self.log("train/loss", loss, prog_bar=True, batch_size=len(labels))
@@ -107,11 +108,12 @@ class ForesightHeadModule(FrozenBackboneCheckpoint, StageModule):
 
     def validation_step(self, batch, batch_idx, dataloader_idx: int = 0):
         feats, layout = self.window_features(batch)
-        logits = stitch_windows(read_out(self.head, self.pca, feats, self.grid, self.window), layout)
+        feats = projected(self.pca, feats)
+        logits = stitch_windows(self.head(feats, self.grid, self.window), layout)
         self.val_metrics.update(logits, batch["label"])  # upsampled to the label's size (data.score_at)
         if self.dense_heads is not None:
-            outputs = stitched(self.dense_heads(self.pca.inverse(self.pca.transform(feats)), self.grid, self.window),
-                               layout, tuple(batch["label"].shape[-2:]))
+            outputs = stitched(self.dense_heads(feats, self.grid, self.window), layout,
+                               tuple(batch["label"].shape[-2:]))
             for task, metric in self.dense_metrics.items():
                 metric.update(outputs[task], batch[task])
 
@@ -171,9 +173,8 @@ class ForesightModule(FrozenBackboneCheckpoint, StageModule):
         return self.forecaster.features(windows), layout
 
     def segment(self, feats: torch.Tensor, layout) -> torch.Tensor:
-        # feats: [B*nw, hw, 4C] -> logits [B, K, H, W]
-        return stitch_windows(read_out(self.head, self.forecaster.pca, feats, self.forecaster.grid, self.window),
-                              layout)
+        # feats: [B*nw, hw, 4C], PCA-projected (``projected``) -> logits [B, K, H, W]
+        return stitch_windows(self.head(feats, self.forecaster.grid, self.window), layout)
 
     def on_train_start(self) -> None:
         if bool(self.forecaster.pca.fitted):  # step 1's PCA, or resumed: the checkpoint carries the fitted PCA
@@ -208,6 +209,9 @@ class ForesightModule(FrozenBackboneCheckpoint, StageModule):
             if method != "oracle":
                 cos = F.cosine_similarity(f, target, dim=-1).mean()
                 self.paper_rows.update_cosine(horizon, method, cos, bsz)
+            if self.head is None and self.dense_heads is None:
+                continue
+            f = projected(self.forecaster.pca, f)  # once, for every head
             if self.head is not None:
                 self.paper_rows.update_segmentation(horizon, method, self.segment(f, layout), batch["label"])
             if self.dense_heads is not None:
@@ -215,9 +219,8 @@ class ForesightModule(FrozenBackboneCheckpoint, StageModule):
                 if missing:
                     raise ValueError(f"stage.head_ckpt has {list(self.dense_heads.tasks)} heads, but the batches carry "
                                      f"no {missing}: set data.targets={list(self.dense_heads.tasks)}")
-                pca = self.forecaster.pca
-                outputs = stitched(self.dense_heads(pca.inverse(pca.transform(f)), self.forecaster.grid, self.window),
-                                   layout, tuple(batch["label"].shape[-2:]))
+                outputs = stitched(self.dense_heads(f, self.forecaster.grid, self.window), layout,
+                                   tuple(batch["label"].shape[-2:]))
                 for task in self.dense_heads.tasks:
                     self.paper_rows.update_dense(horizon, method, task, outputs[task], batch[task])
 
