@@ -12,7 +12,6 @@ import os
 from pathlib import Path
 
 import cv2
-import lightning as L
 import numpy as np
 import pytest
 import torch
@@ -32,17 +31,9 @@ from df3.lit.checkpoint import (
     UntrustedConfigError,
 )
 from df3.utils.cfg import plain
-from test_pipeline import TINY, compose_train
+from test_pipeline import TINY, compose_train, save_module
 
 PRECIOUS = "the user's own notes\n"
-
-
-def save_checkpoint(module: L.LightningModule, path: Path) -> Path:
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu", devices=1)
-    trainer.strategy.connect(module)
-    trainer.save_checkpoint(path)
-    return path
 
 
 def compose_cli(name: str, overrides: list[str]) -> dict:
@@ -60,9 +51,9 @@ def runs(tmp_path_factory):
     seg_cfg = plain(compose_train(["stage=segmentation", *common]))
     fc_cfg = plain(compose_train(["stage=forecasting", *common]))
     torch.manual_seed(0)
-    seg = save_checkpoint(build_module(seg_cfg), tmp / "segmenter.ckpt")
+    seg = save_module(build_module(seg_cfg), tmp / "segmenter.ckpt")
     fc_module_cfg = {**fc_cfg, "stage": {**fc_cfg["stage"], "segmenter_cfg": copy.deepcopy(fc_cfg["segmenter"])}}
-    fc = save_checkpoint(build_module(fc_module_cfg), tmp / "forecaster.ckpt")
+    fc = save_module(build_module(fc_module_cfg), tmp / "forecaster.ckpt")
     frames = tmp / "frames"
     frames.mkdir()
     for i in range(2):
@@ -320,7 +311,7 @@ def readout_ckpt(runs):
 
     cfg = plain(compose_train(["stage=readout", *TINY, f"paths.data_dir={runs['tmp'] / 'data'}",
                                f"paths.output_dir={runs['tmp'] / 'readout'}"]))
-    return save_checkpoint(build_module(cfg), runs["tmp"] / "readout.ckpt")
+    return save_module(build_module(cfg), runs["tmp"] / "readout.ckpt")
 
 
 @pytest.mark.parametrize("entry", ["readout_ckpt", "predict"])

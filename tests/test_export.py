@@ -36,7 +36,7 @@ from df3.deploy.onnx_runner import FrameSizeError, OnnxStream, resize_labels
 from df3.deploy.stream import StreamingForecaster
 from df3.lit.build import build_module
 from df3.utils.cfg import plain
-from test_pipeline import TINY, compose_train
+from test_pipeline import TINY, compose_train, save_module
 from test_stream import moving_shapes, write_video
 
 BIN = Path(sys.executable).parent
@@ -78,10 +78,7 @@ def checkpoint_dir(tmp) -> Path:
     L.seed_everything(0, verbose=False)
     module = build_module(cfg)
     perturb(module.forecaster, module.segmenter)
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu", devices=1)
-    trainer.strategy.connect(module)
-    trainer.save_checkpoint(tmp / "ck" / "forecaster.ckpt")
+    save_module(module, tmp / "ck" / "forecaster.ckpt")
     return tmp / "ck"
 
 

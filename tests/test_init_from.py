@@ -22,7 +22,7 @@ from df3.lit.checkpoint import UntrustedConfigError
 from df3.lit.common import is_backbone_key
 from df3.utils.cfg import plain
 from test_data_video import write_video
-from test_pipeline import TINY, compose_train
+from test_pipeline import TINY, compose_train, save_module
 
 WINDOW = ["data.image_size=[64,64]"]  # the videos' size: the file's window and the fine-tuning run's are one
 
@@ -37,15 +37,6 @@ def built(cfg: dict, seed: int = 0):
     return build_module(cfg)
 
 
-def save(module, path: Path) -> Path:
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu", devices=1)
-    trainer.strategy.connect(module)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    trainer.save_checkpoint(path)
-    return path
-
-
 def perturbed_stage2(tmp: Path) -> Path:
     """``tmp/stage2/last.ckpt``: a stage-2 checkpoint at ``cfg_of``'s settings, with a stage-1 segmenter and the
     forecaster's trained parts moved off their init (zero-init gates and shortcuts would hide a wrong load)."""
@@ -56,7 +47,7 @@ def perturbed_stage2(tmp: Path) -> Path:
         for p in module.forecaster.parameters():
             if p.requires_grad:
                 p.add_(0.1 * torch.randn(p.shape, generator=g))
-    return save(module, tmp / "stage2" / "last.ckpt")
+    return save_module(module, tmp / "stage2" / "last.ckpt")
 
 
 def trained_parts(module) -> dict[str, torch.Tensor]:
@@ -118,7 +109,7 @@ def test_another_backbone_is_refused(tmp, source):
 
 
 def test_a_file_that_is_not_a_stage2_checkpoint_is_refused_naming_it(tmp):
-    seg = save(built(plain(compose_train(["stage=segmentation", *TINY, *WINDOW, f"paths.data_dir={tmp / 'data'}",
+    seg = save_module(built(plain(compose_train(["stage=segmentation", *TINY, *WINDOW, f"paths.data_dir={tmp / 'data'}",
                                           f"paths.output_dir={tmp / 'seg'}"]))), tmp / "foreign" / "seg.ckpt")
     weights, tensor, junk = tmp / "foreign" / "weights.pt", tmp / "foreign" / "tensor.pt", tmp / "foreign" / "junk.ckpt"
     torch.save({"prediction_queries": torch.zeros(21, 64)}, weights)

@@ -53,6 +53,18 @@ def compose_train(overrides: list[str]):
         return compose("train", overrides=overrides)
 
 
+def save_module(module, path: Path) -> Path:
+    """``module`` as a Lightning checkpoint at ``path``, as a Trainer writes one, without training it."""
+    import lightning as L
+
+    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
+                        enable_model_summary=False, accelerator="cpu", devices=1)
+    trainer.strategy.connect(module)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    trainer.save_checkpoint(path)
+    return path
+
+
 @pytest.fixture(scope="module")
 def seg_ckpt(tmp_path_factory, data_dir):
     """A stage-1 run through the df3-train console script; its checkpoint feeds stage 2."""

@@ -1,4 +1,5 @@
-"""model.pixel_flow=dis (df3.fusion.pixel_flow): the warp branch's prior from the pixels of the last two frames."""
+"""model.pixel_flow=dis|dis_fine (df3.fusion.pixel_flow): the warp branch's prior from the pixels of the last two
+frames."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from hydra.errors import InstantiationException
 from df3.fusion.pixel_flow import clip_pixel_flow, dis_cell_flow
 from df3.lit.build import build_module
 from df3.utils.cfg import plain
+from df3.utils.motion import DIS_ESTIMATORS, motion_cells
 from test_pipeline import TINY, compose_train
 
 MEAN, STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
@@ -27,18 +29,27 @@ def normalised(image: np.ndarray) -> torch.Tensor:
     return (x - torch.tensor(MEAN).view(3, 1, 1)) / torch.tensor(STD).view(3, 1, 1)
 
 
+@pytest.mark.parametrize("estimator", list(DIS_ESTIMATORS))
 @pytest.mark.parametrize("dx, dy", [(4, 0), (-6, 3)])
-def test_the_prior_recovers_a_known_shift(dx, dy):
+def test_the_prior_recovers_a_known_shift(dx, dy, estimator):
     """Frame T is frame T-1 moved by (dx, dy) pixels: every interior cell's flow is (dx, dy) / patch, in the
-    convention df3.fusion.warp.warp moves a map by."""
+    convention df3.fusion.warp.warp moves a map by, whichever estimator model.pixel_flow names."""
     patch, big = 8, texture(96, 160)
     prev = big[16:80, 16:144]
     cur = big[16 - dy:80 - dy, 16 - dx:144 - dx]  # content at p in T was at p - (dx, dy) in T-1
-    flow = dis_cell_flow(normalised(prev)[None], normalised(cur)[None], patch, MEAN, STD)  # [1, hw, 2]
+    flow = dis_cell_flow(normalised(prev)[None], normalised(cur)[None], patch, MEAN, STD, estimator)  # [1, hw, 2]
     assert flow.shape == (1, 8 * 16, 2)
     cells = flow[0].unflatten(0, (8, 16))[1:-1, 1:-1]  # interior cells
     assert torch.allclose(cells.median(0).values.median(0).values, torch.tensor([dx / patch, dy / patch]), atol=0.05)
     assert (cells - torch.tensor([dx / patch, dy / patch])).norm(dim=-1).mean() < 0.15
+
+
+def test_the_estimators_differ_and_an_unknown_one_is_named():
+    gray = [cv2.cvtColor(texture(64, 128, s), cv2.COLOR_RGB2GRAY)[None] for s in (1, 2)]
+    coarse, fine = (motion_cells(*gray, 8, name) for name in ("dis", "dis_fine"))
+    assert coarse.shape == fine.shape == (1, 8 * 16, 2) and not np.array_equal(coarse, fine)
+    with pytest.raises(ValueError, match="'raft'.*dis_fine"):
+        motion_cells(*gray, 8, "raft")
 
 
 def test_clip_prior_reads_the_last_two_frames():
@@ -49,18 +60,22 @@ def test_clip_prior_reads_the_last_two_frames():
         clip_pixel_flow(clip[:, :1], 8, MEAN, STD)
 
 
-def test_an_untrained_forecaster_warps_by_the_prior(tmp_path):
+@pytest.mark.parametrize("estimator", list(DIS_ESTIMATORS))
+def test_an_untrained_forecaster_warps_by_the_prior(tmp_path, estimator):
     """The warp branch adds its own flow (zero at init) to the prior: the forecast with the prior is the forecast
-    whose warp moves f_T by it, and the module hands it over in training and evaluation alike."""
+    whose warp moves f_T by it, and the module hands it over, by the estimator the config names, in training and
+    evaluation alike."""
     cfg = plain(compose_train(["stage=forecasting", "experiment=demo", *TINY, "fusion=warp_xcorr",
-                               "model.pixel_flow=dis", f"paths.data_dir={tmp_path}", f"paths.output_dir={tmp_path}"]))
+                               f"model.pixel_flow={estimator}", f"paths.data_dir={tmp_path}",
+                               f"paths.output_dir={tmp_path}"]))
     module = build_module(cfg)
     f = module.forecaster.eval()
-    assert f.pixel_flow == "dis"
+    assert f.pixel_flow == estimator
     frames = torch.stack([normalised(texture(64, 128, s)) for s in range(4)])[None]  # [1, T, 3, 64, 128]
     batch = {"frames": frames, "target_frames": frames[:, -1:]}
     prior = module.pixel_flows(batch)["known_flow"]
-    assert torch.equal(prior, clip_pixel_flow(frames, f.backbone.patch_size, f.backbone.mean, f.backbone.std))
+    assert torch.equal(prior, clip_pixel_flow(frames, f.backbone.patch_size, f.backbone.mean, f.backbone.std,
+                                              estimator))
     assert module.pixel_flows(batch, 3)["known_flows"].shape == (1, 3, *prior.shape[1:])
     with torch.no_grad():
         context = f.backbone.encode_context(frames)
@@ -79,11 +94,13 @@ def test_bad_settings_are_named(tmp_path, overrides, match):
 
 def test_the_stream_forecasts_with_the_prior_as_evaluation_does(tmp_path):
     """StreamingForecaster computes the prior from its last two frames, as the training and evaluation loops do from
-    a clip's; the exported step takes it as an input, which OnnxStream computes (NumPy and OpenCV) as torch does."""
+    a clip's; the exported step takes it as an input, which OnnxStream computes (NumPy and OpenCV) as torch does.
+    With dis_fine, not the default estimator: the name must reach the stream, the export and the runner."""
     from df3.deploy.stream import StreamingForecaster
 
     cfg = plain(compose_train(["stage=forecasting", "experiment=demo", *TINY, "fusion=warp_xcorr",
-                               "model.pixel_flow=dis", f"paths.data_dir={tmp_path}", f"paths.output_dir={tmp_path}"]))
+                               "model.pixel_flow=dis_fine", f"paths.data_dir={tmp_path}",
+                               f"paths.output_dir={tmp_path}"]))
     module = build_module(cfg).eval()
     with torch.no_grad():  # the zero-init flow MLP moved off zero, so the prior is added to a learned flow
         module.forecaster.fusion.warp.mlp_flow.fc2.weight.normal_(0, 0.05)
@@ -106,7 +123,7 @@ def test_the_stream_forecasts_with_the_prior_as_evaluation_does(tmp_path):
     from df3.deploy.onnx_runner import OnnxStream
 
     meta = export_step(stream, tmp_path / "prior.onnx")
-    assert meta["pixel_flow"] == "dis" and "prior" in meta["inputs"]
+    assert meta["pixel_flow"] == "dis_fine" and "prior" in meta["inputs"]
     runner = OnnxStream(tmp_path / "prior.onnx", threads=1)
     stream.reset()
     for image in [*images, texture(96, 160, 4)[18:82, 14:142]]:

@@ -20,7 +20,7 @@ from df3.deploy.frames import FrameReadError, FrameSource
 from df3.deploy.planner import CostMapPlanner
 from df3.deploy.stream import FrameSizeError, StreamingForecaster, latency_summary
 from df3.utils.cfg import plain
-from test_pipeline import TINY, compose_train
+from test_pipeline import TINY, compose_train, save_module
 
 BIN = Path(sys.executable).parent
 NUM_FRAMES, H, W = 12, 64, 128
@@ -64,11 +64,7 @@ def save_forecasting_checkpoint(cfg: dict, path: Path):
     cfg = {**cfg, "stage": {**cfg["stage"], "segmenter_cfg": cfg["segmenter"]}}
     L.seed_everything(cfg["seed"], verbose=False)
     module = build_module(cfg)
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu", devices=1)
-    trainer.strategy.connect(module)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    trainer.save_checkpoint(path)
+    save_module(module, path)
     return module
 
 
@@ -278,12 +274,7 @@ def save_readout_checkpoint(cfg: dict, path: Path) -> Path:
     cfg = plain(compose_train(["stage=readout", *TINY, *WINDOWED, f"paths.data_dir={cfg['paths']['data_dir']}",
                                f"paths.output_dir={path.parent / 'readout_run'}"]))
     L.seed_everything(cfg["seed"], verbose=False)
-    module = build_module(cfg)
-    trainer = L.Trainer(logger=False, enable_checkpointing=False, enable_progress_bar=False,
-                        enable_model_summary=False, accelerator="cpu", devices=1)
-    trainer.strategy.connect(module)
-    trainer.save_checkpoint(path)
-    return path
+    return save_module(build_module(cfg), path)
 
 
 def test_df3_predict_renders_the_depth_of_the_frame_and_of_each_forecast(tmp, video, checkpoint_dir):

@@ -106,9 +106,10 @@ class DF3Forecaster(nn.Module):
             observed frame, by the flows of steps 1..k composed, ``WarpAnchor``; one bilinear resample of an
             observed frame per forecast instead of one per step). The same model at t+1; a fusion without a warp
             branch (concat, attn, xcorr) has nothing to anchor and rolls out as in ``chain``.
-        pixel_flow: None (the paper) or ``dis`` (df3's extension, ``df3.fusion.pixel_flow``): the training and
-            evaluation loops hand the warp branch the optical flow of the last two context frames' pixels as its
-            ``known_flow``, held constant over a rollout. The forecaster only records it (it sees tokens, not
+        pixel_flow: None (the paper), ``dis`` or ``dis_fine`` (df3's extension, ``df3.fusion.pixel_flow``; the
+            estimator, ``df3.utils.motion.DIS_ESTIMATORS``): the training and evaluation loops hand the warp branch
+            the optical flow of the last two context frames' pixels as its ``known_flow``, held constant over a
+            rollout. The forecaster only records it (it sees tokens, not
             pixels); it needs a fusion with a warp branch.
     """
 
@@ -138,7 +139,8 @@ class DF3Forecaster(nn.Module):
         self.fusion = build_fusion(fusion, dim, self.grid, self.num_prefix, self.num_context)
         if pixel_flow not in PIXEL_FLOWS:
             raise ValueError(f"model.pixel_flow={pixel_flow!r}; expected one of {list(PIXEL_FLOWS)} (null: the paper; "
-                             "dis: the optical flow of the last two frames as the warp branch's prior)")
+                             "dis, dis_fine: the optical flow of the last two frames as the warp branch's prior, by "
+                             "OpenCV's DIS at its preset or at full resolution)")
         if pixel_flow and not self.fusion.has_warp:
             raise ValueError(f"model.pixel_flow={pixel_flow!r} is a prior of the warp branch; fusion="
                              f"{self.fusion.name} has none (use warp, warp_xcorr or warp_xcorr_prior)")

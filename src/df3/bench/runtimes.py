@@ -165,7 +165,7 @@ def measure_runtimes(stream: StreamingForecaster, frames: int = 40, warmup: int 
             t0 = time.perf_counter()
             current = gray_windows(frame, meta["window"], meta["window_origins"])
             if previous is not None:
-                motion_cells(previous, current, meta["patch_size"])
+                motion_cells(previous, current, meta["patch_size"], step.pixel_flow)
             previous = current
             if i >= warmup:
                 prior_ms.append(1e3 * (time.perf_counter() - t0))

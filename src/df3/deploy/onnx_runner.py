@@ -156,7 +156,7 @@ class OnnxStream:
         previous, self.previous_windows = self.previous_windows, current
         if previous is None:
             return np.zeros((len(self.window_origins), (h // patch) * (w // patch), 2), np.float32)
-        return motion_cells(previous, current, patch)
+        return motion_cells(previous, current, patch, self.pixel_flow)
 
     @property
     def ready(self) -> bool:

@@ -291,7 +291,8 @@ class StreamingForecaster:
         previous, self.previous_windows = self.previous_windows, windows
         if not getattr(self.forecaster, "pixel_flow", None) or previous is None:
             return None
-        return dis_cell_flow(previous, windows, self.backbone.patch_size, self.mean, self.std)
+        return dis_cell_flow(previous, windows, self.backbone.patch_size, self.mean, self.std,
+                             self.forecaster.pixel_flow)
 
     def imagine(self, candidates: torch.Tensor) -> dict[int, torch.Tensor]:
         """Forecasts under K candidate action sequences from the stream's context: horizon -> [K, nw, N, C]

@@ -139,7 +139,8 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         if not getattr(self.forecaster, "pixel_flow", None):
             return {}
         windows, _ = clip_windows(batch["frames"][:, -2:], self.window, self.stride)  # [B', 2, 3, h, w]
-        flow = clip_pixel_flow(windows, self.backbone.patch_size, self.backbone.mean, self.backbone.std)
+        flow = clip_pixel_flow(windows, self.backbone.patch_size, self.backbone.mean, self.backbone.std,
+                               self.forecaster.pixel_flow)
         return {"known_flow": flow} if steps is None else {"known_flows": flow[:, None].expand(-1, steps, -1, -1)}
 
     def rollout_batch(self, batch: Mapping, context: torch.Tensor, num_windows: int) -> torch.Tensor:

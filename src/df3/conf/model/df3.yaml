@@ -8,5 +8,6 @@ query_init_std: 0.02        # truncated-normal std of the prediction queries
 compile: false              # torch.compile the terminal-block passes: true, or torch.compile kwargs, e.g. {mode: max-autotune}
 rollout_warp: chain         # df3 extension: what rollout step k > 1 warps. chain: the step-(k-1) forecast (the paper);
                             # anchor: the last observed frame, by the flows of steps 1..k composed (docs/forecaster.md)
-pixel_flow: null            # df3 extension: dis = the optical flow of the last two frames' pixels as the warp branch's prior
-                            # (df3.fusion.pixel_flow; needs a warp branch); null = the paper
+pixel_flow: null            # df3 extension: dis = the optical flow of the last two frames' pixels as the warp branch's prior,
+                            # dis_fine = the same at full resolution, slower (df3.fusion.pixel_flow; needs a warp branch);
+                            # null = the paper
