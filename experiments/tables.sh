@@ -3,7 +3,7 @@
 # Stage 2 as df3-demo trains it (experiment=demo: the synthetic world, the shipped small ViT and shipped stage 1),
 # scored at t+1 on the demo's 48 val snippets. 15 jobs:
 #   table2/  the paper's five fusions (f_T shortcut, the default; no pixel-flow prior), MACF with df3's
-#            constant-velocity prior (warp_xcorr_prior), and the demo's DF³ (MACF + model.pixel_flow=dis)   7 jobs
+#            constant-velocity prior (warp_xcorr_prior), and the demo's DF³ (MACF + model.pixel_flow=dis_fine)   7 jobs
 #   nce/     the demo's DF³ with loss.lambda_nce=0.5 (the paper's weight of df3's InfoNCE reading; the demo: 0)  1 job
 #   seeds/   the demo's DF³ (r = {1, 2, 4, 8}) again under seeds 1 and 2                2 jobs (spread of a row)
 #   table3/  the demo's DF³ with the radius sets scaled to the 16-cell window           5 jobs

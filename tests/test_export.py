@@ -1,6 +1,6 @@
 """df3-export: the streaming step as ONNX, run by onnxruntime without torch, against the torch stream.
 
-One tiny model in the demo's configuration (fusion=warp_xcorr with model.pixel_flow=dis, context_attention=frame,
+One tiny model in the demo's configuration (fusion=warp_xcorr with model.pixel_flow=dis_fine, context_attention=frame,
 rollout_warp=anchor; horizons 1 and 3) on three overlapping windows, with a backbone whose blocks mix tokens and
 trained parts perturbed away from their initial values (zero-init gates and shortcuts would hide a wrong graph), is
 exported once by the console script and shared.

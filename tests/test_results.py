@@ -58,11 +58,12 @@ def test_a_row_run_under_several_seeds_is_averaged_and_shows_its_spread():
     assert [r[1] for r in report_tables(demo)["table1_main"][1]] == [label, label, "warp_xcorr"]
 
 
-def test_the_pixel_flow_prior_is_its_own_row():
-    runs = [_run("warp_xcorr", 60.0, nce=0.0), _run("warp_xcorr", 63.0, nce=0.0)]
-    runs[1]["config"]["model"] = {"pixel_flow": "dis"}
+def test_the_pixel_flow_prior_is_its_own_row_per_estimator():
+    runs = [_run("warp_xcorr", 60.0, nce=0.0), _run("warp_xcorr", 63.0, nce=0.0), _run("warp_xcorr", 64.0, nce=0.0)]
+    runs[1]["config"]["model"], runs[2]["config"]["model"] = {"pixel_flow": "dis"}, {"pixel_flow": "dis_fine"}
     assert [r[:4] for r in report_tables(runs)["table2_fusion"][1]] == [
-        ["warp_xcorr", "yes", "0", 60.0], ["warp_xcorr + pixel-flow prior", "yes", "0", 63.0]]
+        ["warp_xcorr", "yes", "0", 60.0], ["warp_xcorr + pixel-flow prior (dis)", "yes", "0", 63.0],
+        ["warp_xcorr + pixel-flow prior (dis_fine)", "yes", "0", 64.0]]
 
 
 def test_the_multitask_table_is_in_dino_foresights_column_order():

@@ -18,6 +18,7 @@ from df3.eval.ceiling import label_ceilings
 from df3.eval.metrics import scores_from_confusion
 from df3.lit.build import _frozen_part, load_forecasting
 from df3.lit.checkpoint import segmenter_from_checkpoint
+from df3.lit.common import build_datamodule
 
 torch.set_num_threads(2)
 parser = argparse.ArgumentParser()
@@ -34,6 +35,7 @@ for seed in args.seeds:
     module, cfg = load_forecasting(args.forecaster, {"synthetic": {"seed": seed}}, horizon="short",
                                    data_dir=args.data_dir)
     module.eval()
+    build_datamodule(cfg, module.backbone).prepare_data()  # writes the world if it is not on disk yet
     readouts = {"forecaster's own": module.segmenter}
     for path in args.segmenters:
         seg_cfg, state = segmenter_from_checkpoint(path, cfg["backbone"])

@@ -199,7 +199,7 @@ def measure_runtimes(stream: StreamingForecaster, frames: int = 40, warmup: int 
                                                                                    1e-12)),
         }  # fmt: skip
     fastest = min(rows, key=lambda n: rows[n]["step_ms_median"])
-    prior = None if not prior_ms else {"ms_median": round(statistics.median(prior_ms), 3),
+    prior = None if not prior_ms else {"estimator": step.pixel_flow, "ms_median": round(statistics.median(prior_ms), 3),
                                        "ms_p90": round(nearest_rank(prior_ms, 0.9), 3)}
     return {
         "stream": stream.describe(), "threads": threads, "torch": torch.__version__, "opset": OPSET,
@@ -226,7 +226,7 @@ def markdown(result: dict) -> str:
                   f"{best['overhead']:.2f} (goal <= {result['overhead_goal']}: {verdict})."]
     prior = result.get("pixel_prior")
     if prior:
-        lines += ["", f"The pixel-flow prior (model.pixel_flow: OpenCV's DIS on the windows of the last two frames, "
-                      f"outside the graph, the same in every runtime): {prior['ms_median']:.1f} "
+        lines += ["", f"The pixel-flow prior (model.pixel_flow={prior['estimator']}: OpenCV's DIS on the windows of "
+                      f"the last two frames, outside the graph, the same in every runtime): {prior['ms_median']:.1f} "
                       f"({prior['ms_p90']:.1f}) ms per frame, on top of the step."]
     return "\n".join(lines)

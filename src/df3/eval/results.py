@@ -17,6 +17,7 @@ from pathlib import Path
 
 from df3.fusion import FUSIONS
 from df3.losses import FeatureLoss
+from df3.utils.motion import DIS_ESTIMATORS
 
 METHOD_NAMES = {"oracle": "Oracle (upper bound)", "copy_last": "Copy-last", "df3": "DF³",
                 "foresight": "DINO-Foresight-style"}
@@ -224,7 +225,7 @@ def _over_seeds(rows: Sequence[Mapping]) -> list:
 
 
 PRIOR = "+ constant-velocity prior"  # fusion.flow_from_xcorr=true (fusion=warp_xcorr_prior), df3's extension
-PIXEL_PRIOR = "+ pixel-flow prior"  # model.pixel_flow=dis (df3.fusion.pixel_flow), df3's extension
+PIXEL_PRIOR = "+ pixel-flow prior"  # model.pixel_flow (df3.fusion.pixel_flow), df3's extension, with its estimator
 
 
 def _fusion_label(run: Mapping) -> str:
@@ -233,7 +234,7 @@ def _fusion_label(run: Mapping) -> str:
     if name and _cfg(run, "fusion", "flow_from_xcorr", default=False):
         name = f"{name} {PRIOR}"
     if name and _cfg(run, "model", "pixel_flow"):
-        name = f"{name} {PIXEL_PRIOR}"
+        name = f"{name} {PIXEL_PRIOR} ({_cfg(run, 'model', 'pixel_flow')})"
     return name
 
 
@@ -262,7 +263,8 @@ def report_tables(runs: Sequence[Mapping]) -> dict[str, tuple[list[str], list[li
     # λ_nce of the radius sweep.
     # Runs of one row under other seeds are averaged, and the row says how many and how far apart they were (the
     # spread a ranking must beat).
-    order = ["concat", "attn", "warp", "xcorr", "warp_xcorr", f"warp_xcorr {PRIOR}", f"warp_xcorr {PIXEL_PRIOR}"]
+    order = ["concat", "attn", "warp", "xcorr", "warp_xcorr", f"warp_xcorr {PRIOR}",
+             *(f"warp_xcorr {PIXEL_PRIOR} ({e})" for e in DIS_ESTIMATORS)]
     t2: dict[tuple, list[Mapping]] = {}
     for run in ok:
         base, name, row = _cfg(run, "fusion", "name"), _fusion_label(run), _row(run, "df3", "short")

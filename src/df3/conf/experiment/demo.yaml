@@ -12,7 +12,7 @@ schedule:
   readout: {epochs: 30, lr: 1.0e-3, val_every: 30}
   forecasting: {epochs: 60, lr: 1.0e-3, val_every: 60}   # 6 batches per epoch: 360 steps
 model:
-  pixel_flow: dis           # the warp branch's prior: optical flow of frames T-1 -> T per cell (df3's extension)
+  pixel_flow: dis_fine      # the warp branch's prior: full-resolution optical flow of frames T-1 -> T per cell (df3's extension)
   context_attention: frame  # each context frame attends within itself: cheaper than joint (docs/forecaster.md)
   rollout_warp: anchor      # t+3: every step warps the last observed frame by the composed flow (df3's extension)
 loss:

@@ -11,9 +11,9 @@ defaults:
   - _self_
 
 schedule:
-  segmentation: {epochs: 1, lr: 1.0e-3, val_every: 1}   # one pass over 4,800 frames of the 32 worlds, batch 8: 600 steps
+  segmentation: {epochs: 4, lr: 1.0e-3, val_every: 2}   # four passes over 4,800 frames of the 32 worlds, batch 8: 2,400 steps
 stage:
-  feature_cache: false     # one epoch: nothing to reuse
+  feature_cache: true      # each frame's L1 features computed once, reused by the later passes
 data:
   augment: false
   max_train_samples: 4800  # evenly spread over every world and street of the family
