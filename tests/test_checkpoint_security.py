@@ -334,3 +334,21 @@ def test_a_crafted_readout_checkpoint_is_refused_like_the_others(runs, readout_c
                      "readout_ckpt": str(bad)})
     assert_refused(err, bad, f"{key}._target_", foreign(kind, victim)["_target_"])
     assert victim.read_text() == PRECIOUS
+
+
+def test_load_segmenter_reads_a_stage1_file_onto_a_forecaster_and_refuses_another_backbone(runs, tmp_path):
+    """df3.lit.build.load_segmenter (another read-out of the same forecasts, experiments/levers/stage1_readout.py):
+    the file's trained tensors on the forecaster's own backbone, frozen; a stage 1 of another backbone is refused."""
+    from df3.lit.build import build_module, load_segmenter
+
+    fc = runs["fc_cfg"]
+    module = build_module({**fc, "stage": {**fc["stage"], "segmenter_cfg": copy.deepcopy(fc["segmenter"])}})
+    segmenter = load_segmenter(runs["seg"], module)
+    stored = {k[len("segmenter."):]: v for k, v in torch.load(runs["seg"], weights_only=True)["state_dict"].items()
+              if k.startswith("segmenter.") and ".backbone." not in f".{k}"}
+    state = segmenter.state_dict()
+    assert stored and all(torch.equal(state[k], v) for k, v in stored.items())
+    assert segmenter.backbone is module.backbone and not any(p.requires_grad for p in segmenter.parameters())
+    other = craft(runs["seg"], tmp_path / "other.ckpt", "backbone.model_kwargs.embed_dim", 32)
+    with pytest.raises(ValueError, match="was trained on backbone"):
+        load_segmenter(other, module)

@@ -16,8 +16,7 @@ from df3.data.cityscapes import CLASS_NAMES, MOVING_CLASS_IDS
 from df3.data.synthetic import SyntheticCityConfig
 from df3.eval.ceiling import label_ceilings
 from df3.eval.metrics import scores_from_confusion
-from df3.lit.build import _frozen_part, load_forecasting
-from df3.lit.checkpoint import segmenter_from_checkpoint
+from df3.lit.build import load_forecasting, load_segmenter
 from df3.lit.common import build_datamodule
 
 torch.set_num_threads(2)
@@ -37,9 +36,7 @@ for seed in args.seeds:
     module.eval()
     build_datamodule(cfg, module.backbone).prepare_data()  # writes the world if it is not on disk yet
     readouts = {"forecaster's own": module.segmenter}
-    for path in args.segmenters:
-        seg_cfg, state = segmenter_from_checkpoint(path, cfg["backbone"])
-        readouts[path] = _frozen_part(seg_cfg, state, module.backbone, module.window, "segmenter", path)
+    readouts.update({path: load_segmenter(path, module) for path in args.segmenters})
     confs = {name: [] for name in readouts}
     with torch.no_grad():
         for batch, _, layout, target in val_short(module, cfg):

@@ -109,8 +109,8 @@ class DF3Forecaster(nn.Module):
         pixel_flow: None (the paper), ``dis`` or ``dis_fine`` (df3's extension, ``df3.fusion.pixel_flow``; the
             estimator, ``df3.utils.motion.DIS_ESTIMATORS``): the training and evaluation loops hand the warp branch
             the optical flow of the last two context frames' pixels as its ``known_flow``, held constant over a
-            rollout. The forecaster only records it (it sees tokens, not
-            pixels); it needs a fusion with a warp branch.
+            rollout. The forecaster only records it (it sees tokens, not pixels); it needs a fusion with a warp
+            branch.
     """
 
     def __init__(self, backbone: FrozenViT, image_size: tuple[int, int], num_context: int = 4,

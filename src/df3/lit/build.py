@@ -215,6 +215,13 @@ def load_readout(path: str | Path, module):
     return _frozen_part(cfg, state, module.backbone, module.window, "readout", path)
 
 
+def load_segmenter(path: str | Path, module):
+    """A stage-1 checkpoint's segmenter on a loaded forecasting module's backbone and window, frozen (another read-out
+    of the same forecasts); refused when it was trained on another backbone."""
+    cfg, state = segmenter_from_checkpoint(path, module.run_config["backbone"])
+    return _frozen_part(cfg, state, module.backbone, module.window, "segmenter", path)
+
+
 def _frozen_segmenter(parts: Parts):
     """Stage 2's segmentation read-out: the stage-1 segmenter of ``stage.segmenter_ckpt``, frozen, or None."""
     return _frozen(parts, "segmenter", segmenter_from_checkpoint)
