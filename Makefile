@@ -23,7 +23,7 @@ test: $(STAMP)  ## run the test suite (CPU, under 10 minutes)
 demo: $(STAMP)  ## run the whole pipeline on the embedded default (synthetic world, shipped small ViT)
 	$(BIN)/df3-demo
 
-tables: $(STAMP)  ## the paper's Tables II and III on the embedded default (14 stage-2 runs in two one-thread lanes)
+tables: $(STAMP)  ## the paper's Tables II and III on the embedded default (15 stage-2 runs in two one-thread lanes)
 	BIN=$(BIN) bash experiments/tables.sh
 
 lint: $(STAMP)  ## ruff
