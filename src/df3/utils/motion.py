@@ -6,7 +6,7 @@ averaged over each patch.
 ``DIS_ESTIMATORS``: the estimators ``model.pixel_flow`` names, as settings on top of OpenCV's MEDIUM preset.
 ``dis``: the preset. ``dis_fine``: down to the full-resolution pyramid level, 8-px patches every 2 px, 10
 variational refinement iterations: slower, and it warps f_T closer to the future on moving objects (docs/results.md,
-*Which link limits*; its cost per frame is in docs/benchmarks.md)."""
+*Which link limits*; its cost per frame is in docs/deployment.md, *Latency*)."""
 
 from __future__ import annotations
 
