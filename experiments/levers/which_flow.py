@@ -5,7 +5,9 @@ motion of the two steps before extrapolated to second order (constant accelerati
 before carried to where it lands (constant velocity splatted forward onto frame T+1's pixels, nearer content
 winning) and by DIS;
 and the mean end-point error (in patches) of each flow against the exact motion, on all cells and on the cells of
-moving objects (where the exact motion differs from the camera's by more than a quarter patch).
+moving objects (where the exact motion differs from the camera's by more than a quarter patch); and f_T warped by
+``dis_fine`` of frames T -> T+1, the motion observed into the forecast frame (it reads the target frame: what a
+forecast flow as good as DIS's could give at most).
 
     python experiments/levers/which_flow.py outputs/demo/checkpoints/forecaster.ckpt
 """
@@ -96,9 +98,9 @@ def warped(last, flow):  # f_T [B, N, C] moved by a cell flow [B, hw, 2]
 
 conf = {k: [] for k in ("oracle", "copy_last", "warp_true", "warp_cv_true", "warp_ca_true", "warp_cv_dis", "df3",
                         "df3_true_flow", "df3_ego_flow", "df3_ca_true", "warp_cv_landed", "df3_cv_dis",
-                        "warp_dis_landed", "df3_dis_landed", "warp_dis_fine", "df3_dis_fine")}
+                        "warp_dis_landed", "df3_dis_landed", "warp_dis_fine", "df3_dis_fine", "warp_dis_observed")}
 errors = {k: [] for k in ("df3", "none", "ego", "cv_true", "ca_true", "cv_landed", "cv_dis", "dis_landed",
-                          "dis_fine")}
+                          "dis_fine", "dis_observed")}
 moving_cells = []
 for batch, context, layout, target in val_short(module, cfg):
     last = context[:, -1]
@@ -121,6 +123,8 @@ for batch, context, layout, target in val_short(module, cfg):
                            module.backbone.std)
     dis_landed = dis_cells(batch["frames"][:, -2], batch["frames"][:, -1], landed=True).to(last)
     dis_fine = dis_cells(batch["frames"][:, -2], batch["frames"][:, -1], "FINEST").to(last)
+    dis_observed = dis_cell_flow(batch["frames"][:, -1], batch["target_frames"][:, -1], patch, module.backbone.mean,
+                                 module.backbone.std, "dis_fine").to(last)  # frames T -> T+1: the future, observed
     with torch.no_grad():
         recorded.clear()
         forecast = module.forecaster(context)
@@ -128,7 +132,7 @@ for batch, context, layout, target in val_short(module, cfg):
         moving_cells.append(moving.flatten())
         for name, flow in (("df3", recorded[0]), ("none", torch.zeros_like(true)), ("ego", ego),
                            ("cv_true", cv_true), ("ca_true", ca_true), ("cv_landed", cv_landed), ("cv_dis", cv_dis),
-                           ("dis_landed", dis_landed), ("dis_fine", dis_fine)):
+                           ("dis_landed", dis_landed), ("dis_fine", dis_fine), ("dis_observed", dis_observed)):
             errors[name].append((flow - true).norm(dim=-1).flatten())
         tokens = {"oracle": target, "copy_last": last, "warp_true": warped(last, true),
                   "warp_cv_true": warped(last, cv_true), "warp_ca_true": warped(last, ca_true),
@@ -141,7 +145,8 @@ for batch, context, layout, target in val_short(module, cfg):
                   "warp_dis_landed": warped(last, dis_landed),
                   "df3_dis_landed": module.forecaster(context, known_flow=dis_landed),
                   "warp_dis_fine": warped(last, dis_fine),
-                  "df3_dis_fine": module.forecaster(context, known_flow=dis_fine)}
+                  "df3_dis_fine": module.forecaster(context, known_flow=dis_fine),
+                  "warp_dis_observed": warped(last, dis_observed)}
     for k, t in tokens.items():
         conf[k].append(confusions(module.segmenter, t, layout, batch["label"], module.window))
 moving = torch.cat(moving_cells)
