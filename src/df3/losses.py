@@ -30,9 +30,6 @@ class FeatureLoss(nn.Module):
         huber_delta: where the Huber loss turns from quadratic to linear.
         lambda_task: weight of ``task_distillation`` (df3's extension, 0 = the paper's feature-only objective),
             added by the training loop, which holds the frozen segmenter (``stage.segmenter_ckpt``).
-        lambda_flow: weight of ``future_flow`` (df3's extension, 0 = the paper's feature-only objective): the warp
-            branch's flow Delta p against the pixel flow of frames T -> T+1, added by the training loop, which holds
-            the frames.
         supervise: ``last`` (the forecast of frame T+1 only: ``forecaster(context)``), ``all`` (the paper's Eq. 8,
             every context step t = 1..T forecasting frame t+1: ``forecaster.forward_all(frames)``) or ``rollout`'
             (df3's extension: the K target frames of
@@ -45,7 +42,7 @@ class FeatureLoss(nn.Module):
 
     def __init__(self, num_prefix_tokens: int, lambda_huber: float = 0.5, lambda_nce: float = 0.5,
                  nce_temperature: float = 0.1, huber_delta: float = 1.0, supervise: str = "last",
-                 lambda_task: float = 0.0, lambda_flow: float = 0.0):
+                 lambda_task: float = 0.0):
         super().__init__()
         if supervise not in SUPERVISE:
             raise ValueError(f"loss.supervise={supervise!r}; expected one of {SUPERVISE}")
@@ -58,9 +55,6 @@ class FeatureLoss(nn.Module):
         if lambda_task < 0:
             raise ValueError(f"loss.lambda_task={lambda_task}: expected >= 0")
         self.lambda_task = float(lambda_task)
-        if lambda_flow < 0:
-            raise ValueError(f"loss.lambda_flow={lambda_flow}: expected >= 0")
-        self.lambda_flow = float(lambda_flow)
 
     def forward(self, pred: torch.Tensor, target: torch.Tensor) -> dict[str, torch.Tensor]:
         # pred, target: [B, N, C] or [B, K, N, C] (K supervised steps, flattened into the batch)
@@ -88,19 +82,6 @@ class FeatureLoss(nn.Module):
         log_s = F.log_softmax(torch.log(student + eps), dim=1)
         log_t = F.log_softmax(torch.log(teacher + eps), dim=1)
         return (log_t.exp() * (log_t - log_s)).sum(1).mean()
-
-    @staticmethod
-    def future_flow(flow: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """Mean absolute error of a forecast flow against the observed motion into the forecast frame (df3's
-        extension, ``lambda_flow``): L1 per component, as RAFT (Teed and Deng, 2020) trains its flow.
-
-        flow: [B, hw, 2], the warp branch's Delta p (dx, dy in patches, at the forecast frame's cells); target: the
-        same layout, the pixel flow of frames T -> T+1 (``df3.fusion.pixel_flow.dis_cell_flow``). Training-only: it
-        reads the target frame, so any sequence with frames supervises it, no flow labels needed.
-        """
-        if flow.shape != target.shape:
-            raise ValueError(f"future_flow: flow {tuple(flow.shape)} and target {tuple(target.shape)} differ")
-        return (flow - target).abs().mean()
 
     def info_nce(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """df3's reading of the paper's undefined L_nce: InfoNCE over locations, positive = the same cell of the true

@@ -8,8 +8,6 @@ constant flow of one patch to the right (dx = +1) moves the map one patch to the
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from dataclasses import dataclass
 
 import torch
@@ -45,29 +43,6 @@ class ConstantVelocityPrior(nn.Linear):
             self.weight.copy_(-torch.eye(2).repeat(1, motion_dim // 2) / (motion_dim // 2))
 
 
-class FutureFlowHead(nn.Module):
-    """df3's extension (``fusion.future_flow``): the known flow's correction toward the motion into the forecast
-    frame, read from the known flow's map and each cell's position (where content moves next depends on where it is:
-    a forward-moving camera's flow grows away from the centre). Three 3x3 convolutions, the last zero-initialised, so
-    an untrained head adds nothing. Trained by the feature loss through the warp and by ``loss.lambda_flow``.
-    known flow [B, hw, 2] -> correction [B, hw, 2]."""
-
-    def __init__(self, grid: tuple[int, int], width: int = 32):
-        super().__init__()
-        self.grid = tuple(grid)
-        ys, xs = torch.meshgrid(torch.linspace(-1, 1, grid[0]), torch.linspace(-1, 1, grid[1]), indexing="ij")
-        self.register_buffer("position", torch.stack([xs, ys])[None], persistent=False)  # [1, 2, h, w]
-        conv = lambda cin, cout, k: nn.Conv2d(cin, cout, k, padding=k // 2, padding_mode="replicate")
-        self.net = nn.Sequential(conv(4, width, 3), nn.GELU(), conv(width, width, 3), nn.GELU(), conv(width, 2, 1))
-        nn.init.zeros_(self.net[-1].weight)
-        nn.init.zeros_(self.net[-1].bias)
-
-    def forward(self, known_flow: torch.Tensor) -> torch.Tensor:
-        # known_flow: [B, hw, 2] -> [B, hw, 2]
-        fmap = to_map(known_flow, self.grid)
-        return to_tokens(self.net(torch.cat([fmap, self.position.expand(fmap.shape[0], -1, -1, -1)], 1)))
-
-
 @dataclass
 class WarpAnchor:
     """A rollout's warp state (``model.rollout_warp=anchor``, df3's extension): the last *observed* frame's patch
@@ -95,20 +70,14 @@ class WarpBranch(nn.Module):
     historical match offsets, Delta p = P(d_hist) + MLP_flow([q_patch, d_hist]), P the ``ConstantVelocityPrior``.
 
     ``known_flow`` [B, hw, 2] (``ContextFusion``): a flow known from outside the images, added to Delta p.
-
-    ``flow_tap``: an identity the flow Delta p [B, hw, 2] passes through on its way to the warp, so that a forward hook
-    can read it (``record_flows``; ``loss.lambda_flow`` supervises it). It holds no parameters.
     """
 
-    def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0, shortcut: bool = True,
-                 future_flow: bool = False):
+    def __init__(self, dim: int, grid: tuple[int, int], hidden_dim: int, motion_dim: int = 0, shortcut: bool = True):
         super().__init__()
         self.grid, self.shortcut = tuple(grid), bool(shortcut)
-        self.future_flow = FutureFlowHead(self.grid) if future_flow else None
         self.mlp_flow = MLP([dim] + ([motion_dim] if motion_dim else []), hidden_dim, 2, zero_init=True)
         self.mlp_warp = MLP([dim], hidden_dim, dim, zero_init=self.shortcut)
         self.prior = ConstantVelocityPrior(motion_dim) if motion_dim else None
-        self.flow_tap = nn.Identity()
 
     def flow(self, q_patch: torch.Tensor, motion: torch.Tensor | None = None,
              known_flow: torch.Tensor | None = None) -> torch.Tensor:
@@ -118,15 +87,13 @@ class WarpBranch(nn.Module):
             flow = self.mlp_flow(q_patch)
         else:
             flow = self.prior(motion) + self.mlp_flow(q_patch, motion)
-        if known_flow is None:
-            return flow
-        return flow + known_flow + (0 if self.future_flow is None else self.future_flow(known_flow))
+        return flow if known_flow is None else flow + known_flow
 
     def forward(self, q_patch: torch.Tensor, last: torch.Tensor, motion: torch.Tensor | None = None,
                 known_flow: torch.Tensor | None = None, anchor: WarpAnchor | None = None) -> torch.Tensor:
         # q_patch, last (f_T patch tokens): [B, hw, C] -> M_warp [B, hw, C]. anchor (model.rollout_warp=anchor):
         # warp the anchor's observed frame by the composed flow instead of `last`, and update the anchor
-        flow = self.flow_tap(self.flow(q_patch, motion, known_flow))
+        flow = self.flow(q_patch, motion, known_flow)
         if anchor is not None:
             if anchor.tokens is None:
                 anchor.tokens = last
@@ -137,18 +104,6 @@ class WarpBranch(nn.Module):
         return offset + self.mlp_warp(offset) if self.shortcut else self.mlp_warp(offset)
 
 
-@contextmanager
-def record_flows(branch: WarpBranch) -> Iterator[list[torch.Tensor]]:
-    """Within the block, every flow Delta p [B, hw, 2] the warp ``branch`` warps by (before a rollout's anchor composes
-    it), appended in call order: one per forecast step."""
-    flows: list[torch.Tensor] = []
-    handle = branch.flow_tap.register_forward_hook(lambda module, args, out: flows.append(out))
-    try:
-        yield flows
-    finally:
-        handle.remove()
-
-
 @register_fusion("warp")
 class WarpFusion(ContextFusion):
     """The flow branch alone: patch = q + sigmoid(G(q)) * MLP_fuse(M_warp), MLP_fuse(x) = x + mlp(x)
@@ -157,9 +112,9 @@ class WarpFusion(ContextFusion):
     has_warp = True
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None, gate_init: float = 4.0,
-                 shortcut: bool = True, future_flow: bool = False):
+                 shortcut: bool = True):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
-        self.warp = WarpBranch(dim, self.grid, self.hidden_dim, shortcut=self.shortcut, future_flow=future_flow)
+        self.warp = WarpBranch(dim, self.grid, self.hidden_dim, shortcut=self.shortcut)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim], self.hidden_dim, dim, zero_init=True)
 

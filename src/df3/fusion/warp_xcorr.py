@@ -27,11 +27,11 @@ class WarpXcorrFusion(ContextFusion):
 
     def __init__(self, dim, grid, num_prefix, num_context, hidden_dim: int | None = None,
                  radii: Sequence[int] = (1, 2, 4, 8), tau: float = 0.1, gate_init: float = 4.0,
-                 flow_from_xcorr: bool = False, shortcut: bool = True, future_flow: bool = False):
+                 flow_from_xcorr: bool = False, shortcut: bool = True):
         super().__init__(dim, grid, num_prefix, num_context, hidden_dim, shortcut)
         self.flow_from_xcorr = bool(flow_from_xcorr)
         self.warp = WarpBranch(dim, self.grid, self.hidden_dim, 2 * len(radii) if flow_from_xcorr else 0,
-                               shortcut=self.shortcut, future_flow=future_flow)
+                               shortcut=self.shortcut)
         self.xcorr = XcorrBranch(dim, self.grid, self.hidden_dim, radii, tau)
         self.gate = Gate(dim, gate_init)
         self.mlp_fuse = MLP([dim, dim], self.hidden_dim, dim, zero_init=True)

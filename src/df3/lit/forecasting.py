@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from contextlib import nullcontext
 
 import torch
 import torch.nn.functional as F
@@ -20,7 +19,6 @@ import torch.nn.functional as F
 from df3.actions.forecaster import is_conditioned
 from df3.data.windows import clip_windows, stitch_windows
 from df3.fusion.pixel_flow import clip_pixel_flow
-from df3.fusion.warp import record_flows
 from df3.lit.common import (
     ContextCache,
     FeatureCache,
@@ -81,10 +79,6 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         if self.loss.lambda_task and self.segmenter is None:
             raise ValueError(f"loss.lambda_task={self.loss.lambda_task} reads the forecast through the stage-1 "
                              "segmenter: set stage.segmenter_ckpt")
-        if self.loss.lambda_flow and (not forecaster.fusion.has_warp or self.loss.supervise == "all"):
-            raise ValueError(f"loss.lambda_flow={self.loss.lambda_flow} supervises the warp branch's flow of the step "
-                             f"T -> T+1: it needs a fusion with a warp branch (warp, warp_xcorr; got "
-                             f"{forecaster.fusion.name}) and loss.supervise=last or rollout (got {self.loss.supervise!r})")
         if getattr(forecaster, "pixel_flow", None) and (self.loss.supervise == "all" or is_conditioned(forecaster)):
             raise ValueError(f"model.pixel_flow={forecaster.pixel_flow!r} is the prior of the last context step: it "
                              f"trains with loss.supervise=last or rollout (got {self.loss.supervise!r}) and the "
@@ -149,14 +143,6 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
                                self.forecaster.pixel_flow)
         return {"known_flow": flow} if steps is None else {"known_flows": flow[:, None].expand(-1, steps, -1, -1)}
 
-    def future_flow(self, batch: Mapping) -> torch.Tensor:
-        """``loss.lambda_flow``'s target: the pixel flow of frame T -> T+1 of every window, by the prior's estimator
-        (``model.pixel_flow``; ``dis_fine`` for a forecaster without the prior) -> [B', hw, 2]."""
-        pair = torch.stack([batch["frames"][:, -1], batch["target_frames"][:, 0]], 1)
-        windows, _ = clip_windows(pair, self.window, self.stride)  # [B', 2, 3, h, w]
-        return clip_pixel_flow(windows, self.backbone.patch_size, self.backbone.mean, self.backbone.std,
-                               getattr(self.forecaster, "pixel_flow", None) or "dis_fine")
-
     def rollout_batch(self, batch: Mapping, context: torch.Tensor, num_windows: int) -> torch.Tensor:
         """The forecasts of every target step of ``batch`` from its encoded context [B', T, N, C], autoregressively,
         with the batch's actions when the forecaster is conditioned -> [B', K, N, C]."""
@@ -173,23 +159,19 @@ class ForecastingModule(FrozenBackboneCheckpoint, StageModule):
         actions = self.batch_actions(batch, layout.num_windows)  # [B', T - 1 + K, A] or None
         kv = self.context_kv(batch, context, layout.num_windows)  # cached per-frame keys/values, or None
         T, K = context.shape[1], target.shape[1]
-        with record_flows(self.forecaster.fusion.warp) if self.loss.lambda_flow else nullcontext([]) as flows:
-            if self.loss.supervise == "all":
-                pred, true = self.forecaster.forward_all(torch.cat([context, target], 1), context_kv=kv,
-                                                         **step_actions("actions", actions, slice(None, T)))
-            elif self.loss.supervise == "rollout":
-                pred = self.forecaster.rollout(context, K, context_kv=kv,
-                                               **step_actions("actions", actions, slice(T - 1, None)),
-                                               **self.pixel_flows(batch, K))
-                true = target
-            else:
-                pred = self.forecaster(context, context_kv=kv, **step_actions("action", actions, T - 1),
-                                       **self.pixel_flows(batch))
-                true = target[:, 0]
+        if self.loss.supervise == "all":
+            pred, true = self.forecaster.forward_all(torch.cat([context, target], 1), context_kv=kv,
+                                                     **step_actions("actions", actions, slice(None, T)))
+        elif self.loss.supervise == "rollout":
+            pred = self.forecaster.rollout(context, K, context_kv=kv,
+                                           **step_actions("actions", actions, slice(T - 1, None)),
+                                           **self.pixel_flows(batch, K))
+            true = target
+        else:
+            pred = self.forecaster(context, context_kv=kv, **step_actions("action", actions, T - 1),
+                                   **self.pixel_flows(batch))
+            true = target[:, 0]
         losses = self.loss(pred, true)
-        if self.loss.lambda_flow:  # the first step's flow, T -> T+1 (flows: one per forecast step)
-            losses["flow"] = self.loss.future_flow(flows[0], self.future_flow(batch).to(flows[0]))
-            losses["loss"] = losses["loss"] + self.loss.lambda_flow * losses["flow"]
         if self.loss.lambda_task:
             losses["task"] = self.task_distillation(pred, true)
             losses["loss"] = losses["loss"] + self.loss.lambda_task * losses["task"]

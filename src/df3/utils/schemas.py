@@ -66,7 +66,6 @@ class FeatureLossSchema:
     nce_temperature: float = MISSING
     huber_delta: float = MISSING
     lambda_task: float = MISSING
-    lambda_flow: float = MISSING
     supervise: str = MISSING                  # last | all | rollout
 
 

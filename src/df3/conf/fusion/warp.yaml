@@ -3,4 +3,3 @@ name: warp
 hidden_dim: null      # width of the fusion MLPs; null = embed_dim // 2
 gate_init: 4.0        # sigmoid(4) = 0.98: the residual starts open (untrained = copy-last)
 shortcut: true        # false: no f_T shortcut, patch = q + residual as the paper writes it (Table II's second reading)
-future_flow: false    # df3 extension: a conv head corrects the known flow (the pixel-flow prior) toward the next step's motion

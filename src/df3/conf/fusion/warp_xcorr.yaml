@@ -6,4 +6,3 @@ hidden_dim: null      # width of the fusion MLPs; null = embed_dim // 2
 gate_init: 4.0        # gate bias at init: sigmoid(4) = 0.98, the residual starts open (untrained = copy-last)
 flow_from_xcorr: false # df3 extension: the flow also reads the xcorr match offsets (constant-velocity prior); false = the paper
 shortcut: true        # false: no f_T shortcut, patch = q + residual as the paper writes it (Table II's second reading)
-future_flow: false    # df3 extension: a conv head corrects the known flow (the pixel-flow prior) toward the next step's motion

@@ -11,7 +11,6 @@ lambda_nce: 0.5       # the paper's weight; the term is df3's reading (each fore
 nce_temperature: 0.1  # InfoNCE logits: cosine / nce_temperature
 huber_delta: 1.0
 lambda_task: 0.0      # df3 extension: + KL of the frozen segmenter's read-out, forecast vs true target (label-free); 0 = paper
-lambda_flow: 0.0      # df3 extension: + L1 of the warp branch's flow vs the pixel flow of frames T -> T+1 (training only); 0 = paper
 supervise: last       # last: forecaster(context) vs frame T+1 only; all (the paper's Eq. 8, experiment=paper_table1):
                       # forecaster.forward_all(frames), every context step t -> t+1; rollout (df3): K = data.num_targets
                       # autoregressive steps, as the mid-term protocol
