@@ -3,7 +3,7 @@ default, measure them and draw the forecasts under candidate actions (df3.action
 Overrides are Hydra's, e.g.
 
     df3-actions                                                   # the measurement docs/actions.md quotes
-    python -m df3.cli.actions 'actions.overrides=[trainer.max_steps=2]' actions.output_dir=/tmp/a   # a smoke run
+    python -m df3.cli.actions 'actions.overrides=["trainer.max_steps=2"]' actions.output_dir=/tmp/a   # a smoke run
 """
 
 from __future__ import annotations
