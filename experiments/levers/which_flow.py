@@ -66,24 +66,18 @@ def landed_flow(split: str, index: int, t_last: int, t_prev: int) -> torch.Tenso
     return land(flow, -np.where(np.isfinite(geometry["depth"]), geometry["depth"], 1e9))
 
 
-def dis_cells(previous: torch.Tensor, current: torch.Tensor, preset: str = "MEDIUM", landed: bool = False):
-    """DIS's motion of frames T-1 -> T per cell, as model.pixel_flow=dis reads it (preset MEDIUM, at frame T's
-    cells), ``preset="FINEST"`` (MEDIUM down to the full resolution: finest scale 0, 8-px patches every 2 px, twice the
-    variational refinement), or ``landed`` (``land``, the faster-moving content winning: no depth in pixels,
-    and in a street nearer content moves faster). previous, current: [B, 3, h, w] normalised -> [B, hw, 2]."""
-    import cv2
-
+def dis_landed(previous: torch.Tensor, current: torch.Tensor) -> torch.Tensor:
+    """DIS's motion of frames T-1 -> T (``model.pixel_flow=dis``'s estimator) carried to where it lands (``land``, the
+    faster-moving content winning: no depth in pixels, and in a street nearer content moves faster).
+    previous, current: [B, 3, h, w] normalised -> [B, hw, 2]."""
     from df3.fusion.pixel_flow import _gray
+    from df3.utils.motion import dis_estimator
 
-    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    if preset == "FINEST":
-        dis.setFinestScale(0), dis.setPatchSize(8), dis.setPatchStride(2), dis.setVariationalRefinementIterations(10)
-    cells = []
+    dis, cells = dis_estimator("dis"), []
     for p, c in zip(_gray(previous, module.backbone.mean, module.backbone.std),
                     _gray(current, module.backbone.mean, module.backbone.std)):
         motion = -dis.calc(c, p, None).transpose(2, 0, 1)  # [2, h, w]: what brought each pixel's content there
-        cells.append(land(motion, np.linalg.norm(motion, axis=0)) if landed else
-                     F.avg_pool2d(torch.from_numpy(np.ascontiguousarray(motion))[None], patch) / patch)
+        cells.append(land(motion, np.linalg.norm(motion, axis=0)))
     return torch.cat(cells).flatten(2).transpose(1, 2)
 
 
@@ -121,8 +115,9 @@ for batch, context, layout, target in val_short(module, cfg):
                                               ("warp_true", "warp_ego", "cv_true", "ca_true", "cv_landed"))
     cv_dis = dis_cell_flow(batch["frames"][:, -2], batch["frames"][:, -1], patch, module.backbone.mean,
                            module.backbone.std)
-    dis_landed = dis_cells(batch["frames"][:, -2], batch["frames"][:, -1], landed=True).to(last)
-    dis_fine = dis_cells(batch["frames"][:, -2], batch["frames"][:, -1], "FINEST").to(last)
+    landed_dis = dis_landed(batch["frames"][:, -2], batch["frames"][:, -1]).to(last)
+    dis_fine = dis_cell_flow(batch["frames"][:, -2], batch["frames"][:, -1], patch, module.backbone.mean,
+                             module.backbone.std, "dis_fine")
     dis_observed = dis_cell_flow(batch["frames"][:, -1], batch["target_frames"][:, -1], patch, module.backbone.mean,
                                  module.backbone.std, "dis_fine").to(last)  # frames T -> T+1: the future, observed
     with torch.no_grad():
@@ -132,7 +127,7 @@ for batch, context, layout, target in val_short(module, cfg):
         moving_cells.append(moving.flatten())
         for name, flow in (("df3", recorded[0]), ("none", torch.zeros_like(true)), ("ego", ego),
                            ("cv_true", cv_true), ("ca_true", ca_true), ("cv_landed", cv_landed), ("cv_dis", cv_dis),
-                           ("dis_landed", dis_landed), ("dis_fine", dis_fine), ("dis_observed", dis_observed)):
+                           ("dis_landed", landed_dis), ("dis_fine", dis_fine), ("dis_observed", dis_observed)):
             errors[name].append((flow - true).norm(dim=-1).flatten())
         tokens = {"oracle": target, "copy_last": last, "warp_true": warped(last, true),
                   "warp_cv_true": warped(last, cv_true), "warp_ca_true": warped(last, ca_true),
@@ -142,8 +137,8 @@ for batch, context, layout, target in val_short(module, cfg):
                   "df3_ego_flow": module.forecaster(context, known_flow=ego),
                   "df3_ca_true": module.forecaster(context, known_flow=ca_true),
                   "df3_cv_dis": module.forecaster(context, known_flow=cv_dis),
-                  "warp_dis_landed": warped(last, dis_landed),
-                  "df3_dis_landed": module.forecaster(context, known_flow=dis_landed),
+                  "warp_dis_landed": warped(last, landed_dis),
+                  "df3_dis_landed": module.forecaster(context, known_flow=landed_dis),
                   "warp_dis_fine": warped(last, dis_fine),
                   "df3_dis_fine": module.forecaster(context, known_flow=dis_fine),
                   "warp_dis_observed": warped(last, dis_observed)}
