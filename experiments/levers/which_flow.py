@@ -119,7 +119,7 @@ for batch, context, layout, target in val_short(module, cfg):
     dis_fine = dis_cell_flow(batch["frames"][:, -2], batch["frames"][:, -1], patch, module.backbone.mean,
                              module.backbone.std, "dis_fine")
     dis_observed = dis_cell_flow(batch["frames"][:, -1], batch["target_frames"][:, -1], patch, module.backbone.mean,
-                                 module.backbone.std, "dis_fine").to(last)  # frames T -> T+1: the future, observed
+                                 module.backbone.std, "dis_fine")  # frames T -> T+1: the future, observed
     with torch.no_grad():
         recorded.clear()
         forecast = module.forecaster(context)
